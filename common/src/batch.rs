@@ -1,0 +1,207 @@
+//! `EnvBatch`: B environments stepped at once into preallocated buffers, with
+//! the tracker and the policy input included. This is what rollout workers
+//! run.
+//!
+//! An environment whose episode ends is reset at once to its next training
+//! episode; the observation that ended the episode is kept in `final_obs`
+//! (a truncated episode bootstraps from it).
+
+use std::sync::Arc;
+
+use crate::act::Action;
+use crate::input::{InputKind, InputLayout};
+use crate::seeds::train_episode_seed;
+use crate::sim::{EnvState, EpisodeStats, Sim};
+use crate::tracker::Tracker;
+
+/// Why a batch step was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum BatchError {
+    /// The action slice does not have one action per environment.
+    #[error("expected {expected} actions, one per environment, got {got}")]
+    WrongCount {
+        /// B.
+        expected: usize,
+        /// The slice's length.
+        got: usize,
+    },
+    /// An action index is not below A.
+    #[error("action {action} of environment {env} is out of range (A = {num_actions})")]
+    OutOfRange {
+        /// The environment.
+        env: usize,
+        /// The index given.
+        action: u32,
+        /// A.
+        num_actions: usize,
+    },
+}
+
+/// B environments with their trackers and input buffers.
+#[derive(Debug, Clone)]
+pub struct EnvBatch {
+    sim: Arc<Sim>,
+    layout: InputLayout,
+    run_seed: u64,
+    /// `[B]` hidden states.
+    states: Vec<EnvState>,
+    /// `[B]` trackers.
+    trackers: Vec<Tracker>,
+    /// `[B]` the previous action of each episode (`None` at t = 0).
+    prev_actions: Vec<Option<Action>>,
+    /// `[B]` how many episodes each environment has started.
+    episodes_started: Vec<u64>,
+    /// `[B, dim]` each environment's current policy input.
+    obs: Vec<f32>,
+    /// `[B, dim]` the input that ended the last episode; valid where `done`.
+    final_obs: Vec<f32>,
+    /// `[B]` the last step's rewards.
+    rewards: Vec<f32>,
+    /// `[B]` the last step ended the episode by a report.
+    terminated: Vec<bool>,
+    /// `[B]` the last step hit `max_steps`.
+    truncated: Vec<bool>,
+    /// Episodes that ended on the last step: (environment, metrics).
+    finished: Vec<(usize, EpisodeStats)>,
+}
+
+impl EnvBatch {
+    /// `num_envs` environments; environment i plays the training episodes
+    /// `train_episode_seed(run_seed, i, k)` for k = 0, 1, ….
+    pub fn new(sim: Arc<Sim>, kind: InputKind, num_envs: usize, run_seed: u64) -> EnvBatch {
+        let layout = InputLayout::new(kind, sim.actions());
+        let e = sim.domain().num_entities();
+        let dim = layout.dim;
+        let mut batch = EnvBatch {
+            states: (0..num_envs as u64)
+                .map(|i| sim.new_state(train_episode_seed(run_seed, i, 0)))
+                .collect(),
+            trackers: vec![Tracker::new(e); num_envs],
+            prev_actions: vec![None; num_envs],
+            episodes_started: vec![0; num_envs],
+            obs: vec![0.0; num_envs * dim],
+            final_obs: vec![0.0; num_envs * dim],
+            rewards: vec![0.0; num_envs],
+            terminated: vec![false; num_envs],
+            truncated: vec![false; num_envs],
+            finished: Vec::with_capacity(num_envs),
+            sim,
+            layout,
+            run_seed,
+        };
+        for i in 0..num_envs {
+            batch.start_episode(i);
+        }
+        batch
+    }
+
+    fn start_episode(&mut self, i: usize) {
+        let seed = train_episode_seed(self.run_seed, i as u64, self.episodes_started[i]);
+        self.episodes_started[i] += 1;
+        let obs = self.sim.reset(&mut self.states[i], seed);
+        self.trackers[i].reset();
+        self.prev_actions[i] = None;
+        let dim = self.layout.dim;
+        let max_steps = self.sim.config().max_steps;
+        self.layout
+            .encode(&obs, &self.trackers[i], None, max_steps, &mut self.obs[i * dim..(i + 1) * dim]);
+    }
+
+    /// Steps every environment with its action index; finished episodes are
+    /// recorded in `finished` and reset. Refuses the whole step, changing
+    /// nothing, if any action is out of range.
+    pub fn step(&mut self, actions: &[u32]) -> Result<(), BatchError> {
+        let b = self.states.len();
+        if actions.len() != b {
+            return Err(BatchError::WrongCount { expected: b, got: actions.len() });
+        }
+        let space = self.sim.actions();
+        if let Some((env, &action)) = actions.iter().enumerate().find(|(_, a)| **a as usize >= space.len()) {
+            return Err(BatchError::OutOfRange { env, action, num_actions: space.len() });
+        }
+        self.finished.clear();
+        let dim = self.layout.dim;
+        let max_steps = self.sim.config().max_steps;
+        for (i, &index) in actions.iter().enumerate() {
+            let action = space.decode(index as usize).expect("checked above");
+            let step = self.sim.step(&mut self.states[i], action);
+            self.trackers[i].update(action, step.observation.feedback);
+            self.prev_actions[i] = Some(action);
+            self.rewards[i] = step.reward;
+            self.terminated[i] = step.terminated;
+            self.truncated[i] = step.truncated;
+            let row = i * dim..(i + 1) * dim;
+            if step.done() {
+                self.layout.encode(
+                    &step.observation,
+                    &self.trackers[i],
+                    Some(action),
+                    max_steps,
+                    &mut self.final_obs[row],
+                );
+                self.finished.push((i, self.states[i].stats()));
+                self.start_episode(i);
+            } else {
+                self.layout
+                    .encode(&step.observation, &self.trackers[i], Some(action), max_steps, &mut self.obs[row]);
+            }
+        }
+        Ok(())
+    }
+
+    /// B.
+    pub fn num_envs(&self) -> usize {
+        self.states.len()
+    }
+
+    /// The input layout.
+    pub fn layout(&self) -> &InputLayout {
+        &self.layout
+    }
+
+    /// The simulator.
+    pub fn sim(&self) -> &Sim {
+        &self.sim
+    }
+
+    /// `[B, dim]` current inputs, row-major.
+    pub fn obs(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// `[B, dim]` final inputs of the episodes that just ended (rows where
+    /// `terminated` or `truncated`).
+    pub fn final_obs(&self) -> &[f32] {
+        &self.final_obs
+    }
+
+    /// `[B]` last rewards.
+    pub fn rewards(&self) -> &[f32] {
+        &self.rewards
+    }
+
+    /// `[B]` last step ended by a report.
+    pub fn terminated(&self) -> &[bool] {
+        &self.terminated
+    }
+
+    /// `[B]` last step hit `max_steps`.
+    pub fn truncated(&self) -> &[bool] {
+        &self.truncated
+    }
+
+    /// Episodes that ended on the last step.
+    pub fn finished(&self) -> &[(usize, EpisodeStats)] {
+        &self.finished
+    }
+
+    /// The hidden state of environment i (for tests and transcripts).
+    pub fn state(&self, i: usize) -> &EnvState {
+        &self.states[i]
+    }
+
+    /// The tracker of environment i.
+    pub fn tracker(&self, i: usize) -> &Tracker {
+        &self.trackers[i]
+    }
+}

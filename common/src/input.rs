@@ -1,0 +1,150 @@
+//! The two policy inputs of ENV_SPEC §6: the joint input and the DP+P input,
+//! as a layout of blocks written into a caller's `f32` slice.
+//!
+//! Joint: robot room one-hot (N) | user_present (1) | user room one-hot, zero
+//! when apart (N) | tracker one-hot (4E) | feedback one-hot (3) | previous
+//! action one-hot (A, zero at t = 0) | t / max_steps (1). DP+P: the same
+//! without `user_present` and the user-room block.
+
+use crate::act::{Action, ActionSpace};
+use crate::sim::Observation;
+use crate::tracker::Tracker;
+
+/// Which policy input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum InputKind {
+    /// The Joint Policy's input, with the user's presence and room.
+    Joint,
+    /// The DP+P input: no user location.
+    DpP,
+}
+
+/// Offsets of each block for one domain and input kind.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct InputLayout {
+    /// Which input this is.
+    pub kind: InputKind,
+    /// Total floats.
+    pub dim: usize,
+    robot: usize,
+    /// `user_present` then the user-room block; `None` for DP+P.
+    user: Option<usize>,
+    tracker: usize,
+    feedback: usize,
+    prev_action: usize,
+    time: usize,
+    actions: ActionSpace,
+}
+
+impl InputLayout {
+    /// The layout for an action space (which fixes E and N).
+    pub fn new(kind: InputKind, actions: ActionSpace) -> InputLayout {
+        let (n, e, a) = (actions.num_rooms, actions.num_entities, actions.len());
+        let robot = 0;
+        let (user, tracker) = match kind {
+            InputKind::Joint => (Some(n), n + 1 + n),
+            InputKind::DpP => (None, n),
+        };
+        let feedback = tracker + 4 * e;
+        let prev_action = feedback + 3;
+        let time = prev_action + a;
+        InputLayout {
+            kind,
+            dim: time + 1,
+            robot,
+            user,
+            tracker,
+            feedback,
+            prev_action,
+            time,
+            actions,
+        }
+    }
+
+    /// Writes the input for one observation into `out` (`out.len() == dim`).
+    #[inline]
+    pub fn encode(
+        &self,
+        obs: &Observation,
+        tracker: &Tracker,
+        prev_action: Option<Action>,
+        max_steps: u32,
+        out: &mut [f32],
+    ) {
+        debug_assert_eq!(out.len(), self.dim);
+        out.fill(0.0);
+        let room = obs.robot_room.index();
+        out[self.robot + room] = 1.0;
+        if let Some(user) = self.user
+            && obs.user_present
+        {
+            out[user] = 1.0;
+            out[user + 1 + room] = 1.0;
+        }
+        for (i, state) in tracker.states().iter().enumerate() {
+            out[self.tracker + 4 * i + state.index()] = 1.0;
+        }
+        out[self.feedback + obs.feedback.index()] = 1.0;
+        if let Some(a) = prev_action {
+            out[self.prev_action + self.actions.encode(a)] = 1.0;
+        }
+        out[self.time] = obs.t as f32 / max_steps as f32;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::act::Feedback;
+    use crate::ids::{EntityId, RoomId};
+
+    fn space() -> ActionSpace {
+        ActionSpace { num_entities: 12, num_rooms: 3 }
+    }
+
+    #[test]
+    fn dims_are_the_papers() {
+        assert_eq!(InputLayout::new(InputKind::Joint, space()).dim, 79);
+        assert_eq!(InputLayout::new(InputKind::DpP, space()).dim, 75);
+    }
+
+    #[test]
+    fn joint_blocks_are_where_the_spec_puts_them() {
+        let layout = InputLayout::new(InputKind::Joint, space());
+        let mut tracker = Tracker::new(12);
+        tracker.update(Action::Inform(EntityId(2)), Feedback::Positive);
+        tracker.update(Action::Inform(EntityId(5)), Feedback::None);
+        let obs = Observation { robot_room: RoomId(1), user_present: true, feedback: Feedback::Negative, t: 10 };
+        let mut out = vec![f32::NAN; 79];
+        layout.encode(&obs, &tracker, Some(Action::Goto(RoomId(2))), 50, &mut out);
+        let mut expected = vec![0.0f32; 79];
+        expected[1] = 1.0; // robot in room 1
+        expected[3] = 1.0; // user present
+        expected[4 + 1] = 1.0; // user in room 1
+        for e in 0..12 {
+            let state = match e { 2 => 2, 5 => 1, _ => 0 };
+            expected[7 + 4 * e + state] = 1.0;
+        }
+        expected[55 + 2] = 1.0; // negative feedback
+        expected[58 + 12 + 3 + 2] = 1.0; // goto room 2 = action 17
+        expected[78] = 0.2;
+        assert_eq!(out, expected);
+    }
+
+    #[test]
+    fn apart_user_block_is_zero_and_dpp_drops_it() {
+        let joint = InputLayout::new(InputKind::Joint, space());
+        let dpp = InputLayout::new(InputKind::DpP, space());
+        let tracker = Tracker::new(12);
+        let obs = Observation { robot_room: RoomId(0), user_present: false, feedback: Feedback::None, t: 0 };
+        let mut j = vec![0.0; 79];
+        joint.encode(&obs, &tracker, None, 50, &mut j);
+        assert!(j[3..7].iter().all(|x| *x == 0.0));
+        let mut d = vec![0.0; 75];
+        dpp.encode(&obs, &tracker, None, 50, &mut d);
+        // DP+P equals the joint input with the user blocks cut out.
+        let cut: Vec<f32> = j[..3].iter().chain(&j[7..]).copied().collect();
+        assert_eq!(d, cut);
+        assert_eq!(d.iter().sum::<f32>(), 1.0 + 12.0 + 1.0, "room, 12 unknowns, feedback none; no prev action at t=0");
+    }
+}

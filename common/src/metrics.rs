@@ -1,0 +1,87 @@
+//! The metrics of ENV_SPEC §8 over an evaluation: the mean and standard error
+//! of success, episode length and proximity rate.
+
+use serde::Serialize;
+
+use crate::sim::EpisodeStats;
+
+/// Mean and standard error (sample standard deviation over √n) of `xs`;
+/// the error is 0 for fewer than two samples.
+pub fn mean_and_se(xs: impl ExactSizeIterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = xs.len();
+    if n == 0 {
+        return (0.0, 0.0);
+    }
+    let mean = xs.clone().sum::<f64>() / n as f64;
+    if n < 2 {
+        return (mean, 0.0);
+    }
+    let var = xs.map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    (mean, (var / n as f64).sqrt())
+}
+
+/// One evaluation's summary; the JSON keys are the CLI contract.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalReport {
+    /// The policy's name as given on the command line.
+    pub policy: String,
+    /// Episodes evaluated.
+    pub episodes: usize,
+    /// Mean success.
+    pub success_rate: f64,
+    /// Standard error of the success rate.
+    pub success_se: f64,
+    /// Mean episode length in environment steps.
+    pub episode_length: f64,
+    /// Standard error of the episode length.
+    pub length_se: f64,
+    /// Mean proximity rate.
+    pub proximity_rate: f64,
+    /// Standard error of the proximity rate.
+    pub proximity_se: f64,
+}
+
+impl EvalReport {
+    /// Summarizes per-episode stats.
+    pub fn from_episodes(policy: &str, episodes: &[EpisodeStats]) -> EvalReport {
+        let (success_rate, success_se) = mean_and_se(episodes.iter().map(|e| f64::from(u8::from(e.success))));
+        let (episode_length, length_se) = mean_and_se(episodes.iter().map(|e| f64::from(e.length)));
+        let (proximity_rate, proximity_se) = mean_and_se(episodes.iter().map(|e| e.proximity_rate));
+        EvalReport {
+            policy: policy.to_owned(),
+            episodes: episodes.len(),
+            success_rate,
+            success_se,
+            episode_length,
+            length_se,
+            proximity_rate,
+            proximity_se,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mean_and_se_by_hand() {
+        // 1, 2, 3, 4: mean 2.5, sample variance 5/3, se = sqrt(5/3 / 4).
+        let (m, se) = mean_and_se([1.0, 2.0, 3.0, 4.0].into_iter());
+        assert_eq!(m, 2.5);
+        assert!((se - (5.0f64 / 12.0).sqrt()).abs() < 1e-12);
+        assert_eq!(mean_and_se([7.0].into_iter()), (7.0, 0.0));
+    }
+
+    #[test]
+    fn report_from_episodes() {
+        let eps = [
+            EpisodeStats { success: true, length: 10, proximity_rate: 1.0 },
+            EpisodeStats { success: false, length: 50, proximity_rate: 0.5 },
+        ];
+        let r = EvalReport::from_episodes("x", &eps);
+        assert_eq!((r.success_rate, r.episode_length, r.proximity_rate), (0.5, 30.0, 0.75));
+        assert!((r.success_se - 0.5).abs() < 1e-12);
+        assert!((r.length_se - 20.0).abs() < 1e-12);
+    }
+}
