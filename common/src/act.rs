@@ -148,15 +148,40 @@ impl Action {
         let room = |r: RoomId| Some(domain.room_name(r));
         match self {
             Action::Inform(e) => entity_act("inform", domain, house, e),
-            Action::Guidance(r) => Act { intent: "guidance", domain: room(r), slot: None, value: None },
-            Action::Goto(r) => Act { intent: "goto", domain: room(r), slot: None, value: None },
-            Action::Stay => Act { intent: "stay", domain: None, slot: None, value: None },
-            Action::Report => Act { intent: "report", domain: None, slot: None, value: None },
+            Action::Guidance(r) => Act {
+                intent: "guidance",
+                domain: room(r),
+                slot: None,
+                value: None,
+            },
+            Action::Goto(r) => Act {
+                intent: "goto",
+                domain: room(r),
+                slot: None,
+                value: None,
+            },
+            Action::Stay => Act {
+                intent: "stay",
+                domain: None,
+                slot: None,
+                value: None,
+            },
+            Action::Report => Act {
+                intent: "report",
+                domain: None,
+                slot: None,
+                value: None,
+            },
         }
     }
 }
 
-fn entity_act<'a>(intent: &'static str, domain: &'a Domain, house: HouseId, e: EntityId) -> Act<'a> {
+fn entity_act<'a>(
+    intent: &'static str,
+    domain: &'a Domain,
+    house: HouseId,
+    e: EntityId,
+) -> Act<'a> {
     let entity = &domain.entities[e.index()];
     Act {
         intent,
@@ -168,11 +193,21 @@ fn entity_act<'a>(intent: &'static str, domain: &'a Domain, house: HouseId, e: E
 
 /// The user's dialog act after `action` drew `feedback`: `positive-…` or
 /// `negative-…` naming the informed entity and value, else `none-…`.
-pub fn feedback_act<'a>(domain: &'a Domain, house: HouseId, action: Action, feedback: Feedback) -> Act<'a> {
+pub fn feedback_act<'a>(
+    domain: &'a Domain,
+    house: HouseId,
+    action: Action,
+    feedback: Feedback,
+) -> Act<'a> {
     match (action, feedback) {
         (Action::Inform(e), Feedback::Positive) => entity_act("positive", domain, house, e),
         (Action::Inform(e), Feedback::Negative) => entity_act("negative", domain, house, e),
-        _ => Act { intent: "none", domain: None, slot: None, value: None },
+        _ => Act {
+            intent: "none",
+            domain: None,
+            slot: None,
+            value: None,
+        },
     }
 }
 
@@ -180,8 +215,18 @@ impl UserMove {
     /// This move as a navigation act: `stay-<room>-none-none` or `goto-<room>-none-none`.
     pub fn act(self, domain: &Domain) -> Act<'_> {
         match self {
-            UserMove::Stay(r) => Act { intent: "stay", domain: Some(domain.room_name(r)), slot: None, value: None },
-            UserMove::Goto(r) => Act { intent: "goto", domain: Some(domain.room_name(r)), slot: None, value: None },
+            UserMove::Stay(r) => Act {
+                intent: "stay",
+                domain: Some(domain.room_name(r)),
+                slot: None,
+                value: None,
+            },
+            UserMove::Goto(r) => Act {
+                intent: "goto",
+                domain: Some(domain.room_name(r)),
+                slot: None,
+                value: None,
+            },
         }
     }
 }
@@ -213,16 +258,34 @@ mod tests {
         let kitchen = RoomId(1);
         let view = EntityId::from_index(d.room_entities[1].start);
         let value = d.value_name(h, view).to_owned();
-        assert_eq!(Action::Inform(view).act(&d, h).to_string(), format!("inform-kitchen-view-{value}"));
-        assert_eq!(Action::Guidance(kitchen).act(&d, h).to_string(), "guidance-kitchen-none-none");
-        assert_eq!(Action::Goto(kitchen).act(&d, h).to_string(), "goto-kitchen-none-none");
+        assert_eq!(
+            Action::Inform(view).act(&d, h).to_string(),
+            format!("inform-kitchen-view-{value}")
+        );
+        assert_eq!(
+            Action::Guidance(kitchen).act(&d, h).to_string(),
+            "guidance-kitchen-none-none"
+        );
+        assert_eq!(
+            Action::Goto(kitchen).act(&d, h).to_string(),
+            "goto-kitchen-none-none"
+        );
         assert_eq!(Action::Stay.act(&d, h).to_string(), "stay-none-none-none");
-        assert_eq!(Action::Report.act(&d, h).to_string(), "report-none-none-none");
+        assert_eq!(
+            Action::Report.act(&d, h).to_string(),
+            "report-none-none-none"
+        );
         assert_eq!(
             feedback_act(&d, h, Action::Inform(view), Feedback::Positive).to_string(),
             format!("positive-kitchen-view-{value}")
         );
-        assert_eq!(feedback_act(&d, h, Action::Stay, Feedback::None).to_string(), "none-none-none-none");
-        assert_eq!(UserMove::Stay(kitchen).act(&d).to_string(), "stay-kitchen-none-none");
+        assert_eq!(
+            feedback_act(&d, h, Action::Stay, Feedback::None).to_string(),
+            "none-none-none-none"
+        );
+        assert_eq!(
+            UserMove::Stay(kitchen).act(&d).to_string(),
+            "stay-kitchen-none-none"
+        );
     }
 }

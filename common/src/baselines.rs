@@ -70,7 +70,10 @@ enum Phase {
     Travel(Planner),
     /// Informing the visited room's entities: the next one (offset in the
     /// room) and how often it has been informed in a row.
-    Inform { next: usize, repeats: u32 },
+    Inform {
+        next: usize,
+        repeats: u32,
+    },
 }
 
 /// The rule-based dialog system with the planner, RD+P (ENV_SPEC §7).
@@ -90,7 +93,12 @@ pub struct RdPolicy {
 impl RdPolicy {
     /// An RD+P policy for a domain; `num_requirements` and `max_repeats` are
     /// the config's `num_requirements` and `rd_max_repeats`.
-    pub fn new(variant: RdVariant, domain: &Domain, num_requirements: usize, max_repeats: u32) -> RdPolicy {
+    pub fn new(
+        variant: RdVariant,
+        domain: &Domain,
+        num_requirements: usize,
+        max_repeats: u32,
+    ) -> RdPolicy {
         let entrance = domain.entrance;
         let mut policy = RdPolicy {
             variant,
@@ -110,8 +118,11 @@ impl RdPolicy {
     pub fn reset(&mut self, robot_room: RoomId) {
         self.order.clear();
         self.order.push(robot_room);
-        self.order
-            .extend((0..self.num_rooms).map(RoomId::from_index).filter(|r| *r != robot_room));
+        self.order.extend(
+            (0..self.num_rooms)
+                .map(RoomId::from_index)
+                .filter(|r| *r != robot_room),
+        );
         self.visit = 0;
         self.phase = Phase::Travel(Planner::new(robot_room, self.num_rooms));
     }
@@ -128,7 +139,12 @@ impl RdPolicy {
             match &mut self.phase {
                 Phase::Travel(planner) => match planner.next(obs.robot_room) {
                     Some(action) => return action,
-                    None => self.phase = Phase::Inform { next: 0, repeats: 0 },
+                    None => {
+                        self.phase = Phase::Inform {
+                            next: 0,
+                            repeats: 0,
+                        }
+                    }
                 },
                 Phase::Inform { next, repeats } => {
                     let entities = self.room_entities[room.index()].clone();
@@ -142,7 +158,8 @@ impl RdPolicy {
                     let again = match self.variant {
                         RdVariant::EpisodeLength => *repeats == 0,
                         RdVariant::SuccessRate => {
-                            *repeats == 0 || (!tracker.state(e).is_answered() && *repeats < self.max_repeats)
+                            *repeats == 0
+                                || (!tracker.state(e).is_answered() && *repeats < self.max_repeats)
                         }
                     };
                     if again {
@@ -191,7 +208,12 @@ mod tests {
     use crate::act::Feedback;
 
     fn obs(room: u8) -> Observation {
-        Observation { robot_room: RoomId(room), user_present: false, feedback: Feedback::None, t: 0 }
+        Observation {
+            robot_room: RoomId(room),
+            user_present: false,
+            feedback: Feedback::None,
+            t: 0,
+        }
     }
 
     #[test]
@@ -218,7 +240,12 @@ mod tests {
         for _ in 0..4 {
             acts.push(p.act(&obs(0), &t));
         }
-        assert_eq!(acts, (0..4).map(|e| Action::Inform(EntityId(e))).collect::<Vec<_>>());
+        assert_eq!(
+            acts,
+            (0..4)
+                .map(|e| Action::Inform(EntityId(e)))
+                .collect::<Vec<_>>()
+        );
         assert_eq!(p.act(&obs(0), &t), Action::Guidance(RoomId(1)));
         assert_eq!(p.act(&obs(0), &t), Action::Goto(RoomId(1)));
         assert_eq!(p.act(&obs(1), &t), Action::Inform(EntityId(4)));
@@ -231,11 +258,23 @@ mod tests {
         let mut t = Tracker::new(12);
         assert_eq!(p.act(&obs(0), &t), Action::Inform(EntityId(0)));
         t.update(Action::Inform(EntityId(0)), Feedback::None);
-        assert_eq!(p.act(&obs(0), &t), Action::Inform(EntityId(0)), "again: not answered");
+        assert_eq!(
+            p.act(&obs(0), &t),
+            Action::Inform(EntityId(0)),
+            "again: not answered"
+        );
         t.update(Action::Inform(EntityId(0)), Feedback::None);
-        assert_eq!(p.act(&obs(0), &t), Action::Inform(EntityId(1)), "two in a row: move on");
+        assert_eq!(
+            p.act(&obs(0), &t),
+            Action::Inform(EntityId(1)),
+            "two in a row: move on"
+        );
         t.update(Action::Inform(EntityId(1)), Feedback::Positive);
-        assert_eq!(p.act(&obs(0), &t), Action::Inform(EntityId(2)), "answered: move on");
+        assert_eq!(
+            p.act(&obs(0), &t),
+            Action::Inform(EntityId(2)),
+            "answered: move on"
+        );
     }
 
     #[test]

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use crate::act::Action;
 use crate::input::{InputKind, InputLayout};
 use crate::seeds::train_episode_seed;
-use crate::sim::{EnvState, EpisodeStats, Sim};
+use crate::sim::{EnvState, EpisodeStats, Observation, Sim};
 use crate::tracker::Tracker;
 
 /// Why a batch step was refused.
@@ -49,6 +49,8 @@ pub struct EnvBatch {
     trackers: Vec<Tracker>,
     /// `[B]` the previous action of each episode (`None` at t = 0).
     prev_actions: Vec<Option<Action>>,
+    /// `[B]` the latest observation of each episode (what `obs` encodes).
+    last_obs: Vec<Observation>,
     /// `[B]` how many episodes each environment has started.
     episodes_started: Vec<u64>,
     /// `[B, dim]` each environment's current policy input.
@@ -72,10 +74,20 @@ impl EnvBatch {
         let layout = InputLayout::new(kind, sim.actions());
         let e = sim.domain().num_entities();
         let dim = layout.dim;
+        let states: Vec<EnvState> = (0..num_envs as u64)
+            .map(|i| sim.new_state(train_episode_seed(run_seed, i, 0)))
+            .collect();
         let mut batch = EnvBatch {
-            states: (0..num_envs as u64)
-                .map(|i| sim.new_state(train_episode_seed(run_seed, i, 0)))
-                .collect(),
+            last_obs: vec![
+                Observation {
+                    robot_room: sim.domain().entrance,
+                    user_present: true,
+                    feedback: crate::act::Feedback::None,
+                    t: 0
+                };
+                num_envs
+            ],
+            states,
             trackers: vec![Tracker::new(e); num_envs],
             prev_actions: vec![None; num_envs],
             episodes_started: vec![0; num_envs],
@@ -101,10 +113,16 @@ impl EnvBatch {
         let obs = self.sim.reset(&mut self.states[i], seed);
         self.trackers[i].reset();
         self.prev_actions[i] = None;
+        self.last_obs[i] = obs;
         let dim = self.layout.dim;
         let max_steps = self.sim.config().max_steps;
-        self.layout
-            .encode(&obs, &self.trackers[i], None, max_steps, &mut self.obs[i * dim..(i + 1) * dim]);
+        self.layout.encode(
+            &obs,
+            &self.trackers[i],
+            None,
+            max_steps,
+            &mut self.obs[i * dim..(i + 1) * dim],
+        );
     }
 
     /// Steps every environment with its action index; finished episodes are
@@ -113,11 +131,22 @@ impl EnvBatch {
     pub fn step(&mut self, actions: &[u32]) -> Result<(), BatchError> {
         let b = self.states.len();
         if actions.len() != b {
-            return Err(BatchError::WrongCount { expected: b, got: actions.len() });
+            return Err(BatchError::WrongCount {
+                expected: b,
+                got: actions.len(),
+            });
         }
         let space = self.sim.actions();
-        if let Some((env, &action)) = actions.iter().enumerate().find(|(_, a)| **a as usize >= space.len()) {
-            return Err(BatchError::OutOfRange { env, action, num_actions: space.len() });
+        if let Some((env, &action)) = actions
+            .iter()
+            .enumerate()
+            .find(|(_, a)| **a as usize >= space.len())
+        {
+            return Err(BatchError::OutOfRange {
+                env,
+                action,
+                num_actions: space.len(),
+            });
         }
         self.finished.clear();
         let dim = self.layout.dim;
@@ -126,7 +155,8 @@ impl EnvBatch {
             let action = space.decode(index as usize).expect("checked above");
             let step = self.sim.step(&mut self.states[i], action);
             self.trackers[i].update(action, step.observation.feedback);
-            self.prev_actions[i] = Some(action);
+            let before_action = self.prev_actions[i].replace(action);
+            let before = std::mem::replace(&mut self.last_obs[i], step.observation);
             self.rewards[i] = step.reward;
             self.terminated[i] = step.terminated;
             self.truncated[i] = step.truncated;
@@ -142,8 +172,15 @@ impl EnvBatch {
                 self.finished.push((i, self.states[i].stats()));
                 self.start_episode(i);
             } else {
-                self.layout
-                    .encode(&step.observation, &self.trackers[i], Some(action), max_steps, &mut self.obs[row]);
+                self.layout.update(
+                    &before,
+                    before_action,
+                    action,
+                    &step.observation,
+                    &self.trackers[i],
+                    max_steps,
+                    &mut self.obs[row],
+                );
             }
         }
         Ok(())

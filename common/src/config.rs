@@ -135,7 +135,10 @@ impl EnvConfig {
         ];
         for (field, p) in probabilities {
             if !(0.0..=1.0).contains(&p) {
-                return Err(invalid(field, format!("{p} is not a probability in [0, 1]")));
+                return Err(invalid(
+                    field,
+                    format!("{p} is not a probability in [0, 1]"),
+                ));
             }
         }
         if self.num_requirements == 0 {
@@ -152,7 +155,10 @@ impl EnvConfig {
         }
         for (i, name) in self.houses.iter().enumerate() {
             if self.houses[..i].contains(name) {
-                return Err(invalid("houses", format!("house \"{name}\" is listed twice")));
+                return Err(invalid(
+                    "houses",
+                    format!("house \"{name}\" is listed twice"),
+                ));
             }
         }
         Ok(())
@@ -205,7 +211,9 @@ mod tests {
 
     #[test]
     fn unknown_keys_are_rejected() {
-        let e = EnvConfig::from_toml_str("p_hear = 0.5\n", "c.toml").unwrap_err().to_string();
+        let e = EnvConfig::from_toml_str("p_hear = 0.5\n", "c.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("c.toml") && e.contains("p_hear"), "{e}");
     }
 
@@ -220,7 +228,9 @@ mod tests {
             ("rd_max_repeats = 0", "rd_max_repeats"),
             ("houses = [\"a\", \"a\"]", "houses"),
         ] {
-            let e = EnvConfig::from_toml_str(text, "c.toml").unwrap_err().to_string();
+            let e = EnvConfig::from_toml_str(text, "c.toml")
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(&format!("`{field}`")), "{text}: {e}");
         }
     }
@@ -228,9 +238,25 @@ mod tests {
     #[test]
     fn domain_dependent_fields_are_checked() {
         let d = Domain::paper();
-        let c = EnvConfig { num_requirements: 13, ..EnvConfig::default() };
-        assert!(c.validate_for(&d, "c.toml").unwrap_err().to_string().contains("12 entities"));
-        let c = EnvConfig { houses: vec!["nowhere".into()], ..EnvConfig::default() };
-        assert!(c.validate_for(&d, "c.toml").unwrap_err().to_string().contains("nowhere"));
+        let c = EnvConfig {
+            num_requirements: 13,
+            ..EnvConfig::default()
+        };
+        assert!(
+            c.validate_for(&d, "c.toml")
+                .unwrap_err()
+                .to_string()
+                .contains("12 entities")
+        );
+        let c = EnvConfig {
+            houses: vec!["nowhere".into()],
+            ..EnvConfig::default()
+        };
+        assert!(
+            c.validate_for(&d, "c.toml")
+                .unwrap_err()
+                .to_string()
+                .contains("nowhere")
+        );
     }
 }

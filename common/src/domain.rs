@@ -268,7 +268,10 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
         report.add(
             None,
             "schema_version",
-            format!("is {}, this loader reads {SCHEMA_VERSION}", raw.schema_version),
+            format!(
+                "is {}, this loader reads {SCHEMA_VERSION}",
+                raw.schema_version
+            ),
         );
     }
 
@@ -277,24 +280,43 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
         report.add(None, "rooms", "must list at least one room");
     }
     if raw.rooms.len() > MAX_ROOMS {
-        report.add(None, "rooms", format!("{} rooms, at most {MAX_ROOMS} are supported", raw.rooms.len()));
+        report.add(
+            None,
+            "rooms",
+            format!(
+                "{} rooms, at most {MAX_ROOMS} are supported",
+                raw.rooms.len()
+            ),
+        );
     }
     let mut room_index: HashMap<&str, RoomId> = HashMap::new();
     for (i, name) in raw.rooms.iter().enumerate() {
         check_name(&mut report, None, &format!("rooms[{i}]"), name);
         if room_index.insert(name, RoomId::from_index(i)).is_some() {
-            report.add(None, format!("rooms[{i}]"), format!("room \"{name}\" is listed twice"));
+            report.add(
+                None,
+                format!("rooms[{i}]"),
+                format!("room \"{name}\" is listed twice"),
+            );
         }
     }
     let entrance = room_index.get(raw.entrance.as_str()).copied();
     if entrance.is_none() {
-        report.add(None, "entrance", format!("\"{}\" is not one of `rooms`", raw.entrance));
+        report.add(
+            None,
+            "entrance",
+            format!("\"{}\" is not one of `rooms`", raw.entrance),
+        );
     }
 
     // Slots and entities.
     for room in raw.slots.keys() {
         if !room_index.contains_key(room.as_str()) {
-            report.add(None, format!("slots.{room}"), format!("\"{room}\" is not one of `rooms`"));
+            report.add(
+                None,
+                format!("slots.{room}"),
+                format!("\"{room}\" is not one of `rooms`"),
+            );
         }
     }
     let mut entities = Vec::new();
@@ -302,25 +324,49 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
     for (r, room) in raw.rooms.iter().enumerate() {
         let start = entities.len();
         match raw.slots.get(room) {
-            None => report.add(None, format!("slots.{room}"), "missing: every room needs at least one slot"),
-            Some(slots) if slots.is_empty() => {
-                report.add(None, format!("slots.{room}"), "every room needs at least one slot")
-            }
+            None => report.add(
+                None,
+                format!("slots.{room}"),
+                "missing: every room needs at least one slot",
+            ),
+            Some(slots) if slots.is_empty() => report.add(
+                None,
+                format!("slots.{room}"),
+                "every room needs at least one slot",
+            ),
             Some(slots) => {
                 for (slot, values) in slots {
                     let field = format!("slots.{room}.{slot}");
                     check_name(&mut report, None, &field, slot);
                     if values.len() < 2 {
-                        report.add(None, &field, format!("has {} value(s), every slot needs at least two", values.len()));
+                        report.add(
+                            None,
+                            &field,
+                            format!(
+                                "has {} value(s), every slot needs at least two",
+                                values.len()
+                            ),
+                        );
                     }
                     if values.len() > MAX_VALUES {
-                        report.add(None, &field, format!("has {} values, at most {MAX_VALUES} are supported", values.len()));
+                        report.add(
+                            None,
+                            &field,
+                            format!(
+                                "has {} values, at most {MAX_VALUES} are supported",
+                                values.len()
+                            ),
+                        );
                     }
                     let mut seen = HashSet::new();
                     for (k, v) in values.iter().enumerate() {
                         check_name(&mut report, None, &format!("{field}[{k}]"), v);
                         if !seen.insert(v) {
-                            report.add(None, format!("{field}[{k}]"), format!("value \"{v}\" is listed twice"));
+                            report.add(
+                                None,
+                                format!("{field}[{k}]"),
+                                format!("value \"{v}\" is listed twice"),
+                            );
                         }
                     }
                     entities.push(Entity {
@@ -334,7 +380,14 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
         room_entities.push(start..entities.len());
     }
     if entities.len() > MAX_ENTITIES {
-        report.add(None, "slots", format!("{} entities, at most {MAX_ENTITIES} are supported", entities.len()));
+        report.add(
+            None,
+            "slots",
+            format!(
+                "{} entities, at most {MAX_ENTITIES} are supported",
+                entities.len()
+            ),
+        );
     }
 
     // Houses.
@@ -351,7 +404,11 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
             report.add(hname, format!("{prefix}.name"), "must not be empty");
         }
         if !house_names.insert(rh.name.as_str()) {
-            report.add(hname, format!("{prefix}.name"), format!("house name \"{}\" is used twice", rh.name));
+            report.add(
+                hname,
+                format!("{prefix}.name"),
+                format!("house name \"{}\" is used twice", rh.name),
+            );
         }
 
         // Edges and connectivity.
@@ -360,7 +417,8 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
         let mut edge_set = HashSet::new();
         for (k, [a, b]) in rh.edges.iter().enumerate() {
             let field = format!("{prefix}.edges[{k}]");
-            let (Some(&ra), Some(&rb)) = (room_index.get(a.as_str()), room_index.get(b.as_str())) else {
+            let (Some(&ra), Some(&rb)) = (room_index.get(a.as_str()), room_index.get(b.as_str()))
+            else {
                 for end in [a, b] {
                     if !room_index.contains_key(end.as_str()) {
                         report.add(hname, &field, format!("\"{end}\" is not one of `rooms`"));
@@ -373,7 +431,11 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
                 continue;
             }
             if !edge_set.insert((ra.min(rb), ra.max(rb))) {
-                report.add(hname, &field, format!("edge \"{a}\" – \"{b}\" is listed twice"));
+                report.add(
+                    hname,
+                    &field,
+                    format!("edge \"{a}\" – \"{b}\" is listed twice"),
+                );
                 continue;
             }
             edges.push((ra, rb));
@@ -405,7 +467,11 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
         // Values.
         for room in rh.values.keys() {
             if !room_index.contains_key(room.as_str()) {
-                report.add(hname, format!("{prefix}.values.{room}"), format!("\"{room}\" is not one of `rooms`"));
+                report.add(
+                    hname,
+                    format!("{prefix}.values.{room}"),
+                    format!("\"{room}\" is not one of `rooms`"),
+                );
             }
         }
         let mut values = Vec::with_capacity(entities.len());
@@ -413,19 +479,28 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
             let room = &raw.rooms[entity.room.index()];
             let field = format!("{prefix}.values.{room}.{}", entity.slot);
             match rh.values.get(room).and_then(|m| m.get(&entity.slot)) {
-                None => report.add(hname, &field, "missing: every house assigns a value to every slot"),
+                None => report.add(
+                    hname,
+                    &field,
+                    "missing: every house assigns a value to every slot",
+                ),
                 Some(v) => match entity.values.iter().position(|x| x == v) {
                     Some(k) => values.push(u8::try_from(k).unwrap_or(u8::MAX)),
                     None => report.add(
                         hname,
                         &field,
-                        format!("\"{v}\" is not a listed value (one of {})", entity.values.join(", ")),
+                        format!(
+                            "\"{v}\" is not a listed value (one of {})",
+                            entity.values.join(", ")
+                        ),
                     ),
                 },
             }
         }
         for (room, slots) in &rh.values {
-            let Some(listed) = raw.slots.get(room) else { continue };
+            let Some(listed) = raw.slots.get(room) else {
+                continue;
+            };
             for slot in slots.keys() {
                 if !listed.contains_key(slot) {
                     report.add(
@@ -545,9 +620,8 @@ size = "small"
 "#;
 
     fn has(vs: &[Violation], house: Option<&str>, field: &str, needle: &str) -> bool {
-        vs.iter().any(|v| {
-            v.house.as_deref() == house && v.field == field && v.message.contains(needle)
-        })
+        vs.iter()
+            .any(|v| v.house.as_deref() == house && v.field == field && v.message.contains(needle))
     }
 
     #[test]
@@ -565,19 +639,28 @@ size = "small"
         let mut topologies: Vec<_> = d.houses.iter().map(|h| h.adjacent.clone()).collect();
         topologies.sort();
         topologies.dedup();
-        assert!(topologies.len() > 1, "at least one house differs in topology");
+        assert!(
+            topologies.len() > 1,
+            "at least one house differs in topology"
+        );
     }
 
     #[test]
     fn base_is_valid() {
         let d = Domain::from_toml_str(BASE, "base.toml").unwrap();
         assert_eq!(d.num_entities(), 2);
-        assert_eq!(d.value_name(HouseId::from_index(0), EntityId::from_index(1)), "small");
+        assert_eq!(
+            d.value_name(HouseId::from_index(0), EntityId::from_index(1)),
+            "small"
+        );
     }
 
     #[test]
     fn room_without_slots_is_refused() {
-        let text = BASE.replace("[slots.den]\nsize = [\"big\", \"small\"]\n", "[slots.den]\n");
+        let text = BASE.replace(
+            "[slots.den]\nsize = [\"big\", \"small\"]\n",
+            "[slots.den]\n",
+        );
         let vs = violations(&text);
         assert!(has(&vs, None, "slots.den", "at least one slot"), "{vs:?}");
         let text = BASE.replace("[slots.den]\nsize = [\"big\", \"small\"]\n", "");
@@ -587,58 +670,122 @@ size = "small"
     #[test]
     fn slot_with_one_value_is_refused() {
         let text = BASE.replace("view = [\"wide\", \"narrow\"]", "view = [\"wide\"]");
-        assert!(has(&violations(&text), None, "slots.hall.view", "at least two"));
+        assert!(has(
+            &violations(&text),
+            None,
+            "slots.hall.view",
+            "at least two"
+        ));
     }
 
     #[test]
     fn house_value_must_be_listed() {
         let text = BASE.replace("view = \"wide\"", "view = \"huge\"");
-        assert!(has(&violations(&text), Some("h1"), "houses[0].values.hall.view", "not a listed value"));
+        assert!(has(
+            &violations(&text),
+            Some("h1"),
+            "houses[0].values.hall.view",
+            "not a listed value"
+        ));
     }
 
     #[test]
     fn house_must_assign_every_slot() {
         let text = BASE.replace("size = \"small\"\n", "");
-        assert!(has(&violations(&text), Some("h1"), "houses[0].values.den.size", "missing"));
+        assert!(has(
+            &violations(&text),
+            Some("h1"),
+            "houses[0].values.den.size",
+            "missing"
+        ));
     }
 
     #[test]
     fn house_must_not_assign_unknown_slots_or_rooms() {
         let text = BASE.replace("size = \"small\"\n", "size = \"small\"\ncolour = \"red\"\n");
-        assert!(has(&violations(&text), Some("h1"), "houses[0].values.den.colour", "not a slot"));
+        assert!(has(
+            &violations(&text),
+            Some("h1"),
+            "houses[0].values.den.colour",
+            "not a slot"
+        ));
         let text = format!("{BASE}[houses.values.attic]\nx = \"y\"\n");
-        assert!(has(&violations(&text), Some("h1"), "houses[0].values.attic", "not one of `rooms`"));
+        assert!(has(
+            &violations(&text),
+            Some("h1"),
+            "houses[0].values.attic",
+            "not one of `rooms`"
+        ));
     }
 
     #[test]
     fn disconnected_house_is_refused() {
         let text = BASE.replace("edges = [[\"hall\", \"den\"]]", "edges = []");
-        assert!(has(&violations(&text), Some("h1"), "houses[0].edges", "not connected"));
+        assert!(has(
+            &violations(&text),
+            Some("h1"),
+            "houses[0].edges",
+            "not connected"
+        ));
     }
 
     #[test]
     fn edges_use_only_listed_rooms() {
-        let text = BASE.replace("edges = [[\"hall\", \"den\"]]", "edges = [[\"hall\", \"den\"], [\"den\", \"attic\"]]");
-        assert!(has(&violations(&text), Some("h1"), "houses[0].edges[1]", "\"attic\" is not one of `rooms`"));
-        let text = BASE.replace("edges = [[\"hall\", \"den\"]]", "edges = [[\"hall\", \"den\"], [\"den\", \"den\"]]");
-        assert!(has(&violations(&text), Some("h1"), "houses[0].edges[1]", "itself"));
+        let text = BASE.replace(
+            "edges = [[\"hall\", \"den\"]]",
+            "edges = [[\"hall\", \"den\"], [\"den\", \"attic\"]]",
+        );
+        assert!(has(
+            &violations(&text),
+            Some("h1"),
+            "houses[0].edges[1]",
+            "\"attic\" is not one of `rooms`"
+        ));
+        let text = BASE.replace(
+            "edges = [[\"hall\", \"den\"]]",
+            "edges = [[\"hall\", \"den\"], [\"den\", \"den\"]]",
+        );
+        assert!(has(
+            &violations(&text),
+            Some("h1"),
+            "houses[0].edges[1]",
+            "itself"
+        ));
     }
 
     #[test]
     fn names_are_unique() {
-        let text = BASE.replace("rooms = [\"hall\", \"den\"]", "rooms = [\"hall\", \"den\", \"hall\"]");
+        let text = BASE.replace(
+            "rooms = [\"hall\", \"den\"]",
+            "rooms = [\"hall\", \"den\", \"hall\"]",
+        );
         assert!(has(&violations(&text), None, "rooms[2]", "listed twice"));
         let second = &BASE[BASE.find("[[houses]]").unwrap()..];
         let text = format!("{BASE}{second}");
-        assert!(has(&violations(&text), Some("h1"), "houses[1].name", "used twice"));
+        assert!(has(
+            &violations(&text),
+            Some("h1"),
+            "houses[1].name",
+            "used twice"
+        ));
         let text = BASE.replace("[\"wide\", \"narrow\"]", "[\"wide\", \"wide\"]");
-        assert!(has(&violations(&text), None, "slots.hall.view[1]", "listed twice"));
+        assert!(has(
+            &violations(&text),
+            None,
+            "slots.hall.view[1]",
+            "listed twice"
+        ));
     }
 
     #[test]
     fn entrance_must_be_a_room() {
         let text = BASE.replace("entrance = \"hall\"", "entrance = \"porch\"");
-        assert!(has(&violations(&text), None, "entrance", "not one of `rooms`"));
+        assert!(has(
+            &violations(&text),
+            None,
+            "entrance",
+            "not one of `rooms`"
+        ));
     }
 
     #[test]
@@ -672,8 +819,15 @@ size = "small"
     #[test]
     fn error_message_names_file_house_and_field() {
         let text = BASE.replace("view = \"wide\"", "view = \"huge\"");
-        let e = Domain::from_toml_str(&text, "broken.toml").unwrap_err().to_string();
-        assert!(e.contains("broken.toml") && e.contains("house \"h1\"") && e.contains("houses[0].values.hall.view"), "{e}");
+        let e = Domain::from_toml_str(&text, "broken.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("broken.toml")
+                && e.contains("house \"h1\"")
+                && e.contains("houses[0].values.hall.view"),
+            "{e}"
+        );
     }
 
     #[test]

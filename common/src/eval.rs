@@ -51,7 +51,14 @@ impl RulePolicy {
     /// An agent of this policy for a simulator.
     pub fn agent(self, sim: &Sim) -> RuleAgent {
         let c = sim.config();
-        let rd = |v| RuleAgent::Rd(RdPolicy::new(v, sim.domain(), c.num_requirements, c.rd_max_repeats));
+        let rd = |v| {
+            RuleAgent::Rd(RdPolicy::new(
+                v,
+                sim.domain(),
+                c.num_requirements,
+                c.rd_max_repeats,
+            ))
+        };
         match self {
             RulePolicy::Random => RuleAgent::Random(RandomPolicy::new(sim.actions(), 0)),
             RulePolicy::RdEl => rd(RdVariant::EpisodeLength),
@@ -146,7 +153,12 @@ pub fn run_episode(
 
 /// Evaluates `agent` on `episodes` episodes of the evaluation set
 /// `eval_seed` (ENV_SPEC §8) and returns each episode's metrics.
-pub fn evaluate(sim: &Sim, agent: &mut impl Agent, episodes: usize, eval_seed: u64) -> Vec<EpisodeStats> {
+pub fn evaluate(
+    sim: &Sim,
+    agent: &mut impl Agent,
+    episodes: usize,
+    eval_seed: u64,
+) -> Vec<EpisodeStats> {
     (0..episodes as u64)
         .map(|i| run_episode(sim, agent, eval_episode_seed(eval_seed, i), |_, _| {}).1)
         .collect()
@@ -155,5 +167,8 @@ pub fn evaluate(sim: &Sim, agent: &mut impl Agent, episodes: usize, eval_seed: u
 /// Evaluates a rule policy and summarizes.
 pub fn evaluate_rule(sim: &Sim, policy: RulePolicy, episodes: usize, eval_seed: u64) -> EvalReport {
     let mut agent = policy.agent(sim);
-    EvalReport::from_episodes(policy.name(), &evaluate(sim, &mut agent, episodes, eval_seed))
+    EvalReport::from_episodes(
+        policy.name(),
+        &evaluate(sim, &mut agent, episodes, eval_seed),
+    )
 }

@@ -90,6 +90,48 @@ impl InputLayout {
         }
         out[self.time] = obs.t as f32 / max_steps as f32;
     }
+
+    /// Brings `out`, the input for `before` (with the previous action
+    /// `before_action`), up to date after one step that took `action` and
+    /// observed `after`, touching only the blocks a step can change. Gives
+    /// the same floats as [`InputLayout::encode`] of the new state.
+    #[inline]
+    pub fn update(
+        &self,
+        before: &Observation,
+        before_action: Option<Action>,
+        action: Action,
+        after: &Observation,
+        tracker: &Tracker,
+        max_steps: u32,
+        out: &mut [f32],
+    ) {
+        debug_assert_eq!(out.len(), self.dim);
+        out[self.robot + before.robot_room.index()] = 0.0;
+        out[self.robot + after.robot_room.index()] = 1.0;
+        if let Some(user) = self.user {
+            if before.user_present {
+                out[user] = 0.0;
+                out[user + 1 + before.robot_room.index()] = 0.0;
+            }
+            if after.user_present {
+                out[user] = 1.0;
+                out[user + 1 + after.robot_room.index()] = 1.0;
+            }
+        }
+        if let Action::Inform(e) = action {
+            let block = &mut out[self.tracker + 4 * e.index()..self.tracker + 4 * e.index() + 4];
+            block.fill(0.0);
+            block[tracker.state(e).index()] = 1.0;
+        }
+        out[self.feedback + before.feedback.index()] = 0.0;
+        out[self.feedback + after.feedback.index()] = 1.0;
+        if let Some(a) = before_action {
+            out[self.prev_action + self.actions.encode(a)] = 0.0;
+        }
+        out[self.prev_action + self.actions.encode(action)] = 1.0;
+        out[self.time] = after.t as f32 / max_steps as f32;
+    }
 }
 
 #[cfg(test)]
@@ -99,7 +141,10 @@ mod tests {
     use crate::ids::{EntityId, RoomId};
 
     fn space() -> ActionSpace {
-        ActionSpace { num_entities: 12, num_rooms: 3 }
+        ActionSpace {
+            num_entities: 12,
+            num_rooms: 3,
+        }
     }
 
     #[test]
@@ -114,7 +159,12 @@ mod tests {
         let mut tracker = Tracker::new(12);
         tracker.update(Action::Inform(EntityId(2)), Feedback::Positive);
         tracker.update(Action::Inform(EntityId(5)), Feedback::None);
-        let obs = Observation { robot_room: RoomId(1), user_present: true, feedback: Feedback::Negative, t: 10 };
+        let obs = Observation {
+            robot_room: RoomId(1),
+            user_present: true,
+            feedback: Feedback::Negative,
+            t: 10,
+        };
         let mut out = vec![f32::NAN; 79];
         layout.encode(&obs, &tracker, Some(Action::Goto(RoomId(2))), 50, &mut out);
         let mut expected = vec![0.0f32; 79];
@@ -122,7 +172,11 @@ mod tests {
         expected[3] = 1.0; // user present
         expected[4 + 1] = 1.0; // user in room 1
         for e in 0..12 {
-            let state = match e { 2 => 2, 5 => 1, _ => 0 };
+            let state = match e {
+                2 => 2,
+                5 => 1,
+                _ => 0,
+            };
             expected[7 + 4 * e + state] = 1.0;
         }
         expected[55 + 2] = 1.0; // negative feedback
@@ -132,11 +186,50 @@ mod tests {
     }
 
     #[test]
+    fn update_equals_a_fresh_encode() {
+        let layout = InputLayout::new(InputKind::Joint, space());
+        let mut tracker = Tracker::new(12);
+        let before = Observation {
+            robot_room: RoomId(0),
+            user_present: true,
+            feedback: Feedback::Positive,
+            t: 3,
+        };
+        let mut out = vec![0.0; 79];
+        layout.encode(&before, &tracker, Some(Action::Stay), 50, &mut out);
+        let action = Action::Inform(EntityId(7));
+        tracker.update(action, Feedback::Negative);
+        let after = Observation {
+            robot_room: RoomId(2),
+            user_present: false,
+            feedback: Feedback::Negative,
+            t: 4,
+        };
+        layout.update(
+            &before,
+            Some(Action::Stay),
+            action,
+            &after,
+            &tracker,
+            50,
+            &mut out,
+        );
+        let mut fresh = vec![0.0; 79];
+        layout.encode(&after, &tracker, Some(action), 50, &mut fresh);
+        assert_eq!(out, fresh);
+    }
+
+    #[test]
     fn apart_user_block_is_zero_and_dpp_drops_it() {
         let joint = InputLayout::new(InputKind::Joint, space());
         let dpp = InputLayout::new(InputKind::DpP, space());
         let tracker = Tracker::new(12);
-        let obs = Observation { robot_room: RoomId(0), user_present: false, feedback: Feedback::None, t: 0 };
+        let obs = Observation {
+            robot_room: RoomId(0),
+            user_present: false,
+            feedback: Feedback::None,
+            t: 0,
+        };
         let mut j = vec![0.0; 79];
         joint.encode(&obs, &tracker, None, 50, &mut j);
         assert!(j[3..7].iter().all(|x| *x == 0.0));
@@ -145,6 +238,10 @@ mod tests {
         // DP+P equals the joint input with the user blocks cut out.
         let cut: Vec<f32> = j[..3].iter().chain(&j[7..]).copied().collect();
         assert_eq!(d, cut);
-        assert_eq!(d.iter().sum::<f32>(), 1.0 + 12.0 + 1.0, "room, 12 unknowns, feedback none; no prev action at t=0");
+        assert_eq!(
+            d.iter().sum::<f32>(),
+            1.0 + 12.0 + 1.0,
+            "room, 12 unknowns, feedback none; no prev action at t=0"
+        );
     }
 }

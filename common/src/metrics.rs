@@ -44,7 +44,8 @@ pub struct EvalReport {
 impl EvalReport {
     /// Summarizes per-episode stats.
     pub fn from_episodes(policy: &str, episodes: &[EpisodeStats]) -> EvalReport {
-        let (success_rate, success_se) = mean_and_se(episodes.iter().map(|e| f64::from(u8::from(e.success))));
+        let (success_rate, success_se) =
+            mean_and_se(episodes.iter().map(|e| f64::from(u8::from(e.success))));
         let (episode_length, length_se) = mean_and_se(episodes.iter().map(|e| f64::from(e.length)));
         let (proximity_rate, proximity_se) = mean_and_se(episodes.iter().map(|e| e.proximity_rate));
         EvalReport {
@@ -76,11 +77,22 @@ mod tests {
     #[test]
     fn report_from_episodes() {
         let eps = [
-            EpisodeStats { success: true, length: 10, proximity_rate: 1.0 },
-            EpisodeStats { success: false, length: 50, proximity_rate: 0.5 },
+            EpisodeStats {
+                success: true,
+                length: 10,
+                proximity_rate: 1.0,
+            },
+            EpisodeStats {
+                success: false,
+                length: 50,
+                proximity_rate: 0.5,
+            },
         ];
         let r = EvalReport::from_episodes("x", &eps);
-        assert_eq!((r.success_rate, r.episode_length, r.proximity_rate), (0.5, 30.0, 0.75));
+        assert_eq!(
+            (r.success_rate, r.episode_length, r.proximity_rate),
+            (0.5, 30.0, 0.75)
+        );
         assert!((r.success_se - 0.5).abs() < 1e-12);
         assert!((r.length_se - 20.0).abs() < 1e-12);
     }

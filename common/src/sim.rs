@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::act::{Action, ActionSpace, Feedback};
 use crate::config::{ConfigError, EnvConfig};
-use crate::domain::Domain;
+use crate::domain::{Domain, MAX_ENTITIES};
 use crate::ids::{EntityId, HouseId, RoomId};
 
 /// The step cost of every step but a report (ENV_SPEC §4).
@@ -51,7 +51,8 @@ pub struct EnvState {
     /// Q as a mask over entity indices.
     required: u64,
     /// `required_value[e]`: the required value index of e (meaningful where e ∈ Q).
-    required_value: Vec<u8>,
+    #[serde(with = "serde_big_array")]
+    required_value: [u8; MAX_ENTITIES],
     /// D as a mask over entity indices.
     delivered: u64,
     t: u32,
@@ -107,6 +108,23 @@ pub struct EpisodeStats {
     pub proximity_rate: f64,
 }
 
+/// Serde for the fixed-size required-value array (serde derives arrays up to 32).
+mod serde_big_array {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    use crate::domain::MAX_ENTITIES;
+
+    pub fn serialize<S: Serializer>(a: &[u8; MAX_ENTITIES], s: S) -> Result<S::Ok, S::Error> {
+        a.as_slice().serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<[u8; MAX_ENTITIES], D::Error> {
+        let v = Vec::<u8>::deserialize(d)?;
+        v.try_into()
+            .map_err(|v: Vec<u8>| serde::de::Error::invalid_length(v.len(), &"64 required values"))
+    }
+}
+
 #[inline]
 fn bit(e: EntityId) -> u64 {
     1u64 << e.index()
@@ -115,7 +133,11 @@ fn bit(e: EntityId) -> u64 {
 impl Sim {
     /// Checks `config` against `domain` and compiles both; `config_source`
     /// names the config in errors.
-    pub fn new(domain: Arc<Domain>, config: EnvConfig, config_source: &str) -> Result<Sim, ConfigError> {
+    pub fn new(
+        domain: Arc<Domain>,
+        config: EnvConfig,
+        config_source: &str,
+    ) -> Result<Sim, ConfigError> {
         config.validate_for(&domain, config_source)?;
         let split = if config.houses.is_empty() {
             (0..domain.houses.len()).map(HouseId::from_index).collect()
@@ -145,8 +167,12 @@ impl Sim {
 
     /// The paper's domain with the spec's defaults.
     pub fn paper() -> Sim {
-        Sim::new(Arc::new(Domain::paper()), EnvConfig::default(), "<defaults>")
-            .expect("the defaults are valid for the paper's domain (tested)")
+        Sim::new(
+            Arc::new(Domain::paper()),
+            EnvConfig::default(),
+            "<defaults>",
+        )
+        .expect("the defaults are valid for the paper's domain (tested)")
     }
 
     /// The domain.
@@ -178,7 +204,7 @@ impl Sim {
             user: self.domain.entrance,
             follow_target: None,
             required: 0,
-            required_value: vec![0; self.domain.num_entities()],
+            required_value: [0; MAX_ENTITIES],
             delivered: 0,
             t: 0,
             together_steps: 0,

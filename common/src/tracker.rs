@@ -110,13 +110,21 @@ mod tests {
         assert_eq!(t.state(e), EntityState::Positive);
         assert_eq!(t.answered(), 1);
         t.update(Action::Inform(e), Feedback::None);
-        assert_eq!(t.state(e), EntityState::Positive, "no feedback keeps an answer");
+        assert_eq!(
+            t.state(e),
+            EntityState::Positive,
+            "no feedback keeps an answer"
+        );
         t.update(Action::Inform(e), Feedback::Negative);
         assert_eq!(t.state(e), EntityState::Negative, "the latest wins");
         assert_eq!(t.answered(), 1);
         t.update(Action::Stay, Feedback::None);
         t.update(Action::Inform(EntityId(0)), Feedback::Negative);
-        assert_eq!(t.state(EntityId(0)), EntityState::Negative, "unknown straight to an answer");
+        assert_eq!(
+            t.state(EntityId(0)),
+            EntityState::Negative,
+            "unknown straight to an answer"
+        );
         assert_eq!(t.state(EntityId(2)), EntityState::Unknown);
         assert_eq!(t.answered(), 2);
         t.reset();

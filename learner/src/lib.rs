@@ -1,0 +1,60 @@
+//! dialnav-learner: the `learner` command's library. Each subcommand is a
+//! function that takes parsed, validated options; `main` only parses
+//! arguments and maps errors to exit codes.
+//!
+//! - [`cli`]: the command-line types (clap);
+//! - [`commands`]: `eval`, `baselines`, `transcript`, `info`;
+//! - [`report`]: tables, JSON and CSV of evaluation reports.
+
+pub mod cli;
+pub mod commands;
+pub mod report;
+
+use std::path::PathBuf;
+
+use dialnav_common::config::ConfigError;
+use dialnav_common::domain::DomainError;
+
+/// Why a learner command failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    /// A domain file was refused.
+    #[error(transparent)]
+    Domain(#[from] DomainError),
+    /// A config file was refused.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// An option's value is out of range.
+    #[error("option {option}: {message}")]
+    Option {
+        /// The option, e.g. `--episodes`.
+        option: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+    /// Writing an output failed.
+    #[error("writing {}: {source}", path.display())]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// Writing to standard output failed.
+    #[error("writing output: {0}")]
+    Output(#[from] std::io::Error),
+    /// libtorch failed.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+impl LearnerError {
+    /// The process exit status: 2 for bad input (the user can fix it), 1
+    /// for anything else.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            LearnerError::Domain(_) | LearnerError::Config(_) | LearnerError::Option { .. } => 2,
+            LearnerError::Write { .. } | LearnerError::Output(_) | LearnerError::Torch(_) => 1,
+        }
+    }
+}
