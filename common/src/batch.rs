@@ -71,7 +71,7 @@ impl EnvBatch {
     /// `num_envs` environments; environment i plays the training episodes
     /// `train_episode_seed(run_seed, i, k)` for k = 0, 1, ….
     pub fn new(sim: Arc<Sim>, kind: InputKind, num_envs: usize, run_seed: u64) -> EnvBatch {
-        let layout = InputLayout::new(kind, sim.actions());
+        let layout = InputLayout::new(kind, sim.actions(), sim.config().max_steps);
         let e = sim.domain().num_entities();
         let dim = layout.dim;
         let states: Vec<EnvState> = (0..num_envs as u64)
@@ -115,12 +115,10 @@ impl EnvBatch {
         self.prev_actions[i] = None;
         self.last_obs[i] = obs;
         let dim = self.layout.dim;
-        let max_steps = self.sim.config().max_steps;
         self.layout.encode(
             &obs,
             &self.trackers[i],
             None,
-            max_steps,
             &mut self.obs[i * dim..(i + 1) * dim],
         );
     }
@@ -150,7 +148,6 @@ impl EnvBatch {
         }
         self.finished.clear();
         let dim = self.layout.dim;
-        let max_steps = self.sim.config().max_steps;
         for (i, &index) in actions.iter().enumerate() {
             let action = space.decode(index as usize).expect("checked above");
             let step = self.sim.step(&mut self.states[i], action);
@@ -166,7 +163,6 @@ impl EnvBatch {
                     &step.observation,
                     &self.trackers[i],
                     Some(action),
-                    max_steps,
                     &mut self.final_obs[row],
                 );
                 self.finished.push((i, self.states[i].stats()));
@@ -178,7 +174,6 @@ impl EnvBatch {
                     action,
                     &step.observation,
                     &self.trackers[i],
-                    max_steps,
                     &mut self.obs[row],
                 );
             }

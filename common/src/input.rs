@@ -34,11 +34,14 @@ pub struct InputLayout {
     prev_action: usize,
     time: usize,
     actions: ActionSpace,
+    /// The config's `max_steps`, which scales the time feature.
+    max_steps: u32,
 }
 
 impl InputLayout {
-    /// The layout for an action space (which fixes E and N).
-    pub fn new(kind: InputKind, actions: ActionSpace) -> InputLayout {
+    /// The layout for an action space (which fixes E and N) and episodes of
+    /// at most `max_steps` steps.
+    pub fn new(kind: InputKind, actions: ActionSpace, max_steps: u32) -> InputLayout {
         let (n, e, a) = (actions.num_rooms, actions.num_entities, actions.len());
         let robot = 0;
         let (user, tracker) = match kind {
@@ -58,6 +61,7 @@ impl InputLayout {
             prev_action,
             time,
             actions,
+            max_steps,
         }
     }
 
@@ -68,7 +72,6 @@ impl InputLayout {
         obs: &Observation,
         tracker: &Tracker,
         prev_action: Option<Action>,
-        max_steps: u32,
         out: &mut [f32],
     ) {
         debug_assert_eq!(out.len(), self.dim);
@@ -88,7 +91,7 @@ impl InputLayout {
         if let Some(a) = prev_action {
             out[self.prev_action + self.actions.encode(a)] = 1.0;
         }
-        out[self.time] = obs.t as f32 / max_steps as f32;
+        out[self.time] = obs.t as f32 / self.max_steps as f32;
     }
 
     /// Brings `out`, the input for `before` (with the previous action
@@ -103,7 +106,6 @@ impl InputLayout {
         action: Action,
         after: &Observation,
         tracker: &Tracker,
-        max_steps: u32,
         out: &mut [f32],
     ) {
         debug_assert_eq!(out.len(), self.dim);
@@ -130,7 +132,7 @@ impl InputLayout {
             out[self.prev_action + self.actions.encode(a)] = 0.0;
         }
         out[self.prev_action + self.actions.encode(action)] = 1.0;
-        out[self.time] = after.t as f32 / max_steps as f32;
+        out[self.time] = after.t as f32 / self.max_steps as f32;
     }
 }
 
@@ -149,13 +151,13 @@ mod tests {
 
     #[test]
     fn dims_are_the_papers() {
-        assert_eq!(InputLayout::new(InputKind::Joint, space()).dim, 79);
-        assert_eq!(InputLayout::new(InputKind::DpP, space()).dim, 75);
+        assert_eq!(InputLayout::new(InputKind::Joint, space(), 50).dim, 79);
+        assert_eq!(InputLayout::new(InputKind::DpP, space(), 50).dim, 75);
     }
 
     #[test]
     fn joint_blocks_are_where_the_spec_puts_them() {
-        let layout = InputLayout::new(InputKind::Joint, space());
+        let layout = InputLayout::new(InputKind::Joint, space(), 50);
         let mut tracker = Tracker::new(12);
         tracker.update(Action::Inform(EntityId(2)), Feedback::Positive);
         tracker.update(Action::Inform(EntityId(5)), Feedback::None);
@@ -166,7 +168,7 @@ mod tests {
             t: 10,
         };
         let mut out = vec![f32::NAN; 79];
-        layout.encode(&obs, &tracker, Some(Action::Goto(RoomId(2))), 50, &mut out);
+        layout.encode(&obs, &tracker, Some(Action::Goto(RoomId(2))), &mut out);
         let mut expected = vec![0.0f32; 79];
         expected[1] = 1.0; // robot in room 1
         expected[3] = 1.0; // user present
@@ -187,7 +189,7 @@ mod tests {
 
     #[test]
     fn update_equals_a_fresh_encode() {
-        let layout = InputLayout::new(InputKind::Joint, space());
+        let layout = InputLayout::new(InputKind::Joint, space(), 50);
         let mut tracker = Tracker::new(12);
         let before = Observation {
             robot_room: RoomId(0),
@@ -196,7 +198,7 @@ mod tests {
             t: 3,
         };
         let mut out = vec![0.0; 79];
-        layout.encode(&before, &tracker, Some(Action::Stay), 50, &mut out);
+        layout.encode(&before, &tracker, Some(Action::Stay), &mut out);
         let action = Action::Inform(EntityId(7));
         tracker.update(action, Feedback::Negative);
         let after = Observation {
@@ -211,18 +213,17 @@ mod tests {
             action,
             &after,
             &tracker,
-            50,
             &mut out,
         );
         let mut fresh = vec![0.0; 79];
-        layout.encode(&after, &tracker, Some(action), 50, &mut fresh);
+        layout.encode(&after, &tracker, Some(action), &mut fresh);
         assert_eq!(out, fresh);
     }
 
     #[test]
     fn apart_user_block_is_zero_and_dpp_drops_it() {
-        let joint = InputLayout::new(InputKind::Joint, space());
-        let dpp = InputLayout::new(InputKind::DpP, space());
+        let joint = InputLayout::new(InputKind::Joint, space(), 50);
+        let dpp = InputLayout::new(InputKind::DpP, space(), 50);
         let tracker = Tracker::new(12);
         let obs = Observation {
             robot_room: RoomId(0),
@@ -231,10 +232,10 @@ mod tests {
             t: 0,
         };
         let mut j = vec![0.0; 79];
-        joint.encode(&obs, &tracker, None, 50, &mut j);
+        joint.encode(&obs, &tracker, None, &mut j);
         assert!(j[3..7].iter().all(|x| *x == 0.0));
         let mut d = vec![0.0; 75];
-        dpp.encode(&obs, &tracker, None, 50, &mut d);
+        dpp.encode(&obs, &tracker, None, &mut d);
         // DP+P equals the joint input with the user blocks cut out.
         let cut: Vec<f32> = j[..3].iter().chain(&j[7..]).copied().collect();
         assert_eq!(d, cut);

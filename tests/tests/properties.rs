@@ -131,7 +131,7 @@ proptest! {
     ) {
         let sim = Arc::new(paper().clone());
         let kind = if joint { InputKind::Joint } else { InputKind::DpP };
-        let layout = InputLayout::new(kind, ActionSpace::of(sim.domain()));
+        let layout = InputLayout::new(kind, ActionSpace::of(sim.domain()), 50);
         let mut batch = EnvBatch::new(sim.clone(), kind, 4, run_seed);
         // The same four environments, stepped one at a time.
         let mut solo: Vec<(EnvState, Tracker, Option<Action>, u64)> = (0..4u64)
@@ -148,7 +148,7 @@ proptest! {
                 prop_assert_eq!(batch.rewards()[i], step.reward);
                 prop_assert_eq!(batch.terminated()[i], step.terminated);
                 prop_assert_eq!(batch.truncated()[i], step.truncated);
-                layout.encode(&step.observation, tracker, *prev, 50, &mut buf);
+                layout.encode(&step.observation, tracker, *prev, &mut buf);
                 let row = i * layout.dim..(i + 1) * layout.dim;
                 if step.done() {
                     prop_assert_eq!(&batch.final_obs()[row.clone()], &buf[..]);
@@ -158,7 +158,7 @@ proptest! {
                     *episodes += 1;
                     tracker.reset();
                     *prev = None;
-                    layout.encode(&first, tracker, None, 50, &mut buf);
+                    layout.encode(&first, tracker, None, &mut buf);
                 }
                 prop_assert_eq!(&batch.obs()[row], &buf[..]);
                 prop_assert_eq!(batch.state(i), &*st);

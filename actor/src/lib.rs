@@ -1,0 +1,74 @@
+//! dialnav-actor: the `actor` command's library.
+//!
+//! Today it runs simulator batches locally and measures them (`actor
+//! bench`); streaming trajectories to a learner (`actor --connect`) arrives
+//! with the distributed-training issue.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use dialnav_common::batch::EnvBatch;
+use dialnav_common::input::InputKind;
+use dialnav_common::sim::Sim;
+use rand::{RngExt, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use serde::Serialize;
+
+/// What one `actor bench` run measured.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BenchReport {
+    /// Environments stepped together.
+    pub envs: usize,
+    /// Batch steps taken.
+    pub batch_steps: u64,
+    /// Environment steps taken (`envs × batch_steps`).
+    pub env_steps: u64,
+    /// Episodes that ended.
+    pub episodes: u64,
+    /// Wall-clock seconds.
+    pub wall_seconds: f64,
+    /// Environment steps per second.
+    pub env_steps_per_second: f64,
+}
+
+/// Steps `envs` environments of `sim` with uniformly random actions for
+/// `batch_steps` batch steps (tracker and joint input included) and times it.
+pub fn bench(sim: Arc<Sim>, envs: usize, batch_steps: u64, seed: u64) -> BenchReport {
+    let num_actions = sim.actions().len() as u32;
+    let mut batch = EnvBatch::new(sim, InputKind::Joint, envs, seed);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+    let mut actions = vec![0u32; envs];
+    let mut episodes = 0u64;
+    let start = Instant::now();
+    for _ in 0..batch_steps {
+        for a in &mut actions {
+            *a = rng.random_range(0..num_actions);
+        }
+        batch.step(&actions).expect("actions are drawn below A");
+        episodes += batch.finished().len() as u64;
+    }
+    let wall_seconds = start.elapsed().as_secs_f64();
+    let env_steps = batch_steps * envs as u64;
+    BenchReport {
+        envs,
+        batch_steps,
+        env_steps,
+        episodes,
+        wall_seconds,
+        env_steps_per_second: env_steps as f64 / wall_seconds.max(1e-9),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bench_counts_steps_and_episodes() {
+        let r = bench(Arc::new(Sim::paper()), 8, 500, 1);
+        assert_eq!(r.env_steps, 4000);
+        // Random actions report with probability 1/20: episodes end often.
+        assert!(r.episodes > 50, "{r:?}");
+        assert!(r.env_steps_per_second > 0.0);
+    }
+}

@@ -1,0 +1,233 @@
+//! The `learner` command-line contract: JSON keys, exit codes, messages.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn learner(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_learner"))
+        .args(args)
+        .env_remove("LD_LIBRARY_PATH")
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .expect("learner runs")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn temp_file(name: &str, text: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dialnav-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+const KEYS: [&str; 8] = [
+    "policy",
+    "episodes",
+    "success_rate",
+    "success_se",
+    "episode_length",
+    "length_se",
+    "proximity_rate",
+    "proximity_se",
+];
+
+#[test]
+fn eval_json_has_the_contract_keys_for_every_rule_policy() {
+    for policy in ["random", "rd-el", "rd-sr"] {
+        let o = learner(&["eval", "--policy", policy, "--episodes", "200", "--json"]);
+        assert!(o.status.success(), "{policy}: {}", stderr(&o));
+        let last = stdout(&o).lines().last().unwrap().to_owned();
+        let v: serde_json::Value = serde_json::from_str(&last).unwrap();
+        for key in KEYS {
+            assert!(v.get(key).is_some(), "{policy}: no `{key}` in {last}");
+        }
+        assert_eq!(v["policy"], policy);
+        assert_eq!(v["episodes"], 200);
+        let sr = v["success_rate"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&sr));
+    }
+}
+
+#[test]
+fn eval_is_deterministic_and_the_seed_selects_the_set() {
+    let run = |seed: &str| {
+        stdout(&learner(&[
+            "eval",
+            "--policy",
+            "random",
+            "--episodes",
+            "300",
+            "--seed",
+            seed,
+            "--json",
+        ]))
+    };
+    assert_eq!(run("4"), run("4"));
+    assert_ne!(run("4"), run("5"));
+}
+
+#[test]
+fn eval_prints_a_table_by_default() {
+    let o = learner(&["eval", "--policy", "rd-sr", "--episodes", "50"]);
+    assert!(o.status.success());
+    let out = stdout(&o);
+    assert!(
+        out.contains("RD+P (success rate)") && out.contains("proximity rate"),
+        "{out}"
+    );
+}
+
+#[test]
+fn a_broken_domain_file_exits_2_naming_file_house_and_field() {
+    let text = dialnav_common::domain::PAPER_DOMAIN_TOML.replacen(
+        "view = \"ordinary\"",
+        "view = \"panoramic\"",
+        1,
+    );
+    let path = temp_file("broken_domain.toml", &text);
+    let o = learner(&[
+        "eval",
+        "--policy",
+        "rd-el",
+        "--episodes",
+        "10",
+        "--domain",
+        path.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains("broken_domain.toml"), "{err}");
+    assert!(err.contains("house \"maple-01\""), "{err}");
+    assert!(err.contains("houses[0].values.livingroom.view"), "{err}");
+    assert!(
+        !err.contains("panicked") && !err.contains("backtrace"),
+        "{err}"
+    );
+    assert_eq!(
+        err.lines().filter(|l| l.starts_with("error")).count(),
+        1,
+        "{err}"
+    );
+}
+
+#[test]
+fn a_domain_file_missing_keys_or_missing_altogether_exits_2() {
+    let path = temp_file("short.toml", "schema_version = 1\nrooms = [\"a\"]\n");
+    let o = learner(&[
+        "eval",
+        "--policy",
+        "rd-el",
+        "--domain",
+        path.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("short.toml"));
+    let o = learner(&[
+        "eval",
+        "--policy",
+        "rd-el",
+        "--domain",
+        "/nonexistent/domain.toml",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("/nonexistent/domain.toml"));
+}
+
+#[test]
+fn a_bad_env_config_exits_2_naming_the_field() {
+    let path = temp_file("env.toml", "p_nav_success = 1.2\n");
+    let o = learner(&[
+        "eval",
+        "--policy",
+        "rd-el",
+        "--env-config",
+        path.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("p_nav_success") && stderr(&o).contains("env.toml"),
+        "{}",
+        stderr(&o)
+    );
+    let path = temp_file("env2.toml", "p_nav = 0.9\n");
+    let o = learner(&[
+        "eval",
+        "--policy",
+        "rd-el",
+        "--env-config",
+        path.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("p_nav"), "{}", stderr(&o));
+}
+
+#[test]
+fn unknown_policy_and_bad_options_exit_2() {
+    assert_eq!(
+        learner(&["eval", "--policy", "no-such-policy"])
+            .status
+            .code(),
+        Some(2)
+    );
+    assert_eq!(
+        learner(&["eval", "--policy", "rd-el", "--episodes", "0"])
+            .status
+            .code(),
+        Some(2)
+    );
+    assert_eq!(learner(&["eval"]).status.code(), Some(2));
+}
+
+#[test]
+fn transcript_prints_the_papers_dialog_acts() {
+    let o = learner(&["transcript", "--policy", "rd-el", "--seed", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("Robot: [inform-livingroom-"), "{out}");
+    assert!(out.contains("report-none-none-none"), "{out}");
+    assert!(
+        out.contains("User:  [") && out.contains("rooms: robot "),
+        "{out}"
+    );
+    assert!(out.contains("outcome: "), "{out}");
+}
+
+#[test]
+fn baselines_writes_a_table_json_and_csv() {
+    let dir = std::env::temp_dir().join(format!("dialnav-baselines-{}", std::process::id()));
+    let o = learner(&[
+        "baselines",
+        "--episodes",
+        "100",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(
+        out.contains("RD+P (episode length)")
+            && out.contains("RD+P (success rate)")
+            && out.contains("Random")
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("baselines.json")).unwrap())
+            .unwrap();
+    assert_eq!(json.as_array().unwrap().len(), 3);
+    let csv = std::fs::read_to_string(dir.join("baselines.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4);
+}
+
+#[test]
+fn info_finds_libtorch_without_ld_library_path() {
+    let o = learner(&["info"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("1 + 2 + 3 = 6"), "{}", stdout(&o));
+}
