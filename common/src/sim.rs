@@ -292,8 +292,10 @@ impl Sim {
                     s.follow_target = Some(r);
                 }
             }
-            // A goto to the robot's own room is a stay (wander included).
-            Action::Goto(r) if r != s.robot => {
+            // A goto to the robot's own room moves nobody (as stay); it is
+            // still a goto, so the user does not wander after it.
+            Action::Goto(r) if r == s.robot => was_goto = true,
+            Action::Goto(r) => {
                 was_goto = true;
                 let next = house.next_hop(s.robot, r);
                 if self.p_nav_success.sample(&mut s.rng) {
@@ -318,7 +320,7 @@ impl Sim {
                     s.follow_target = None;
                 }
             }
-            Action::Goto(_) | Action::Stay => {}
+            Action::Stay => {}
             Action::Report => {
                 terminated = true;
                 reward = s.delivered.count_ones() as f32 / s.required.count_ones() as f32;

@@ -190,16 +190,26 @@ fn goto_fails_with_p_nav_success() {
 }
 
 #[test]
-fn goto_own_room_is_a_stay() {
+fn goto_own_room_moves_nobody_and_is_still_a_goto() {
     let s = sim(EnvConfig {
         p_user_wander: 1.0,
+        p_user_follow_unguided: 1.0,
         ..certain()
     });
     let e = entity_of(s.domain(), K);
     let mut st = state(&s, e, true, K, K);
+    st.set_positions(K, K, Some(B));
     let step = s.step(&mut st, Action::Goto(K));
-    assert_eq!(st.robot_room(), K);
-    assert_ne!(st.user_room(), K, "as a stay, the wander rule applies");
+    assert_eq!(
+        (st.robot_room(), st.user_room()),
+        (K, K),
+        "nothing happens, and no wandering after a goto"
+    );
+    assert_eq!(
+        st.follow_target(),
+        Some(B),
+        "nothing happens: the follow target stays"
+    );
     assert_eq!(step.reward, STEP_COST);
 }
 
