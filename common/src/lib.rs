@@ -9,6 +9,7 @@
 //! - [`tracker`] and [`input`]: the dialog state tracker and policy inputs (§6);
 //! - [`baselines`]: the planner, RD+P and a random policy (§7);
 //! - [`metrics`] and [`eval`]: per-episode metrics and evaluations (§8);
+//! - [`policy`]: the recurrent actor-critic network (tch);
 //! - [`batch`]: B environments stepped into preallocated buffers;
 //! - [`seeds`]: disjoint evaluation and training episode seeds.
 //!
@@ -23,6 +24,7 @@ pub mod eval;
 pub mod ids;
 pub mod input;
 pub mod metrics;
+pub mod policy;
 pub mod seeds;
 pub mod sim;
 pub mod tracker;

@@ -1,0 +1,532 @@
+//! The recurrent actor-critic of the paper (section VI-B), in tch: input →
+//! Linear 64, tanh → Linear 64, tanh → LSTM 256 → head, as two networks of
+//! the same architecture — an actor (logits over the method's actions) and a
+//! critic (one value).
+//!
+//! Switches: `lstm_first` (sb3-contrib's order: LSTM on the input, then the
+//! MLP) and `shared_lstm` (the critic reads the actor's recurrent features,
+//! detached, as sb3-contrib does). Initialisation as sb3-contrib: orthogonal,
+//! gain √2 for hidden layers, 0.01 for the policy head, 1.0 for the value
+//! head, zero biases; the LSTM keeps PyTorch's default, uniform in ±1/√H.
+//!
+//! `Tensor` is not `Sync`: one thread owns a model. Weights travel between
+//! threads as [`FlatWeights`].
+
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module, RNN};
+use tch::{Device, Kind, Tensor};
+
+/// The network's shape.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    /// Width of both MLP layers (the paper: 64).
+    pub mlp_hidden: i64,
+    /// Width of the LSTM (the paper: 256).
+    pub lstm_hidden: i64,
+    /// sb3-contrib's order: the LSTM first, then the MLP (the paper: MLP first).
+    pub lstm_first: bool,
+    /// One LSTM for actor and critic; the critic reads it detached.
+    pub shared_lstm: bool,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        PolicyConfig {
+            mlp_hidden: 64,
+            lstm_hidden: 256,
+            lstm_first: false,
+            shared_lstm: false,
+        }
+    }
+}
+
+/// Why a policy config was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("policy config: field `{field}`: {message}")]
+pub struct PolicyConfigError {
+    /// The field.
+    pub field: &'static str,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl PolicyConfig {
+    /// Checks the widths.
+    pub fn validate(&self) -> Result<(), PolicyConfigError> {
+        for (field, v) in [
+            ("mlp_hidden", self.mlp_hidden),
+            ("lstm_hidden", self.lstm_hidden),
+        ] {
+            if !(1..=4096).contains(&v) {
+                return Err(PolicyConfigError {
+                    field,
+                    message: format!("{v} is not in 1..=4096"),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One network body: the MLP and the LSTM, in either order.
+#[derive(Debug)]
+struct Body {
+    l1: nn::Linear,
+    l2: nn::Linear,
+    lstm: nn::LSTM,
+    lstm_first: bool,
+}
+
+fn orthogonal_linear(p: nn::Path<'_>, input: i64, output: i64, gain: f64) -> nn::Linear {
+    nn::linear(
+        p,
+        input,
+        output,
+        nn::LinearConfig {
+            ws_init: nn::Init::Orthogonal { gain },
+            bs_init: Some(nn::Init::Const(0.0)),
+            bias: true,
+        },
+    )
+}
+
+impl Body {
+    fn new(p: &nn::Path<'_>, input: i64, c: &PolicyConfig) -> Body {
+        let k = 1.0 / (c.lstm_hidden as f64).sqrt();
+        let uniform = nn::Init::Uniform { lo: -k, up: k };
+        let lstm_config = nn::RNNConfig {
+            w_ih_init: uniform,
+            w_hh_init: uniform,
+            b_ih_init: Some(uniform),
+            b_hh_init: Some(uniform),
+            ..Default::default()
+        };
+        let gain = 2f64.sqrt();
+        if c.lstm_first {
+            Body {
+                lstm: nn::lstm(p / "lstm", input, c.lstm_hidden, lstm_config),
+                l1: orthogonal_linear(p / "l1", c.lstm_hidden, c.mlp_hidden, gain),
+                l2: orthogonal_linear(p / "l2", c.mlp_hidden, c.mlp_hidden, gain),
+                lstm_first: true,
+            }
+        } else {
+            Body {
+                l1: orthogonal_linear(p / "l1", input, c.mlp_hidden, gain),
+                l2: orthogonal_linear(p / "l2", c.mlp_hidden, c.mlp_hidden, gain),
+                lstm: nn::lstm(p / "lstm", c.mlp_hidden, c.lstm_hidden, lstm_config),
+                lstm_first: false,
+            }
+        }
+    }
+
+    fn mlp(&self, x: &Tensor) -> Tensor {
+        self.l2.forward(&self.l1.forward(x).tanh()).tanh()
+    }
+
+    /// `x: [T, B, in]`, `keep: [T, B]` (0 where an episode starts), state
+    /// `[1, B, H]` each; returns features `[T, B, out]` and the final state.
+    fn seq(&self, x: &Tensor, keep: &Tensor, state: &nn::LSTMState) -> (Tensor, nn::LSTMState) {
+        let z = if self.lstm_first {
+            x.shallow_clone()
+        } else {
+            self.mlp(x)
+        };
+        let (out, state) = masked_lstm(&self.lstm, &z, keep, state);
+        let out = if self.lstm_first { self.mlp(&out) } else { out };
+        (out, state)
+    }
+}
+
+/// Runs an LSTM over `[T, B, in]`, zeroing each environment's state before
+/// the steps where `keep` is 0: a step loop, each step the fused kernel.
+fn masked_lstm(
+    lstm: &nn::LSTM,
+    z: &Tensor,
+    keep: &Tensor,
+    state: &nn::LSTMState,
+) -> (Tensor, nn::LSTMState) {
+    let t_len = z.size()[0];
+    let (mut h, mut c) = (state.0.0.shallow_clone(), state.0.1.shallow_clone());
+    let mut outs = Vec::with_capacity(t_len as usize);
+    for t in 0..t_len {
+        let k = keep.get(t).unsqueeze(0).unsqueeze(-1); // [1, B, 1]
+        h = &h * &k;
+        c = &c * &k;
+        let (out, nn::LSTMState((h2, c2))) =
+            lstm.seq_init(&z.get(t).unsqueeze(1), &nn::LSTMState((h, c)));
+        outs.push(out.squeeze_dim(1));
+        (h, c) = (h2, c2);
+    }
+    (Tensor::stack(&outs, 0), nn::LSTMState((h, c)))
+}
+
+/// Per-environment recurrent state of actor and critic, `[1, B, H]` each.
+#[derive(Debug)]
+pub struct RecurrentState {
+    /// The actor's (h, c).
+    pub actor: nn::LSTMState,
+    /// The critic's (h, c); unused with a shared LSTM.
+    pub critic: nn::LSTMState,
+}
+
+impl RecurrentState {
+    /// A copy that shares no storage.
+    pub fn deep_clone(&self) -> RecurrentState {
+        let copy = |s: &nn::LSTMState| nn::LSTMState((s.0.0.copy(), s.0.1.copy()));
+        RecurrentState {
+            actor: copy(&self.actor),
+            critic: copy(&self.critic),
+        }
+    }
+
+    /// Zeroes the state of the environments where `starts` is 1 (`[B]`).
+    pub fn reset_where(&mut self, starts: &Tensor) {
+        let keep = (starts.ones_like() - starts).view([1, -1, 1]);
+        for s in [&mut self.actor, &mut self.critic] {
+            s.0.0 = &s.0.0 * &keep;
+            s.0.1 = &s.0.1 * &keep;
+        }
+    }
+
+    /// Environment `b`'s state as four flat vectors (actor h, c, critic h, c).
+    pub fn to_vecs(&self) -> [Vec<f32>; 4] {
+        let v = |t: &Tensor| {
+            Vec::<f32>::try_from(t.flatten(0, -1).to_kind(Kind::Float)).expect("f32 state")
+        };
+        [
+            v(&self.actor.0.0),
+            v(&self.actor.0.1),
+            v(&self.critic.0.0),
+            v(&self.critic.0.1),
+        ]
+    }
+
+    /// Builds a state from `[B × H]` flat vectors (as `to_vecs` gives).
+    pub fn from_vecs(v: &[Vec<f32>; 4], batch: i64, hidden: i64) -> RecurrentState {
+        let t = |x: &Vec<f32>| Tensor::from_slice(x).view([1, batch, hidden]);
+        RecurrentState {
+            actor: nn::LSTMState((t(&v[0]), t(&v[1]))),
+            critic: nn::LSTMState((t(&v[2]), t(&v[3]))),
+        }
+    }
+}
+
+/// What one forward pass gives for a batch of sequences.
+#[derive(Debug)]
+pub struct SeqOutput {
+    /// `[T, B, A]` action logits.
+    pub logits: Tensor,
+    /// `[T, B]` values.
+    pub values: Tensor,
+}
+
+/// Every weight of a model in a fixed order (variable names sorted), for
+/// moving weights between threads and processes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FlatWeights {
+    /// `(name, shape, values)` per variable, names ascending.
+    pub tensors: Vec<(String, Vec<i64>, Vec<f32>)>,
+}
+
+/// The actor-critic: its variables, both bodies and both heads.
+#[derive(Debug)]
+pub struct ActorCritic {
+    vs: nn::VarStore,
+    actor: Body,
+    critic: Option<Body>,
+    pi: nn::Linear,
+    vf: nn::Linear,
+    config: PolicyConfig,
+    input_dim: i64,
+    num_actions: i64,
+}
+
+impl ActorCritic {
+    /// A freshly initialised model (torch's global RNG draws the weights:
+    /// call `tch::manual_seed` first for reproducible weights).
+    pub fn new(
+        config: &PolicyConfig,
+        input_dim: usize,
+        num_actions: usize,
+        device: Device,
+    ) -> ActorCritic {
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let (input, actions) = (input_dim as i64, num_actions as i64);
+        let actor = Body::new(&(&root / "actor"), input, config);
+        let critic = (!config.shared_lstm).then(|| Body::new(&(&root / "critic"), input, config));
+        let features = if config.lstm_first {
+            config.mlp_hidden
+        } else {
+            config.lstm_hidden
+        };
+        let pi = orthogonal_linear(&root / "pi", features, actions, 0.01);
+        let vf = orthogonal_linear(&root / "vf", features, 1, 1.0);
+        ActorCritic {
+            vs,
+            actor,
+            critic,
+            pi,
+            vf,
+            config: config.clone(),
+            input_dim: input,
+            num_actions: actions,
+        }
+    }
+
+    /// The variables (for the optimiser and checkpoints).
+    pub fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+
+    /// Mutable variables (for loading checkpoints).
+    pub fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.vs
+    }
+
+    /// The shape config.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.config
+    }
+
+    /// The input width.
+    pub fn input_dim(&self) -> usize {
+        self.input_dim as usize
+    }
+
+    /// The number of actions.
+    pub fn num_actions(&self) -> usize {
+        self.num_actions as usize
+    }
+
+    /// Zero state for `batch` environments.
+    pub fn zero_state(&self, batch: usize) -> RecurrentState {
+        let z = || self.actor.lstm.zero_state(batch as i64);
+        RecurrentState {
+            actor: z(),
+            critic: z(),
+        }
+    }
+
+    /// Sequences: `obs [T, B, in]`, `starts [T, B]` (1 where an episode
+    /// starts; the state is zeroed before that step), from `state`.
+    /// Returns the outputs and the state after the last step.
+    pub fn forward_seq(
+        &self,
+        obs: &Tensor,
+        starts: &Tensor,
+        state: &RecurrentState,
+    ) -> (SeqOutput, RecurrentState) {
+        let keep = starts.ones_like() - starts;
+        let (a, actor_state) = self.actor.seq(obs, &keep, &state.actor);
+        let (c, critic_state) = match &self.critic {
+            Some(body) => body.seq(obs, &keep, &state.critic),
+            None => (
+                a.detach(),
+                nn::LSTMState((
+                    actor_state.0.0.shallow_clone(),
+                    actor_state.0.1.shallow_clone(),
+                )),
+            ),
+        };
+        let out = SeqOutput {
+            logits: self.pi.forward(&a),
+            values: self.vf.forward(&c).squeeze_dim(-1),
+        };
+        (
+            out,
+            RecurrentState {
+                actor: actor_state,
+                critic: critic_state,
+            },
+        )
+    }
+
+    /// One step for `B` environments (`obs [B, in]`, `starts [B]`):
+    /// logits `[B, A]`, values `[B]`, and the next state. No autograd.
+    pub fn step(
+        &self,
+        obs: &Tensor,
+        starts: &Tensor,
+        state: &RecurrentState,
+    ) -> (Tensor, Tensor, RecurrentState) {
+        tch::no_grad(|| {
+            let (out, next) = self.forward_seq(&obs.unsqueeze(0), &starts.unsqueeze(0), state);
+            (out.logits.squeeze_dim(0), out.values.squeeze_dim(0), next)
+        })
+    }
+
+    /// The values only, for bootstrapping (`obs [B, in]` with the state that
+    /// precedes it).
+    pub fn values(&self, obs: &Tensor, starts: &Tensor, state: &RecurrentState) -> Tensor {
+        self.step(obs, starts, state).1
+    }
+
+    /// Every weight, names ascending.
+    pub fn to_flat(&self) -> FlatWeights {
+        let mut vars: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        FlatWeights {
+            tensors: vars
+                .into_iter()
+                .map(|(name, t)| {
+                    let shape = t.size();
+                    let values = Vec::<f32>::try_from(t.flatten(0, -1).to_kind(Kind::Float))
+                        .expect("f32 weights");
+                    (name, shape, values)
+                })
+                .collect(),
+        }
+    }
+
+    /// Overwrites every weight from `flat`; refuses a different architecture.
+    pub fn load_flat(&mut self, flat: &FlatWeights) -> Result<(), String> {
+        let vars = self.vs.variables();
+        if vars.len() != flat.tensors.len() {
+            return Err(format!(
+                "{} tensors given, the model has {}",
+                flat.tensors.len(),
+                vars.len()
+            ));
+        }
+        for (name, shape, values) in &flat.tensors {
+            let Some(var) = vars.get(name) else {
+                return Err(format!("the model has no tensor `{name}`"));
+            };
+            if &var.size() != shape || values.len() as i64 != shape.iter().product::<i64>() {
+                return Err(format!(
+                    "tensor `{name}`: shape {shape:?}, the model's is {:?}",
+                    var.size()
+                ));
+            }
+        }
+        tch::no_grad(|| {
+            for (name, shape, values) in &flat.tensors {
+                let mut var = vars[name].shallow_clone();
+                var.copy_(
+                    &Tensor::from_slice(values)
+                        .view(shape.as_slice())
+                        .to_device(var.device()),
+                );
+            }
+        });
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model(config: &PolicyConfig) -> ActorCritic {
+        tch::manual_seed(0);
+        ActorCritic::new(config, 79, 20, Device::Cpu)
+    }
+
+    #[test]
+    fn shapes_and_parameter_count() {
+        let m = model(&PolicyConfig::default());
+        let per_body = (79 * 64 + 64) + (64 * 64 + 64) + 4 * 256 * (64 + 256 + 2);
+        let heads = (256 * 20 + 20) + (256 + 1);
+        let count: i64 = m
+            .var_store()
+            .trainable_variables()
+            .iter()
+            .map(|t| t.numel() as i64)
+            .sum();
+        assert_eq!(count, 2 * per_body + heads);
+        let state = m.zero_state(3);
+        let obs = Tensor::zeros([5, 3, 79], (Kind::Float, Device::Cpu));
+        let starts = Tensor::zeros([5, 3], (Kind::Float, Device::Cpu));
+        let (out, next) = m.forward_seq(&obs, &starts, &state);
+        assert_eq!(out.logits.size(), [5, 3, 20]);
+        assert_eq!(out.values.size(), [5, 3]);
+        assert_eq!(next.actor.0.0.size(), [1, 3, 256]);
+    }
+
+    #[test]
+    fn heads_are_initialised_as_sb3() {
+        let m = model(&PolicyConfig::default());
+        let vars = m.var_store().variables();
+        let pi = &vars["pi.weight"];
+        // Orthogonal with gain g: rows of W (20 × 256) are orthonormal times g.
+        let gram = pi.matmul(&pi.tr());
+        let eye = Tensor::eye(20, (Kind::Float, Device::Cpu)) * 0.01 * 0.01;
+        assert!(f64::try_from((gram - eye).abs().max()).unwrap() < 1e-6);
+        assert_eq!(
+            f64::try_from(vars["pi.bias"].abs().sum(Kind::Float)).unwrap(),
+            0.0
+        );
+        let l1 = &vars["actor.l1.weight"]; // 64 × 79: orthonormal rows times √2
+        let gram = l1.matmul(&l1.tr());
+        let eye = Tensor::eye(64, (Kind::Float, Device::Cpu)) * 2.0;
+        assert!(f64::try_from((gram - eye).abs().max()).unwrap() < 1e-4);
+        let k = 1.0 / 16.0;
+        let lstm_max = f64::try_from(vars["actor.lstm.weight_hh_l0"].abs().max()).unwrap();
+        assert!(
+            lstm_max <= k && lstm_max > 0.9 * k,
+            "uniform in ±1/√256: {lstm_max}"
+        );
+    }
+
+    #[test]
+    fn sequence_equals_steps_and_starts_zero_the_state() {
+        for config in [
+            PolicyConfig::default(),
+            PolicyConfig {
+                lstm_first: true,
+                ..PolicyConfig::default()
+            },
+            PolicyConfig {
+                shared_lstm: true,
+                ..PolicyConfig::default()
+            },
+        ] {
+            let m = model(&config);
+            let obs = Tensor::randn([6, 2, 79], (Kind::Float, Device::Cpu));
+            let starts = Tensor::from_slice(&[1f32, 1., 0., 0., 0., 1., 0., 0., 1., 0., 0., 0.])
+                .view([6, 2]);
+            let (seq, _) = m.forward_seq(&obs, &starts, &m.zero_state(2));
+            let mut state = m.zero_state(2);
+            for t in 0..6 {
+                let (logits, values, next) = m.step(&obs.get(t), &starts.get(t), &state);
+                assert!(
+                    logits.allclose(&seq.logits.get(t), 1e-5, 1e-6, false),
+                    "{config:?} t={t}"
+                );
+                assert!(values.allclose(&seq.values.get(t), 1e-5, 1e-6, false));
+                state = next;
+            }
+            // A start at t=4 of env 0 makes its outputs from t=4 on independent of
+            // what came before.
+            let (other, _) = m.forward_seq(
+                &obs.narrow(0, 4, 2),
+                &starts.narrow(0, 4, 2),
+                &m.zero_state(2),
+            );
+            let tail = seq.logits.narrow(0, 4, 2).select(1, 0);
+            assert!(tail.allclose(&other.logits.select(1, 0), 1e-5, 1e-6, false));
+        }
+    }
+
+    #[test]
+    fn flat_weights_round_trip() {
+        let a = model(&PolicyConfig::default());
+        tch::manual_seed(1);
+        let mut b = ActorCritic::new(&PolicyConfig::default(), 79, 20, Device::Cpu);
+        assert_ne!(a.to_flat(), b.to_flat());
+        b.load_flat(&a.to_flat()).unwrap();
+        assert_eq!(a.to_flat(), b.to_flat());
+        let mut c = ActorCritic::new(
+            &PolicyConfig {
+                lstm_hidden: 8,
+                ..PolicyConfig::default()
+            },
+            79,
+            20,
+            Device::Cpu,
+        );
+        assert!(c.load_flat(&a.to_flat()).unwrap_err().contains("shape"));
+    }
+}
