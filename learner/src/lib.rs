@@ -4,10 +4,12 @@
 //!
 //! - [`cli`]: the command-line types (clap);
 //! - [`commands`]: `eval`, `baselines`, `transcript`, `info`;
+//! - [`ppo`]: RecurrentPPO's config, GAE and losses;
 //! - [`report`]: tables, JSON and CSV of evaluation reports.
 
 pub mod cli;
 pub mod commands;
+pub mod ppo;
 pub mod report;
 
 use std::path::PathBuf;

@@ -1,0 +1,402 @@
+//! RecurrentPPO's configuration and its pure pieces: `compute_gae`, the
+//! clipped surrogate, the value and entropy losses, per-minibatch advantage
+//! normalisation. Every loss takes a mask so padding never counts.
+
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
+
+/// RecurrentPPO's hyperparameters; defaults are the paper's (section VI-B)
+/// and sb3-contrib's where the paper is silent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Environments stepped together (the paper: 32).
+    pub num_envs: usize,
+    /// Steps per environment per rollout (sb3-contrib: 128).
+    pub n_steps: usize,
+    /// Environment steps per minibatch (the paper: 4096).
+    pub minibatch_size: usize,
+    /// Passes over each rollout (sb3: 10).
+    pub n_epochs: usize,
+    /// Discount γ (the paper: 0.99).
+    pub gamma: f64,
+    /// GAE λ (sb3: 0.95).
+    pub gae_lambda: f64,
+    /// Adam learning rate α (the paper: 0.002).
+    pub learning_rate: f64,
+    /// PPO clip range ε (the paper: 0.1).
+    pub clip_range: f64,
+    /// Weight of the value loss (sb3: 0.5).
+    pub vf_coef: f64,
+    /// Weight of the entropy bonus (sb3: 0.0).
+    pub ent_coef: f64,
+    /// Global gradient-norm clip (sb3: 0.5).
+    pub max_grad_norm: f64,
+    /// Adam ε (sb3: 1e-5).
+    pub adam_eps: f64,
+    /// Normalise advantages per minibatch (sb3: true).
+    pub normalize_advantage: bool,
+    /// Torch intra-op threads of the learner (1 keeps 2-core machines fast).
+    pub torch_threads: i32,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            num_envs: 32,
+            n_steps: 128,
+            minibatch_size: 4096,
+            n_epochs: 10,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            learning_rate: 0.002,
+            clip_range: 0.1,
+            vf_coef: 0.5,
+            ent_coef: 0.0,
+            max_grad_norm: 0.5,
+            adam_eps: 1e-5,
+            normalize_advantage: true,
+            torch_threads: 1,
+        }
+    }
+}
+
+/// Why a PPO config was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("ppo config: field `{field}`: {message}")]
+pub struct PpoConfigError {
+    /// The field.
+    pub field: &'static str,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl PpoConfig {
+    /// Checks every field; the minibatch must hold whole environment
+    /// sequences (a multiple of `n_steps`) that divide the rollout.
+    pub fn validate(&self) -> Result<(), PpoConfigError> {
+        let err = |field, message: String| Err(PpoConfigError { field, message });
+        for (field, v) in [
+            ("num_envs", self.num_envs),
+            ("n_steps", self.n_steps),
+            ("n_epochs", self.n_epochs),
+        ] {
+            if v == 0 {
+                return err(field, "must be at least 1".into());
+            }
+        }
+        let rollout = self.num_envs * self.n_steps;
+        if self.minibatch_size == 0
+            || self.minibatch_size % self.n_steps != 0
+            || rollout % self.minibatch_size != 0
+        {
+            return err(
+                "minibatch_size",
+                format!(
+                    "{} must be a multiple of n_steps ({}) that divides num_envs × n_steps ({rollout})",
+                    self.minibatch_size, self.n_steps
+                ),
+            );
+        }
+        for (field, v, lo, hi) in [
+            ("gamma", self.gamma, 0.0, 1.0),
+            ("gae_lambda", self.gae_lambda, 0.0, 1.0),
+            ("clip_range", self.clip_range, 0.0, 10.0),
+            ("vf_coef", self.vf_coef, 0.0, 1e6),
+            ("ent_coef", self.ent_coef, 0.0, 1e6),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                return err(field, format!("{v} is not in [{lo}, {hi}]"));
+            }
+        }
+        for (field, v) in [
+            ("learning_rate", self.learning_rate),
+            ("max_grad_norm", self.max_grad_norm),
+            ("adam_eps", self.adam_eps),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return err(field, format!("{v} must be positive and finite"));
+            }
+        }
+        if !(1..=256).contains(&self.torch_threads) {
+            return err(
+                "torch_threads",
+                format!("{} is not in 1..=256", self.torch_threads),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Generalised advantage estimation over a rollout stored time-major,
+/// `[T, B]` row-major (index `t * B + b`).
+///
+/// - `episode_ends[t, b]`: the episode ended on step t (terminated or
+///   truncated), so nothing is bootstrapped across it;
+/// - `truncation_values[t, b]`: the critic's value of the last observation
+///   of an episode truncated on step t (0 elsewhere): a truncated episode
+///   bootstraps from it, a terminated one from 0;
+/// - `last_values[b]`: the value of the observation after the rollout.
+///
+/// Returns `(advantages, returns)`, both `[T, B]`, with
+/// `δ_t = r_t + γ V_next − V_t` and `A_t = δ_t + γλ A_{t+1}` within an episode.
+pub fn compute_gae(
+    rewards: &[f32],
+    values: &[f32],
+    episode_ends: &[bool],
+    truncation_values: &[f32],
+    last_values: &[f32],
+    gamma: f32,
+    lambda: f32,
+) -> (Vec<f32>, Vec<f32>) {
+    let b = last_values.len();
+    let n = rewards.len();
+    assert!(b > 0 && n % b == 0, "rollout of {n} steps is not [T, {b}]");
+    assert!(values.len() == n && episode_ends.len() == n && truncation_values.len() == n);
+    let t_len = n / b;
+    let mut advantages = vec![0.0f32; n];
+    for env in 0..b {
+        let mut next_advantage = 0.0f32;
+        for t in (0..t_len).rev() {
+            let i = t * b + env;
+            let (next_value, carry) = if episode_ends[i] {
+                (truncation_values[i], 0.0)
+            } else if t + 1 < t_len {
+                (values[i + b], next_advantage)
+            } else {
+                (last_values[env], next_advantage)
+            };
+            let delta = rewards[i] + gamma * next_value - values[i];
+            next_advantage = delta + gamma * lambda * carry;
+            advantages[i] = next_advantage;
+        }
+    }
+    let returns = advantages.iter().zip(values).map(|(a, v)| a + v).collect();
+    (advantages, returns)
+}
+
+/// The mean of `x` over the positions where `mask` is 1.
+pub fn masked_mean(x: &Tensor, mask: &Tensor) -> Tensor {
+    (x * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
+}
+
+/// Advantages normalised to zero mean and unit standard deviation over the
+/// masked positions (sb3: unbiased std, + 1e-8).
+pub fn normalize_advantages(adv: &Tensor, mask: &Tensor) -> Tensor {
+    let n = mask.sum(Kind::Float);
+    let mean = masked_mean(adv, mask);
+    let var = (((adv - &mean) * mask).square().sum(Kind::Float) / (n - 1.0).clamp_min(1.0))
+        .clamp_min(0.0);
+    (adv - mean) / (var.sqrt() + 1e-8)
+}
+
+/// PPO's clipped surrogate loss, `−E[min(ρA, clip(ρ, 1−ε, 1+ε)A)]` with
+/// `ρ = exp(log π − log π_old)`, over the masked positions.
+pub fn clipped_surrogate_loss(
+    log_prob: &Tensor,
+    old_log_prob: &Tensor,
+    adv: &Tensor,
+    clip: f64,
+    mask: &Tensor,
+) -> Tensor {
+    let ratio = (log_prob - old_log_prob).exp();
+    let unclipped = &ratio * adv;
+    let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
+    -masked_mean(&unclipped.minimum(&clipped), mask)
+}
+
+/// The value loss, the mean squared error to the returns (sb3: no ½, no
+/// clipping).
+pub fn value_loss(values: &Tensor, returns: &Tensor, mask: &Tensor) -> Tensor {
+    masked_mean(&(values - returns).square(), mask)
+}
+
+/// The mean entropy of the categorical distributions given by `logits
+/// [.., A]`, over the masked positions.
+pub fn entropy(logits: &Tensor, mask: &Tensor) -> Tensor {
+    let log_p = logits.log_softmax(-1, Kind::Float);
+    let h = -(log_p.exp() * &log_p).sum_dim_intlist(-1, false, Kind::Float);
+    masked_mean(&h, mask)
+}
+
+/// The fraction of masked positions whose ratio left `[1−ε, 1+ε]`, and the
+/// approximate KL `E[(ρ − 1) − log ρ]` (both for logging).
+pub fn clip_fraction_and_kl(
+    log_prob: &Tensor,
+    old_log_prob: &Tensor,
+    clip: f64,
+    mask: &Tensor,
+) -> (f64, f64) {
+    tch::no_grad(|| {
+        let log_ratio = log_prob - old_log_prob;
+        let ratio = log_ratio.exp();
+        let clipped = (&ratio - 1.0).abs().gt(clip).to_kind(Kind::Float);
+        let kl = (&ratio - 1.0) - log_ratio;
+        (
+            f64::try_from(masked_mean(&clipped, mask)).unwrap_or(f64::NAN),
+            f64::try_from(masked_mean(&kl, mask)).unwrap_or(f64::NAN),
+        )
+    })
+}
+
+/// Explained variance `1 − Var[returns − values] / Var[returns]` (NaN when
+/// the returns do not vary).
+pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
+    let n = values.len() as f64;
+    let var = |xs: &[f64]| {
+        let m = xs.iter().sum::<f64>() / n;
+        xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n
+    };
+    let r: Vec<f64> = returns.iter().map(|&x| f64::from(x)).collect();
+    let diff: Vec<f64> = returns
+        .iter()
+        .zip(values)
+        .map(|(&r, &v)| f64::from(r - v))
+        .collect();
+    let vr = var(&r);
+    if vr == 0.0 {
+        f64::NAN
+    } else {
+        1.0 - var(&diff) / vr
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(xs: &[f32]) -> Tensor {
+        Tensor::from_slice(xs)
+    }
+
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-5
+    }
+
+    #[test]
+    fn paper_defaults_validate() {
+        let c = PpoConfig::default();
+        c.validate().unwrap();
+        assert_eq!(
+            (c.num_envs, c.minibatch_size, c.learning_rate, c.clip_range),
+            (32, 4096, 0.002, 0.1)
+        );
+        let bad = PpoConfig {
+            minibatch_size: 1000,
+            ..PpoConfig::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "minibatch_size");
+        let bad = PpoConfig {
+            learning_rate: 0.0,
+            ..PpoConfig::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "learning_rate");
+    }
+
+    #[test]
+    fn gae_by_hand_one_env() {
+        // T = 3, B = 1, γ = 0.5, λ = 0.5, no episode end, last value 4.
+        // δ2 = 3 + 0.5·4 − 3 = 2;  A2 = 2
+        // δ1 = 2 + 0.5·3 − 2 = 1.5; A1 = 1.5 + 0.25·2 = 2
+        // δ0 = 1 + 0.5·2 − 1 = 1;   A0 = 1 + 0.25·2 = 1.5
+        let (adv, ret) = compute_gae(
+            &[1., 2., 3.],
+            &[1., 2., 3.],
+            &[false; 3],
+            &[0.; 3],
+            &[4.],
+            0.5,
+            0.5,
+        );
+        assert_eq!(adv, vec![1.5, 2.0, 2.0]);
+        assert_eq!(ret, vec![2.5, 4.0, 5.0]);
+    }
+
+    #[test]
+    fn gae_stops_at_terminations_and_bootstraps_truncations() {
+        // Terminated at t = 1: δ1 = 2 − 2 = 0 (no bootstrap), A0 does not see past it.
+        let (adv, _) = compute_gae(
+            &[1., 2., 3.],
+            &[1., 2., 3.],
+            &[false, true, false],
+            &[0.; 3],
+            &[4.],
+            0.5,
+            0.5,
+        );
+        // δ2 = 3 + 2 − 3 = 2; δ1 = 0; δ0 = 1 + 0.5·2 − 1 = 1, A0 = 1 + 0.25·0 = 1.
+        assert_eq!(adv, vec![1.0, 0.0, 2.0]);
+        // Truncated at t = 1 with V(final obs) = 6: δ1 = 2 + 3 − 2 = 3.
+        let (adv, _) = compute_gae(
+            &[1., 2., 3.],
+            &[1., 2., 3.],
+            &[false, true, false],
+            &[0., 6., 0.],
+            &[4.],
+            0.5,
+            0.5,
+        );
+        assert_eq!(adv, vec![1.0 + 0.25 * 3.0, 3.0, 2.0]);
+    }
+
+    #[test]
+    fn gae_keeps_environments_apart() {
+        // B = 2 interleaved time-major: env 0 rewards 1,1; env 1 rewards 0,0.
+        let (adv, _) = compute_gae(
+            &[1., 0., 1., 0.],
+            &[0.; 4],
+            &[false; 4],
+            &[0.; 4],
+            &[0., 10.],
+            1.0,
+            1.0,
+        );
+        assert_eq!(adv, vec![2.0, 10.0, 1.0, 10.0]);
+    }
+
+    #[test]
+    fn clipped_surrogate_by_hand() {
+        // ρ = e^{ln 1.5} = 1.5 with A = 2: min(3, 1.1·2) = 2.2
+        // ρ = 0.5 with A = −1: min(−0.5, 0.9·−1) = −0.9
+        // masked third position ignored.  Loss = −(2.2 − 0.9)/2 = −0.65.
+        let lp = t(&[1.5f32.ln(), 0.5f32.ln(), 9.0]);
+        let old = t(&[0., 0., 0.]);
+        let loss = clipped_surrogate_loss(&lp, &old, &t(&[2., -1., 5.]), 0.1, &t(&[1., 1., 0.]));
+        assert!(close(f64::try_from(loss).unwrap(), -0.65));
+        let (frac, kl) = clip_fraction_and_kl(&lp, &old, 0.1, &t(&[1., 1., 0.]));
+        assert!(close(frac, 1.0));
+        // KL terms: (0.5 − ln 1.5) and (−0.5 − ln 0.5).
+        let expect = ((0.5 - 1.5f64.ln()) + (-0.5 - 0.5f64.ln())) / 2.0;
+        assert!(close(kl, expect), "{kl} vs {expect}");
+    }
+
+    #[test]
+    fn value_and_entropy_losses_by_hand() {
+        let v = value_loss(&t(&[1., 2., 7.]), &t(&[2., 4., 0.]), &t(&[1., 1., 0.]));
+        assert!(close(f64::try_from(v).unwrap(), (1.0 + 4.0) / 2.0));
+        // Uniform over 4 actions: entropy ln 4; a one-hot-ish row: ~0.
+        let logits = Tensor::from_slice(&[0f32, 0., 0., 0., 100., 0., 0., 0.]).view([2, 4]);
+        let h = entropy(&logits, &t(&[1., 0.]));
+        assert!(close(f64::try_from(h).unwrap(), 4f64.ln()));
+        let h = entropy(&logits, &t(&[0., 1.]));
+        assert!(f64::try_from(h).unwrap() < 1e-6);
+    }
+
+    #[test]
+    fn advantage_normalisation_ignores_padding() {
+        let adv = t(&[1., 3., 100.]);
+        let n = normalize_advantages(&adv, &t(&[1., 1., 0.]));
+        // mean 2, unbiased std √2.
+        let v: Vec<f32> = Vec::try_from(n).unwrap();
+        assert!(
+            close(f64::from(v[0]), -1.0 / 2f64.sqrt()) && close(f64::from(v[1]), 1.0 / 2f64.sqrt())
+        );
+    }
+
+    #[test]
+    fn explained_variance_by_hand() {
+        assert!(close(explained_variance(&[1., 2., 3.], &[1., 2., 3.]), 1.0));
+        assert!(close(explained_variance(&[0., 0., 0.], &[1., 2., 3.]), 0.0));
+        assert!(explained_variance(&[1., 2.], &[5., 5.]).is_nan());
+    }
+}
