@@ -8,7 +8,7 @@ use crate::domain::Domain;
 use crate::ids::{EntityId, HouseId, RoomId};
 
 /// One robot action (ENV_SPEC §3).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum Action {
     /// Tell the user the house's value of an entity.
     Inform(EntityId),
@@ -80,7 +80,9 @@ impl ActionSpace {
 }
 
 /// The user's verbal answer to one step, as the robot observes it (ENV_SPEC §5).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize,
+)]
 pub enum Feedback {
     /// No answer.
     #[default]

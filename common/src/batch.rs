@@ -37,6 +37,20 @@ pub enum BatchError {
     },
 }
 
+/// Everything an [`EnvBatch`] needs to continue exactly where it was,
+/// except the simulator (for checkpoints).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BatchSnapshot {
+    run_seed: u64,
+    kind: InputKind,
+    states: Vec<EnvState>,
+    trackers: Vec<Tracker>,
+    prev_actions: Vec<Option<Action>>,
+    last_obs: Vec<Observation>,
+    episodes_started: Vec<u64>,
+    obs: Vec<f32>,
+}
+
 /// B environments with their trackers and input buffers.
 #[derive(Debug, Clone)]
 pub struct EnvBatch {
@@ -179,6 +193,57 @@ impl EnvBatch {
             }
         }
         Ok(())
+    }
+
+    /// The state to continue from later.
+    pub fn snapshot(&self) -> BatchSnapshot {
+        BatchSnapshot {
+            run_seed: self.run_seed,
+            kind: self.layout.kind,
+            states: self.states.clone(),
+            trackers: self.trackers.clone(),
+            prev_actions: self.prev_actions.clone(),
+            last_obs: self.last_obs.clone(),
+            episodes_started: self.episodes_started.clone(),
+            obs: self.obs.clone(),
+        }
+    }
+
+    /// A batch that continues from `snapshot` on `sim`; refuses a snapshot
+    /// whose shapes do not fit the simulator.
+    pub fn restore(sim: Arc<Sim>, snapshot: BatchSnapshot) -> Result<EnvBatch, String> {
+        let layout = InputLayout::new(snapshot.kind, sim.actions(), sim.config().max_steps);
+        let b = snapshot.states.len();
+        let e = sim.domain().num_entities();
+        if snapshot.obs.len() != b * layout.dim
+            || snapshot.trackers.len() != b
+            || snapshot.trackers.iter().any(|t| t.states().len() != e)
+            || [
+                snapshot.prev_actions.len(),
+                snapshot.last_obs.len(),
+                snapshot.episodes_started.len(),
+            ] != [b; 3]
+        {
+            return Err(format!(
+                "batch snapshot does not fit {b} environments of this domain"
+            ));
+        }
+        Ok(EnvBatch {
+            final_obs: vec![0.0; b * layout.dim],
+            rewards: vec![0.0; b],
+            terminated: vec![false; b],
+            truncated: vec![false; b],
+            finished: Vec::with_capacity(b),
+            states: snapshot.states,
+            trackers: snapshot.trackers,
+            prev_actions: snapshot.prev_actions,
+            last_obs: snapshot.last_obs,
+            episodes_started: snapshot.episodes_started,
+            obs: snapshot.obs,
+            sim,
+            layout,
+            run_seed: snapshot.run_seed,
+        })
     }
 
     /// B.

@@ -172,3 +172,82 @@ pub fn evaluate_rule(sim: &Sim, policy: RulePolicy, episodes: usize, eval_seed: 
         &evaluate(sim, &mut agent, episodes, eval_seed),
     )
 }
+
+/// A learned policy as an [`Agent`]: the model, its recurrent state and the
+/// previous action (for the input encoding). Arg-max or sampled.
+#[derive(Debug)]
+pub struct ModelAgent {
+    model: crate::policy::ActorCritic,
+    layout: crate::input::InputLayout,
+    state: crate::policy::RecurrentState,
+    prev_action: Option<Action>,
+    start: bool,
+    greedy: bool,
+    rng: rand_xoshiro::Xoshiro256PlusPlus,
+    buf: Vec<f32>,
+}
+
+impl ModelAgent {
+    /// Wraps `model` for the input `kind` of `sim`; `greedy` takes the
+    /// arg-max action (the paper's evaluation), else samples.
+    pub fn new(
+        model: crate::policy::ActorCritic,
+        sim: &Sim,
+        kind: crate::input::InputKind,
+        greedy: bool,
+    ) -> ModelAgent {
+        use rand::SeedableRng;
+        let layout = crate::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps);
+        ModelAgent {
+            state: model.zero_state(1),
+            model,
+            buf: vec![0.0; layout.dim],
+            layout,
+            prev_action: None,
+            start: true,
+            greedy,
+            rng: rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0),
+        }
+    }
+
+    /// The wrapped model.
+    pub fn model(&self) -> &crate::policy::ActorCritic {
+        &self.model
+    }
+}
+
+impl Agent for ModelAgent {
+    fn begin(&mut self, _first: &Observation, episode_seed: u64) {
+        use rand::SeedableRng;
+        self.state = self.model.zero_state(1);
+        self.prev_action = None;
+        self.start = true;
+        self.rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(policy_seed(episode_seed));
+    }
+
+    fn act(&mut self, obs: &Observation, tracker: &Tracker) -> Action {
+        use rand::RngExt;
+        self.layout
+            .encode(obs, tracker, self.prev_action, &mut self.buf);
+        let x = tch::Tensor::from_slice(&self.buf).view([1, self.layout.dim as i64]);
+        let starts = tch::Tensor::from_slice(&[f32::from(u8::from(self.start))]);
+        let (logits, _, next) = self.model.step(&x, &starts, &self.state);
+        self.state = next;
+        self.start = false;
+        let index = if self.greedy {
+            logits.argmax(-1, false).int64_value(&[0]) as usize
+        } else {
+            let probs: Vec<f32> =
+                Vec::try_from(logits.softmax(-1, tch::Kind::Float).flatten(0, -1))
+                    .expect("f32 logits");
+            crate::rollout::sample_categorical(&probs, self.rng.random::<f32>())
+        };
+        let action = self
+            .layout
+            .actions()
+            .decode(index)
+            .expect("the model has A outputs");
+        self.prev_action = Some(action);
+        action
+    }
+}

@@ -11,7 +11,7 @@ use crate::sim::Observation;
 use crate::tracker::Tracker;
 
 /// Which policy input.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum InputKind {
     /// The Joint Policy's input, with the user's presence and room.
     Joint,
@@ -63,6 +63,16 @@ impl InputLayout {
             actions,
             max_steps,
         }
+    }
+
+    /// N, the number of rooms of the layout's domain.
+    pub fn num_rooms(&self) -> usize {
+        self.actions.num_rooms
+    }
+
+    /// The action space the layout encodes previous actions of.
+    pub fn actions(&self) -> ActionSpace {
+        self.actions
     }
 
     /// Writes the input for one observation into `out` (`out.len() == dim`).

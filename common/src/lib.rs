@@ -10,6 +10,7 @@
 //! - [`baselines`]: the planner, RD+P and a random policy (§7);
 //! - [`metrics`] and [`eval`]: per-episode metrics and evaluations (§8);
 //! - [`policy`]: the recurrent actor-critic network (tch);
+//! - [`rollout`]: rollout workers and trajectory chunks;
 //! - [`batch`]: B environments stepped into preallocated buffers;
 //! - [`seeds`]: disjoint evaluation and training episode seeds.
 //!
@@ -25,6 +26,7 @@ pub mod ids;
 pub mod input;
 pub mod metrics;
 pub mod policy;
+pub mod rollout;
 pub mod seeds;
 pub mod sim;
 pub mod tracker;

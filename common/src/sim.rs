@@ -64,7 +64,7 @@ pub struct EnvState {
 }
 
 /// What the robot observes after a step or at reset (ENV_SPEC §5).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Observation {
     /// The robot's room.
     pub robot_room: RoomId,

@@ -5,7 +5,9 @@ use crate::act::{Action, Feedback};
 use crate::ids::EntityId;
 
 /// What the tracker holds for one entity.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize,
+)]
 pub enum EntityState {
     /// Never informed.
     #[default]
@@ -38,7 +40,7 @@ impl EntityState {
 }
 
 /// The tracker of one episode.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Tracker {
     states: Vec<EntityState>,
     answered: usize,

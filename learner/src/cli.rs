@@ -5,6 +5,8 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use dialnav_common::eval::RulePolicy;
 
+use crate::config::Method;
+
 /// Learns and evaluates joint dialog-and-navigation policies on the paper's
 /// real-estate agent domain.
 #[derive(Debug, Parser)]
@@ -26,6 +28,8 @@ pub enum Command {
     Baselines(BaselinesArgs),
     /// Print one episode as the paper's dialog example.
     Transcript(TranscriptArgs),
+    /// Train a learned policy (RecurrentPPO) in single-process local mode.
+    Local(LocalArgs),
     /// Print the libtorch build this binary runs on, and check it loads.
     Info,
 }
@@ -39,14 +43,30 @@ pub enum PolicyName {
     RdEl,
     /// RD+P (success rate).
     RdSr,
+    /// The Joint Policy, from a checkpoint.
+    Joint,
+    /// DP+P, from a checkpoint.
+    DpP,
 }
 
-impl From<PolicyName> for RulePolicy {
-    fn from(p: PolicyName) -> RulePolicy {
-        match p {
-            PolicyName::Random => RulePolicy::Random,
-            PolicyName::RdEl => RulePolicy::RdEl,
-            PolicyName::RdSr => RulePolicy::RdSr,
+/// A policy by kind: rule-based, or learned by a method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PolicyKind {
+    /// A rule-based policy.
+    Rule(RulePolicy),
+    /// A learned policy of a method (needs `--checkpoint`).
+    Learned(Method),
+}
+
+impl PolicyName {
+    /// What kind of policy the name is.
+    pub fn kind(self) -> PolicyKind {
+        match self {
+            PolicyName::Random => PolicyKind::Rule(RulePolicy::Random),
+            PolicyName::RdEl => PolicyKind::Rule(RulePolicy::RdEl),
+            PolicyName::RdSr => PolicyKind::Rule(RulePolicy::RdSr),
+            PolicyName::Joint => PolicyKind::Learned(Method::Joint),
+            PolicyName::DpP => PolicyKind::Learned(Method::DpP),
         }
     }
 }
@@ -78,6 +98,11 @@ pub struct EvalArgs {
     /// Print one JSON object on the last line instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// The checkpoint directory of a learned policy (`RUN_DIR/best`,
+    /// `RUN_DIR/last`); its own domain and env config are used unless
+    /// --domain or --env-config is given.
+    #[arg(long, value_name = "PATH")]
+    pub checkpoint: Option<PathBuf>,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub env: EnvArgs,
@@ -110,7 +135,36 @@ pub struct TranscriptArgs {
     /// its episode S).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The checkpoint directory of a learned policy.
+    #[arg(long, value_name = "PATH")]
+    pub checkpoint: Option<PathBuf>,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub env: EnvArgs,
+}
+
+/// `learner local`.
+#[derive(Debug, Clone, Args)]
+pub struct LocalArgs {
+    /// Run config TOML (`[env]`, `[ppo]`, `[policy]`, `[train]`); default: the paper's values.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// The method to train (overrides `train.method`).
+    #[arg(long, value_enum)]
+    pub method: Option<Method>,
+    /// Environment steps to train for (overrides `train.total_steps`; the paper: 5,000,000).
+    #[arg(long)]
+    pub total_steps: Option<u64>,
+    /// The run's seed (overrides `train.seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// The run directory; default `runs/local-<method>-seed<S>`.
+    #[arg(long, value_name = "DIR")]
+    pub run_dir: Option<PathBuf>,
+    /// Continue the run in --run-dir from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Domain file; default: the paper's domain.
+    #[arg(long, value_name = "FILE")]
+    pub domain: Option<PathBuf>,
 }

@@ -2,20 +2,25 @@
 //! output on stdout.
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use dialnav_common::act::{Action, feedback_act};
 use dialnav_common::config::EnvConfig;
-use dialnav_common::domain::Domain;
-use dialnav_common::eval::{RulePolicy, StepRecord, evaluate_rule, run_episode};
+use dialnav_common::domain::{Domain, DomainError, PAPER_DOMAIN_TOML};
+use dialnav_common::eval::{Agent, ModelAgent, RulePolicy, StepRecord, evaluate_rule, run_episode};
 use dialnav_common::ids::{EntityId, HouseId};
 use dialnav_common::metrics::EvalReport;
+use dialnav_common::policy::ActorCritic;
 use dialnav_common::seeds::eval_episode_seed;
 use dialnav_common::sim::Sim;
 
 use crate::LearnerError;
-use crate::cli::{BaselinesArgs, Command, EnvArgs, EvalArgs, TranscriptArgs};
+use crate::cli::{
+    BaselinesArgs, Command, EnvArgs, EvalArgs, LocalArgs, PolicyKind, TranscriptArgs,
+};
+use crate::config::{Method, RunConfig};
+use crate::local::{LocalOptions, Summary, evaluate_model, input_kind, load_policy, run_local};
 use crate::report;
 
 /// Runs one subcommand.
@@ -24,6 +29,7 @@ pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
         Command::Eval(args) => eval(&args, out),
         Command::Baselines(args) => baselines(&args, out),
         Command::Transcript(args) => transcript(&args, out),
+        Command::Local(args) => local(&args, out).map(|_| ()),
         Command::Info => info(out),
     }
 }
@@ -52,18 +58,76 @@ fn check_episodes(episodes: usize) -> Result<(), LearnerError> {
     Ok(())
 }
 
+/// A learned policy from `--checkpoint`, with the simulator to run it on:
+/// the checkpoint's own domain and env config unless the options name others.
+fn learned(
+    method: Method,
+    checkpoint: Option<&Path>,
+    env: &EnvArgs,
+) -> Result<(Sim, ActorCritic), LearnerError> {
+    let Some(dir) = checkpoint else {
+        return Err(LearnerError::Option {
+            option: "--checkpoint",
+            message: format!(
+                "policy {} is learned: give its checkpoint directory",
+                method.name()
+            ),
+        });
+    };
+    let (config, sim, model) = load_policy(dir)?;
+    if config.train.method != method {
+        return Err(LearnerError::Option {
+            option: "--policy",
+            message: format!(
+                "{} holds a {} policy, not {}",
+                dir.display(),
+                config.train.method.name(),
+                method.name()
+            ),
+        });
+    }
+    if env.domain.is_none() && env.env_config.is_none() {
+        return Ok((sim, model));
+    }
+    let other = load_sim(env)?;
+    if other.actions() != sim.actions() || other.config().max_steps != sim.config().max_steps {
+        return Err(LearnerError::Option {
+            option: "--domain",
+            message: "the policy was trained on a domain with other rooms, entities or max_steps"
+                .into(),
+        });
+    }
+    Ok((other, model))
+}
+
+fn paper_name(policy: PolicyKind) -> &'static str {
+    match policy {
+        PolicyKind::Rule(p) => p.paper_name(),
+        PolicyKind::Learned(Method::Joint) => "Joint Policy",
+        PolicyKind::Learned(Method::DpP) => "DP+P",
+    }
+}
+
 /// `learner eval`: a table, or one JSON object on the last line.
 pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
     check_episodes(args.episodes)?;
-    let sim = load_sim(&args.env)?;
-    let policy = RulePolicy::from(args.policy);
-    tracing::info!(
-        policy = policy.name(),
-        episodes = args.episodes,
-        seed = args.seed,
-        "evaluating"
-    );
-    let r = evaluate_rule(&sim, policy, args.episodes, args.seed);
+    let kind = args.policy.kind();
+    let r = match kind {
+        PolicyKind::Rule(policy) => {
+            let sim = load_sim(&args.env)?;
+            tracing::info!(
+                policy = policy.name(),
+                episodes = args.episodes,
+                seed = args.seed,
+                "evaluating"
+            );
+            evaluate_rule(&sim, policy, args.episodes, args.seed)
+        }
+        PolicyKind::Learned(method) => {
+            let (sim, model) = learned(method, args.checkpoint.as_deref(), &args.env)?;
+            evaluate_model(&sim, method, model, args.episodes, args.seed, method.name())
+        }
+    };
     if args.json {
         writeln!(
             out,
@@ -74,10 +138,88 @@ pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
         writeln!(
             out,
             "{}",
-            report::table(&[(policy.paper_name().to_owned(), r)])
+            report::table(&[(paper_name(kind).to_owned(), r)])
         )?;
     }
     Ok(())
+}
+
+/// `learner local`: trains in local mode; prints progress and the summary.
+pub fn local(args: &LocalArgs, out: &mut impl Write) -> Result<Summary, LearnerError> {
+    let default_dir = |method: Method, seed: u64| {
+        PathBuf::from(format!("runs/local-{}-seed{seed}", method.name()))
+    };
+    let (mut config, domain_toml, run_dir) = if args.resume {
+        let run_dir = args.run_dir.clone().unwrap_or_else(|| {
+            default_dir(args.method.unwrap_or(Method::Joint), args.seed.unwrap_or(0))
+        });
+        if args.config.is_some() || args.domain.is_some() {
+            return Err(LearnerError::Option {
+                option: "--resume",
+                message:
+                    "a resumed run keeps its own config and domain; drop --config and --domain"
+                        .into(),
+            });
+        }
+        let (config, domain) = crate::checkpoint::read_config(&run_dir.join("last"))?;
+        for (option, differs) in [
+            (
+                "--method",
+                args.method.is_some_and(|m| m != config.train.method),
+            ),
+            ("--seed", args.seed.is_some_and(|s| s != config.train.seed)),
+        ] {
+            if differs {
+                return Err(LearnerError::Option {
+                    option,
+                    message: "differs from the run being resumed".into(),
+                });
+            }
+        }
+        (config, domain, run_dir)
+    } else {
+        let mut config = match &args.config {
+            Some(path) => RunConfig::load(path)?,
+            None => RunConfig::default(),
+        };
+        if let Some(m) = args.method {
+            config.train.method = m;
+        }
+        if let Some(s) = args.seed {
+            config.train.seed = s;
+        }
+        let domain = match &args.domain {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|source| {
+                    LearnerError::Domain(DomainError::Read {
+                        file: path.clone(),
+                        source,
+                    })
+                })?;
+                Domain::from_toml_str(&text, &path.display().to_string())?;
+                text
+            }
+            None => PAPER_DOMAIN_TOML.to_owned(),
+        };
+        let run_dir = args
+            .run_dir
+            .clone()
+            .unwrap_or_else(|| default_dir(config.train.method, config.train.seed));
+        (config, domain, run_dir)
+    };
+    if let Some(n) = args.total_steps {
+        config.train.total_steps = n;
+    }
+    config.validate("command line")?;
+    run_local(
+        &config,
+        &LocalOptions {
+            run_dir,
+            resume: args.resume,
+            domain_toml,
+        },
+        out,
+    )
 }
 
 /// Every rule-based policy.
@@ -138,9 +280,29 @@ fn write_file(path: &Path, text: &str) -> Result<(), LearnerError> {
 
 /// `learner transcript`: one episode as the paper's dialog example.
 pub fn transcript(args: &TranscriptArgs, out: &mut impl Write) -> Result<(), LearnerError> {
-    let sim = load_sim(&args.env)?;
-    let policy = RulePolicy::from(args.policy);
-    let seed = eval_episode_seed(0, args.seed);
+    let kind = args.policy.kind();
+    match kind {
+        PolicyKind::Rule(policy) => {
+            let sim = load_sim(&args.env)?;
+            let mut agent = policy.agent(&sim);
+            write_transcript(&sim, &mut agent, paper_name(kind), args.seed, out)
+        }
+        PolicyKind::Learned(method) => {
+            let (sim, model) = learned(method, args.checkpoint.as_deref(), &args.env)?;
+            let mut agent = ModelAgent::new(model, &sim, input_kind(method), true);
+            write_transcript(&sim, &mut agent, paper_name(kind), args.seed, out)
+        }
+    }
+}
+
+fn write_transcript(
+    sim: &Sim,
+    agent: &mut impl Agent,
+    name: &str,
+    episode: u64,
+    out: &mut impl Write,
+) -> Result<(), LearnerError> {
+    let seed = eval_episode_seed(0, episode);
     let d = sim.domain();
     let start = sim.new_state(seed);
     let house = start.house();
@@ -159,11 +321,7 @@ pub fn transcript(args: &TranscriptArgs, out: &mut impl Write) -> Result<(), Lea
         })
         .collect();
     let mut lines = vec![
-        format!(
-            "{} on evaluation episode {} (seed {seed:#018x})",
-            policy.paper_name(),
-            args.seed
-        ),
+        format!("{name} on evaluation episode {episode} (seed {seed:#018x})"),
         format!(
             "house {}; the user requires {}",
             d.house(house).name,
@@ -177,11 +335,10 @@ pub fn transcript(args: &TranscriptArgs, out: &mut impl Write) -> Result<(), Lea
     ];
     let mut ret = 0.0f32;
     let mut last = Action::Stay;
-    let mut agent = policy.agent(&sim);
-    let (end, stats) = run_episode(&sim, &mut agent, seed, |_, s: &StepRecord| {
+    let (end, stats) = run_episode(sim, agent, seed, |_, s: &StepRecord| {
         ret += s.reward;
         last = s.action;
-        lines.push(step_lines(&sim, house, s));
+        lines.push(step_lines(sim, house, s));
     });
     let (delivered, required) = end.delivered_count();
     lines.push(format!(

@@ -3,14 +3,24 @@
 //! arguments and maps errors to exit codes.
 //!
 //! - [`cli`]: the command-line types (clap);
+//! - [`config`]: the run config (`[env]`, `[ppo]`, `[policy]`, `[train]`);
+//! - [`local`]: local-mode training, the transport interface, run directories;
+//! - [`checkpoint`]: atomic checkpoints that resume exactly;
 //! - [`commands`]: `eval`, `baselines`, `transcript`, `info`;
+//! - [`optim`]: Adam with saveable moments, gradient clipping;
 //! - [`ppo`]: RecurrentPPO's config, GAE and losses;
+//! - [`train`]: the RecurrentPPO update on trajectory chunks;
 //! - [`report`]: tables, JSON and CSV of evaluation reports.
 
+pub mod checkpoint;
 pub mod cli;
 pub mod commands;
+pub mod config;
+pub mod local;
+pub mod optim;
 pub mod ppo;
 pub mod report;
+pub mod train;
 
 use std::path::PathBuf;
 
@@ -45,6 +55,12 @@ pub enum LearnerError {
     /// Writing to standard output failed.
     #[error("writing output: {0}")]
     Output(#[from] std::io::Error),
+    /// A checkpoint could not be written or read.
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+    /// The rollout worker failed.
+    #[error(transparent)]
+    Worker(#[from] local::TransportError),
     /// libtorch failed.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
@@ -56,7 +72,17 @@ impl LearnerError {
     pub fn exit_code(&self) -> u8 {
         match self {
             LearnerError::Domain(_) | LearnerError::Config(_) | LearnerError::Option { .. } => 2,
-            LearnerError::Write { .. } | LearnerError::Output(_) | LearnerError::Torch(_) => 1,
+            LearnerError::Checkpoint(checkpoint::CheckpointError::Invalid { .. }) => 2,
+            LearnerError::Checkpoint(checkpoint::CheckpointError::Io { source, .. })
+                if source.kind() == std::io::ErrorKind::NotFound =>
+            {
+                2
+            }
+            LearnerError::Checkpoint(_)
+            | LearnerError::Worker(_)
+            | LearnerError::Write { .. }
+            | LearnerError::Output(_)
+            | LearnerError::Torch(_) => 1,
         }
     }
 }

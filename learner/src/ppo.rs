@@ -87,8 +87,8 @@ impl PpoConfig {
         }
         let rollout = self.num_envs * self.n_steps;
         if self.minibatch_size == 0
-            || self.minibatch_size % self.n_steps != 0
-            || rollout % self.minibatch_size != 0
+            || !self.minibatch_size.is_multiple_of(self.n_steps)
+            || !rollout.is_multiple_of(self.minibatch_size)
         {
             return err(
                 "minibatch_size",
@@ -151,11 +151,14 @@ pub fn compute_gae(
 ) -> (Vec<f32>, Vec<f32>) {
     let b = last_values.len();
     let n = rewards.len();
-    assert!(b > 0 && n % b == 0, "rollout of {n} steps is not [T, {b}]");
+    assert!(
+        b > 0 && n.is_multiple_of(b),
+        "rollout of {n} steps is not [T, {b}]"
+    );
     assert!(values.len() == n && episode_ends.len() == n && truncation_values.len() == n);
     let t_len = n / b;
     let mut advantages = vec![0.0f32; n];
-    for env in 0..b {
+    for (env, &last_value) in last_values.iter().enumerate() {
         let mut next_advantage = 0.0f32;
         for t in (0..t_len).rev() {
             let i = t * b + env;
@@ -164,7 +167,7 @@ pub fn compute_gae(
             } else if t + 1 < t_len {
                 (values[i + b], next_advantage)
             } else {
-                (last_values[env], next_advantage)
+                (last_value, next_advantage)
             };
             let delta = rewards[i] + gamma * next_value - values[i];
             next_advantage = delta + gamma * lambda * carry;

@@ -1,0 +1,374 @@
+//! Rollout workers: a batch of environments driven by a copy of the policy,
+//! producing trajectory chunks — `n_steps` per environment with the chunk's
+//! initial recurrent state, behaviour log-probabilities, values, rewards,
+//! episode starts, terminations, truncations and the policy version that
+//! produced them. This is the engine's unit of exchange: local mode moves
+//! chunks through in-process channels, the distributed mode over gRPC.
+//!
+//! Timeline of one environment: at step t the policy reads `obs[t]` with the
+//! recurrent state `h[t−1]` (zeroed first where `episode_starts[t]`), acts,
+//! and the environment answers; a chunk's `initial_state` is the state before
+//! its step 0.
+
+use std::sync::Arc;
+
+use rand::{RngExt, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use crate::batch::EnvBatch;
+use crate::input::InputKind;
+use crate::policy::{ActorCritic, FlatWeights, PolicyConfig, RecurrentState};
+use crate::seeds::mix64;
+use crate::sim::{EpisodeStats, Sim};
+
+/// A policy version: how many updates produced the weights.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default, Serialize, Deserialize,
+)]
+#[serde(transparent)]
+pub struct PolicyVersion(pub u64);
+
+impl PolicyVersion {
+    /// The version after one more update.
+    pub fn next(self) -> PolicyVersion {
+        PolicyVersion(self.0 + 1)
+    }
+}
+
+/// `n_steps` steps of `num_envs` environments, time-major (`[T, B, …]`,
+/// index `t * B + b`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryChunk {
+    /// The weights that acted.
+    pub policy_version: PolicyVersion,
+    /// B.
+    pub num_envs: usize,
+    /// T.
+    pub n_steps: usize,
+    /// Width of one observation.
+    pub obs_dim: usize,
+    /// `[T, B, obs_dim]` policy inputs.
+    pub obs: Vec<f32>,
+    /// `[T, B]` an episode starts at this step (the state is zeroed before it).
+    pub episode_starts: Vec<bool>,
+    /// `[T, B]` action indices.
+    pub actions: Vec<u32>,
+    /// `[T, B]` behaviour log-probabilities of the actions.
+    pub log_probs: Vec<f32>,
+    /// `[T, B]` the critic's values.
+    pub values: Vec<f32>,
+    /// `[T, B]` rewards.
+    pub rewards: Vec<f32>,
+    /// `[T, B]` the episode ended by a report.
+    pub terminated: Vec<bool>,
+    /// `[T, B]` the episode hit `max_steps`.
+    pub truncated: Vec<bool>,
+    /// `[T, B]` the critic's value of the last observation where truncated, else 0.
+    pub truncation_values: Vec<f32>,
+    /// `[B]` the critic's value of the observation after the chunk.
+    pub last_values: Vec<f32>,
+    /// The recurrent state before step 0: actor h, actor c, critic h, critic c,
+    /// each `[B, H]`.
+    pub initial_state: [Vec<f32>; 4],
+    /// Episodes that ended within the chunk.
+    pub episodes: Vec<EpisodeStats>,
+}
+
+impl TrajectoryChunk {
+    /// `[T, B]`: the episode ended on this step, either way.
+    pub fn episode_ends(&self) -> Vec<bool> {
+        self.terminated
+            .iter()
+            .zip(&self.truncated)
+            .map(|(a, b)| *a || *b)
+            .collect()
+    }
+}
+
+/// Samples an index from probabilities (inverse CDF); the last index
+/// absorbs rounding.
+pub fn sample_categorical(probs: &[f32], u: f32) -> usize {
+    let mut acc = 0.0f32;
+    for (i, p) in probs.iter().enumerate() {
+        acc += p;
+        if u < acc {
+            return i;
+        }
+    }
+    probs.len() - 1
+}
+
+/// Everything a [`RolloutWorker`] needs to continue exactly, except the
+/// simulator and the weights (for checkpoints).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkerSnapshot {
+    batch: crate::batch::BatchSnapshot,
+    state: [Vec<f32>; 4],
+    starts: Vec<bool>,
+    rng: Xoshiro256PlusPlus,
+    n_steps: usize,
+}
+
+/// A batch of environments and the policy that drives them.
+#[derive(Debug)]
+pub struct RolloutWorker {
+    batch: EnvBatch,
+    model: ActorCritic,
+    version: PolicyVersion,
+    state: RecurrentState,
+    /// `[B]` the current observation starts an episode.
+    starts: Vec<bool>,
+    rng: Xoshiro256PlusPlus,
+    n_steps: usize,
+}
+
+impl RolloutWorker {
+    /// `num_envs` environments of `sim` seeded by `seed`, a model of
+    /// `config` (weights arrive with [`RolloutWorker::set_weights`]).
+    pub fn new(
+        sim: Arc<Sim>,
+        kind: InputKind,
+        config: &PolicyConfig,
+        num_envs: usize,
+        n_steps: usize,
+        seed: u64,
+    ) -> RolloutWorker {
+        let batch = EnvBatch::new(sim, kind, num_envs, seed);
+        let model = ActorCritic::new(
+            config,
+            batch.layout().dim,
+            batch.sim().actions().len(),
+            Device::Cpu,
+        );
+        let state = model.zero_state(num_envs);
+        RolloutWorker {
+            batch,
+            state,
+            model,
+            version: PolicyVersion(0),
+            starts: vec![true; num_envs],
+            rng: Xoshiro256PlusPlus::seed_from_u64(mix64(seed ^ 0x726f_6c6c)),
+            n_steps,
+        }
+    }
+
+    /// Swaps in a new policy version (between chunks, never mid-chunk).
+    pub fn set_weights(
+        &mut self,
+        version: PolicyVersion,
+        weights: &FlatWeights,
+    ) -> Result<(), String> {
+        self.model.load_flat(weights)?;
+        self.version = version;
+        Ok(())
+    }
+
+    /// The state to continue from later (between chunks).
+    pub fn snapshot(&self) -> WorkerSnapshot {
+        WorkerSnapshot {
+            batch: self.batch.snapshot(),
+            state: self.state.to_vecs(),
+            starts: self.starts.clone(),
+            rng: self.rng.clone(),
+            n_steps: self.n_steps,
+        }
+    }
+
+    /// A worker that continues from `snapshot`, with a model of `config`
+    /// (weights arrive with [`RolloutWorker::set_weights`]).
+    pub fn restore(
+        sim: Arc<Sim>,
+        config: &PolicyConfig,
+        snapshot: WorkerSnapshot,
+    ) -> Result<RolloutWorker, String> {
+        let batch = EnvBatch::restore(sim, snapshot.batch)?;
+        let b = batch.num_envs();
+        let model = ActorCritic::new(
+            config,
+            batch.layout().dim,
+            batch.sim().actions().len(),
+            Device::Cpu,
+        );
+        let hidden = config.lstm_hidden;
+        if snapshot
+            .state
+            .iter()
+            .any(|v| v.len() as i64 != b as i64 * hidden)
+            || snapshot.starts.len() != b
+        {
+            return Err("worker snapshot's recurrent state does not fit the model".into());
+        }
+        Ok(RolloutWorker {
+            state: RecurrentState::from_vecs(&snapshot.state, b as i64, hidden),
+            batch,
+            model,
+            version: PolicyVersion(0),
+            starts: snapshot.starts,
+            rng: snapshot.rng,
+            n_steps: snapshot.n_steps,
+        })
+    }
+
+    /// The policy version acting now.
+    pub fn version(&self) -> PolicyVersion {
+        self.version
+    }
+
+    /// Runs `n_steps` batch steps and returns them as a chunk.
+    pub fn collect(&mut self) -> TrajectoryChunk {
+        let (b, t_len, dim) = (self.batch.num_envs(), self.n_steps, self.batch.layout().dim);
+        let n = b * t_len;
+        let mut chunk = TrajectoryChunk {
+            policy_version: self.version,
+            num_envs: b,
+            n_steps: t_len,
+            obs_dim: dim,
+            obs: Vec::with_capacity(n * dim),
+            episode_starts: Vec::with_capacity(n),
+            actions: Vec::with_capacity(n),
+            log_probs: Vec::with_capacity(n),
+            values: Vec::with_capacity(n),
+            rewards: Vec::with_capacity(n),
+            terminated: Vec::with_capacity(n),
+            truncated: Vec::with_capacity(n),
+            truncation_values: vec![0.0; n],
+            last_values: Vec::new(),
+            initial_state: self.state.to_vecs(),
+            episodes: Vec::new(),
+        };
+        let mut actions = vec![0u32; b];
+        for t in 0..t_len {
+            let obs = Tensor::from_slice(self.batch.obs()).view([b as i64, dim as i64]);
+            let starts = bools(&self.starts);
+            let (logits, values, next) = self.model.step(&obs, &starts, &self.state);
+            let log_p = logits.log_softmax(-1, Kind::Float);
+            let log_p: Vec<f32> = Vec::try_from(log_p.flatten(0, -1)).expect("f32 logits");
+            let values: Vec<f32> = Vec::try_from(values).expect("f32 values");
+            let a_len = log_p.len() / b;
+            let mut probs = vec![0.0f32; a_len];
+            for (i, action) in actions.iter_mut().enumerate() {
+                let row = &log_p[i * a_len..(i + 1) * a_len];
+                for (p, lp) in probs.iter_mut().zip(row) {
+                    *p = lp.exp();
+                }
+                let a = sample_categorical(&probs, self.rng.random::<f32>());
+                *action = a as u32;
+                chunk.log_probs.push(row[a]);
+            }
+            chunk.obs.extend_from_slice(self.batch.obs());
+            chunk.episode_starts.extend_from_slice(&self.starts);
+            chunk.actions.extend_from_slice(&actions);
+            chunk.values.extend_from_slice(&values);
+            self.batch
+                .step(&actions)
+                .expect("sampled actions are below A");
+            self.state = next;
+            chunk.rewards.extend_from_slice(self.batch.rewards());
+            chunk.terminated.extend_from_slice(self.batch.terminated());
+            chunk.truncated.extend_from_slice(self.batch.truncated());
+            chunk
+                .episodes
+                .extend(self.batch.finished().iter().map(|(_, s)| *s));
+            if self.batch.truncated().iter().any(|x| *x) {
+                let final_obs =
+                    Tensor::from_slice(self.batch.final_obs()).view([b as i64, dim as i64]);
+                let no_starts = Tensor::zeros([b as i64], (Kind::Float, Device::Cpu));
+                let v: Vec<f32> =
+                    Vec::try_from(self.model.values(&final_obs, &no_starts, &self.state))
+                        .expect("f32");
+                for (i, truncated) in self.batch.truncated().iter().enumerate() {
+                    if *truncated {
+                        chunk.truncation_values[t * b + i] = v[i];
+                    }
+                }
+            }
+            for (s, (term, trunc)) in self
+                .starts
+                .iter_mut()
+                .zip(self.batch.terminated().iter().zip(self.batch.truncated()))
+            {
+                *s = *term || *trunc;
+            }
+        }
+        let obs = Tensor::from_slice(self.batch.obs()).view([b as i64, dim as i64]);
+        chunk.last_values =
+            Vec::try_from(self.model.values(&obs, &bools(&self.starts), &self.state)).expect("f32");
+        chunk
+    }
+}
+
+fn bools(xs: &[bool]) -> Tensor {
+    let v: Vec<f32> = xs.iter().map(|&x| f32::from(u8::from(x))).collect();
+    Tensor::from_slice(&v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn categorical_sampling_by_inverse_cdf() {
+        let p = [0.25f32, 0.5, 0.25];
+        assert_eq!(sample_categorical(&p, 0.0), 0);
+        assert_eq!(sample_categorical(&p, 0.3), 1);
+        assert_eq!(sample_categorical(&p, 0.76), 2);
+        assert_eq!(sample_categorical(&p, 0.999_999_9), 2);
+    }
+
+    #[test]
+    fn chunks_have_their_shapes_and_are_reproducible() {
+        let sim = Arc::new(Sim::paper());
+        let config = PolicyConfig {
+            lstm_hidden: 16,
+            mlp_hidden: 8,
+            ..PolicyConfig::default()
+        };
+        tch::manual_seed(3);
+        let weights = ActorCritic::new(&config, 79, 20, Device::Cpu).to_flat();
+        let run = || {
+            let mut w = RolloutWorker::new(sim.clone(), InputKind::Joint, &config, 4, 60, 11);
+            w.set_weights(PolicyVersion(2), &weights).unwrap();
+            (w.collect(), w.collect())
+        };
+        let (a1, a2) = run();
+        let (b1, b2) = run();
+        assert_eq!(a1, b1);
+        assert_eq!(a2, b2);
+        // A worker restored from a snapshot continues exactly.
+        let mut w = RolloutWorker::new(sim.clone(), InputKind::Joint, &config, 4, 60, 11);
+        w.set_weights(PolicyVersion(2), &weights).unwrap();
+        let _ = w.collect();
+        let snap = w.snapshot();
+        let mut r = RolloutWorker::restore(sim.clone(), &config, snap).unwrap();
+        r.set_weights(PolicyVersion(2), &weights).unwrap();
+        assert_eq!(r.collect(), a2);
+        assert_eq!(a1.obs.len(), 60 * 4 * 79);
+        assert_eq!(a1.actions.len(), 240);
+        assert_eq!(a1.policy_version, PolicyVersion(2));
+        assert!(
+            a1.episode_starts[..4].iter().all(|s| *s),
+            "every env starts an episode at step 0"
+        );
+        assert!(a1.initial_state[0].iter().all(|x| *x == 0.0));
+        assert!(
+            a2.initial_state[0].iter().any(|x| *x != 0.0),
+            "the state carries across chunks"
+        );
+        // 60 steps of 4 envs with max_steps 50: every env ended an episode.
+        assert!(a1.episodes.len() >= 4);
+        // A step after an episode end is an episode start.
+        for t in 1..60 {
+            for e in 0..4 {
+                let ended = a1.terminated[(t - 1) * 4 + e] || a1.truncated[(t - 1) * 4 + e];
+                assert_eq!(a1.episode_starts[t * 4 + e], ended);
+            }
+        }
+        for (i, tr) in a1.truncated.iter().enumerate() {
+            if !tr {
+                assert_eq!(a1.truncation_values[i], 0.0);
+            }
+        }
+    }
+}

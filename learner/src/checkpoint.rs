@@ -1,0 +1,208 @@
+//! Checkpoints: a directory with the weights (`model.safetensors`), Adam's
+//! moments (`optimizer.safetensors`), counters, generator states and the
+//! rollout worker's snapshot (`state.json`), the run config (`config.toml`)
+//! and the domain (`domain.toml`). Written atomically: into a temporary
+//! directory, every file fsynced, then renamed into place, the previous
+//! checkpoint kept as `<name>.prev`.
+
+use std::fs::{self, File};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use dialnav_common::policy::ActorCritic;
+use dialnav_common::rollout::WorkerSnapshot;
+use rand_xoshiro::Xoshiro256PlusPlus;
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+use crate::config::RunConfig;
+use crate::optim::Adam;
+
+/// The format this code writes and reads.
+pub const FORMAT: u32 = 1;
+
+/// The best evaluation so far.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Best {
+    /// Environment steps at that evaluation.
+    pub env_steps: u64,
+    /// Its success rate.
+    pub success_rate: f64,
+    /// Its mean episode length.
+    pub episode_length: f64,
+    /// Its proximity rate.
+    pub proximity_rate: f64,
+}
+
+impl Best {
+    /// Better by success rate, ties broken by shorter episodes.
+    pub fn beats(&self, other: &Best) -> bool {
+        self.success_rate > other.success_rate
+            || (self.success_rate == other.success_rate
+                && self.episode_length < other.episode_length)
+    }
+}
+
+/// Counters and generator states of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunState {
+    /// The checkpoint format.
+    pub format: u32,
+    /// Environment steps trained on.
+    pub env_steps: u64,
+    /// Updates done (= the policy version).
+    pub updates: u64,
+    /// Adam's step count.
+    pub adam_steps: i64,
+    /// The learner's minibatch generator.
+    pub learner_rng: Xoshiro256PlusPlus,
+    /// The local rollout worker, to continue its episodes exactly (absent
+    /// for distributed runs, whose actors are stateless).
+    pub worker: Option<WorkerSnapshot>,
+    /// Wall-clock seconds trained before this checkpoint.
+    pub wall_seconds: f64,
+    /// The next evaluation is due at this many env steps.
+    pub next_eval_at: u64,
+    /// The best evaluation so far.
+    pub best: Option<Best>,
+}
+
+/// Why a checkpoint could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// File system trouble.
+    #[error("checkpoint {}: {source}", path.display())]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A file is not what this code wrote.
+    #[error("checkpoint {}: {message}", path.display())]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn invalid(path: &Path, message: impl Into<String>) -> CheckpointError {
+    CheckpointError::Invalid {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let mut f = File::create(path).map_err(io(path))?;
+    f.write_all(bytes).map_err(io(path))?;
+    f.sync_all().map_err(io(path))
+}
+
+fn sync_file(path: &Path) -> Result<(), CheckpointError> {
+    File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(io(path))
+}
+
+/// Writes a checkpoint to `dir` atomically, keeping the previous one as
+/// `<dir>.prev`.
+pub fn save(
+    dir: &Path,
+    model: &ActorCritic,
+    opt: &Adam,
+    state: &RunState,
+    config: &RunConfig,
+    domain_toml: &str,
+) -> Result<(), CheckpointError> {
+    let name = dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("checkpoint");
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    let tmp = parent.join(format!(".{name}.tmp"));
+    let prev = parent.join(format!("{name}.prev"));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let model_path = tmp.join("model.safetensors");
+    model
+        .var_store()
+        .save(&model_path)
+        .map_err(|e| invalid(&model_path, e.to_string()))?;
+    sync_file(&model_path)?;
+    let opt_path = tmp.join("optimizer.safetensors");
+    let tensors = opt.state_tensors();
+    let named: Vec<(&str, &Tensor)> = tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    Tensor::write_safetensors(&named, &opt_path).map_err(|e| invalid(&opt_path, e.to_string()))?;
+    sync_file(&opt_path)?;
+    write_synced(
+        &tmp.join("state.json"),
+        &serde_json::to_vec(state).expect("run state serializes"),
+    )?;
+    write_synced(&tmp.join("config.toml"), config.to_toml().as_bytes())?;
+    write_synced(&tmp.join("domain.toml"), domain_toml.as_bytes())?;
+    if dir.exists() {
+        if prev.exists() {
+            fs::remove_dir_all(&prev).map_err(io(&prev))?;
+        }
+        fs::rename(dir, &prev).map_err(io(dir))?;
+    }
+    fs::rename(&tmp, dir).map_err(io(dir))?;
+    File::open(parent)
+        .and_then(|d| d.sync_all())
+        .map_err(io(parent))
+}
+
+/// The run config and domain text a checkpoint was trained with.
+pub fn read_config(dir: &Path) -> Result<(RunConfig, String), CheckpointError> {
+    let config_path = dir.join("config.toml");
+    let text = fs::read_to_string(&config_path).map_err(io(&config_path))?;
+    let config = RunConfig::from_toml_str(&text, &config_path.display().to_string())
+        .map_err(|e| invalid(&config_path, e.to_string()))?;
+    let domain_path = dir.join("domain.toml");
+    let domain = fs::read_to_string(&domain_path).map_err(io(&domain_path))?;
+    Ok((config, domain))
+}
+
+/// Loads the weights into `model`.
+pub fn load_model(dir: &Path, model: &mut ActorCritic) -> Result<(), CheckpointError> {
+    let path = dir.join("model.safetensors");
+    if !path.exists() {
+        return Err(invalid(&path, "missing: not a checkpoint directory"));
+    }
+    model
+        .var_store_mut()
+        .load(&path)
+        .map_err(|e| invalid(&path, e.to_string()))
+}
+
+/// Loads Adam's moments and the run state.
+pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointError> {
+    let state_path = dir.join("state.json");
+    let text = fs::read(&state_path).map_err(io(&state_path))?;
+    let state: RunState =
+        serde_json::from_slice(&text).map_err(|e| invalid(&state_path, e.to_string()))?;
+    if state.format != FORMAT {
+        return Err(invalid(
+            &state_path,
+            format!("format {} (this build reads {FORMAT})", state.format),
+        ));
+    }
+    let opt_path = dir.join("optimizer.safetensors");
+    let tensors =
+        Tensor::read_safetensors(&opt_path).map_err(|e| invalid(&opt_path, e.to_string()))?;
+    opt.load_state(&tensors, state.adam_steps)
+        .map_err(|m| invalid(&opt_path, m))?;
+    Ok(state)
+}

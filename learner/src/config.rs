@@ -1,0 +1,183 @@
+//! The run configuration: one TOML file with `[env]`, `[ppo]`, `[policy]`
+//! and `[train]` sections, every key optional (the paper's defaults), unknown
+//! keys rejected, every field validated before use.
+
+use std::path::Path;
+
+use dialnav_common::config::{ConfigError, EnvConfig};
+use dialnav_common::policy::PolicyConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::ppo::PpoConfig;
+
+/// Which learned method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The Joint Policy: all A actions on the joint input.
+    Joint,
+    /// DP+P: E + 1 dialog actions on the DP+P input, the planner navigating.
+    DpP,
+}
+
+impl Method {
+    /// The command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Joint => "joint",
+            Method::DpP => "dp-p",
+        }
+    }
+}
+
+/// The `[train]` section: the run's length, seed and evaluation schedule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// The method to train.
+    pub method: Method,
+    /// Environment steps to train for (the paper: 5,000,000).
+    pub total_steps: u64,
+    /// Seed of the weights, the training episodes and the action sampling.
+    pub seed: u64,
+    /// Evaluate every this many environment steps (the paper: 100,000).
+    pub eval_interval: u64,
+    /// Episodes per evaluation, arg-max policy, fixed evaluation seeds (the paper: 100).
+    pub eval_episodes: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            method: Method::Joint,
+            total_steps: 5_000_000,
+            seed: 0,
+            eval_interval: 100_000,
+            eval_episodes: 100,
+        }
+    }
+}
+
+/// Everything a run needs besides the domain.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// The simulator.
+    pub env: EnvConfig,
+    /// RecurrentPPO.
+    pub ppo: PpoConfig,
+    /// The network.
+    pub policy: PolicyConfig,
+    /// Length, seed, evaluations.
+    pub train: TrainConfig,
+}
+
+impl RunConfig {
+    /// Reads and validates a run config file.
+    pub fn load(path: &Path) -> Result<RunConfig, ConfigError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            file: file.clone(),
+            source,
+        })?;
+        RunConfig::from_toml_str(&text, &file)
+    }
+
+    /// Parses and validates run config TOML; `file` names it in errors.
+    pub fn from_toml_str(text: &str, file: &str) -> Result<RunConfig, ConfigError> {
+        let config: RunConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            file: file.to_owned(),
+            message: e.to_string(),
+        })?;
+        config.validate(file)?;
+        Ok(config)
+    }
+
+    /// Checks every section.
+    pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let invalid = |field: String, message: String| ConfigError::Invalid {
+            file: file.to_owned(),
+            field,
+            message,
+        };
+        self.env.validate(file).map_err(|e| match e {
+            ConfigError::Invalid { field, message, .. } => invalid(format!("env.{field}"), message),
+            other => other,
+        })?;
+        self.ppo
+            .validate()
+            .map_err(|e| invalid(format!("ppo.{}", e.field), e.message))?;
+        self.policy
+            .validate()
+            .map_err(|e| invalid(format!("policy.{}", e.field), e.message))?;
+        let t = &self.train;
+        if t.total_steps == 0 {
+            return Err(invalid(
+                "train.total_steps".into(),
+                "must be at least 1".into(),
+            ));
+        }
+        if t.eval_interval == 0 {
+            return Err(invalid(
+                "train.eval_interval".into(),
+                "must be at least 1".into(),
+            ));
+        }
+        if t.eval_episodes == 0 {
+            return Err(invalid(
+                "train.eval_episodes".into(),
+                "must be at least 1".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The config as TOML (what a run directory and checkpoints record).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("run configs serialize")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_is_the_paper() {
+        let c = RunConfig::from_toml_str("", "run.toml").unwrap();
+        assert_eq!(c, RunConfig::default());
+        assert_eq!(c.train.total_steps, 5_000_000);
+        assert_eq!(c.ppo.num_envs, 32);
+    }
+
+    #[test]
+    fn errors_name_section_and_field() {
+        let e = RunConfig::from_toml_str("[ppo]\nclip_range = -1.0\n", "run.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("run.toml") && e.contains("ppo.clip_range"),
+            "{e}"
+        );
+        let e = RunConfig::from_toml_str("[env]\np_nav_success = 2.0\n", "run.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("env.p_nav_success"), "{e}");
+        let e = RunConfig::from_toml_str("[train]\nspeed = 1\n", "run.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("speed"), "{e}");
+        let e = RunConfig::from_toml_str("[train]\nmethod = \"dqn\"\n", "run.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("dqn"), "{e}");
+    }
+
+    #[test]
+    fn round_trips_through_toml() {
+        let mut c = RunConfig::default();
+        c.train.method = Method::DpP;
+        c.env.max_steps = 20;
+        assert_eq!(RunConfig::from_toml_str(&c.to_toml(), "x").unwrap(), c);
+    }
+}

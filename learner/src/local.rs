@@ -1,0 +1,517 @@
+//! Local mode: one process, the learner on the calling thread and one
+//! rollout worker on its own thread, talking through in-process channels —
+//! the [`Transport`] the distributed mode implements over gRPC. Sync: each
+//! rollout is collected with the current policy version, so a run with a
+//! fixed seed is reproducible.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use dialnav_common::domain::Domain;
+use dialnav_common::eval::{ModelAgent, evaluate};
+use dialnav_common::input::InputKind;
+use dialnav_common::metrics::EvalReport;
+use dialnav_common::policy::{ActorCritic, FlatWeights};
+use dialnav_common::rollout::{PolicyVersion, RolloutWorker, TrajectoryChunk, WorkerSnapshot};
+use dialnav_common::sim::Sim;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use tch::Device;
+
+use crate::LearnerError;
+use crate::checkpoint::{self, Best, RunState};
+use crate::config::{Method, RunConfig};
+use crate::train::{Learner, UpdateStats};
+
+/// The evaluation set learned policies are evaluated on during training.
+pub const TRAINING_EVAL_SET: u64 = 0;
+
+/// Why the transport failed.
+#[derive(Debug, thiserror::Error)]
+#[error("rollout transport: {0}")]
+pub struct TransportError(pub String);
+
+/// The engine's narrow interface to its rollout workers.
+pub trait Transport {
+    /// Makes `weights` the policy the workers act with from their next chunk.
+    fn publish(
+        &mut self,
+        version: PolicyVersion,
+        weights: Arc<FlatWeights>,
+    ) -> Result<(), TransportError>;
+    /// The next rollout chunk.
+    fn next_chunk(&mut self) -> Result<TrajectoryChunk, TransportError>;
+    /// The workers' state, when the transport can give it (local mode), for
+    /// an exact resume.
+    fn snapshot(&mut self) -> Result<Option<WorkerSnapshot>, TransportError>;
+}
+
+enum ToWorker {
+    Weights(PolicyVersion, Arc<FlatWeights>),
+    Snapshot,
+}
+
+enum FromWorker {
+    Chunk(Box<TrajectoryChunk>),
+    Snapshot(Box<WorkerSnapshot>),
+    Failed(String),
+}
+
+/// One rollout worker on its own thread.
+pub struct LocalTransport {
+    to: Option<Sender<ToWorker>>,
+    from: Receiver<FromWorker>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl LocalTransport {
+    /// Starts the worker thread with a worker built (on that thread) by `make`.
+    pub fn spawn(
+        make: impl FnOnce() -> Result<RolloutWorker, String> + Send + 'static,
+    ) -> LocalTransport {
+        let (to, rx) = channel::<ToWorker>();
+        let (tx, from) = channel::<FromWorker>();
+        let thread = std::thread::spawn(move || {
+            let mut worker = match make() {
+                Ok(w) => w,
+                Err(e) => {
+                    let _ = tx.send(FromWorker::Failed(e));
+                    return;
+                }
+            };
+            while let Ok(msg) = rx.recv() {
+                let reply = match msg {
+                    ToWorker::Weights(version, weights) => {
+                        match worker.set_weights(version, &weights) {
+                            Ok(()) => FromWorker::Chunk(Box::new(worker.collect())),
+                            Err(e) => FromWorker::Failed(e),
+                        }
+                    }
+                    ToWorker::Snapshot => FromWorker::Snapshot(Box::new(worker.snapshot())),
+                };
+                if tx.send(reply).is_err() {
+                    return;
+                }
+            }
+        });
+        LocalTransport {
+            to: Some(to),
+            from,
+            thread: Some(thread),
+        }
+    }
+
+    fn send(&self, msg: ToWorker) -> Result<(), TransportError> {
+        self.to
+            .as_ref()
+            .and_then(|to| to.send(msg).ok())
+            .ok_or_else(|| TransportError("the rollout worker stopped".into()))
+    }
+
+    fn recv(&self) -> Result<FromWorker, TransportError> {
+        match self.from.recv() {
+            Ok(FromWorker::Failed(e)) => Err(TransportError(e)),
+            Ok(m) => Ok(m),
+            Err(_) => Err(TransportError("the rollout worker stopped".into())),
+        }
+    }
+}
+
+impl Transport for LocalTransport {
+    fn publish(
+        &mut self,
+        version: PolicyVersion,
+        weights: Arc<FlatWeights>,
+    ) -> Result<(), TransportError> {
+        self.send(ToWorker::Weights(version, weights))
+    }
+
+    fn next_chunk(&mut self) -> Result<TrajectoryChunk, TransportError> {
+        match self.recv()? {
+            FromWorker::Chunk(c) => Ok(*c),
+            _ => Err(TransportError("expected a chunk".into())),
+        }
+    }
+
+    fn snapshot(&mut self) -> Result<Option<WorkerSnapshot>, TransportError> {
+        self.send(ToWorker::Snapshot)?;
+        match self.recv()? {
+            FromWorker::Snapshot(s) => Ok(Some(*s)),
+            _ => Err(TransportError("expected a snapshot".into())),
+        }
+    }
+}
+
+impl Drop for LocalTransport {
+    fn drop(&mut self) {
+        self.to.take();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The input kind of a method.
+pub fn input_kind(method: Method) -> InputKind {
+    match method {
+        Method::Joint => InputKind::Joint,
+        Method::DpP => InputKind::DpP,
+    }
+}
+
+/// `RUN_DIR/summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    /// The method trained.
+    pub method: String,
+    /// Environment steps trained on.
+    pub env_steps: u64,
+    /// Updates done.
+    pub updates: u64,
+    /// Wall-clock seconds of training (all sessions of a resumed run).
+    pub wall_seconds: f64,
+    /// `env_steps / wall_seconds`.
+    pub env_steps_per_second: f64,
+    /// The best evaluation.
+    pub best: Option<Best>,
+    /// The run directory.
+    pub run_dir: String,
+}
+
+/// One evaluation row of `evals.jsonl`.
+#[derive(Debug, Clone, Serialize)]
+struct EvalRow<'a> {
+    env_steps: u64,
+    policy_version: u64,
+    #[serde(flatten)]
+    report: &'a EvalReport,
+}
+
+/// One update row of `updates.jsonl`.
+#[derive(Debug, Clone, Serialize)]
+struct UpdateRow<'a> {
+    env_steps: u64,
+    env_steps_per_second: f64,
+    episodes: usize,
+    rollout_success_rate: f64,
+    #[serde(flatten)]
+    stats: &'a UpdateStats,
+}
+
+/// Appends JSON lines and CSV rows of one table.
+struct Log {
+    jsonl: std::fs::File,
+    csv: std::fs::File,
+    header: bool,
+}
+
+impl Log {
+    fn open(dir: &Path, name: &str) -> Result<Log, LearnerError> {
+        let open = |p: PathBuf| {
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&p)
+                .map_err(|source| LearnerError::Write { path: p, source })
+        };
+        let csv_path = dir.join(format!("{name}.csv"));
+        let header = !csv_path.exists()
+            || std::fs::metadata(&csv_path)
+                .map(|m| m.len() == 0)
+                .unwrap_or(true);
+        Ok(Log {
+            jsonl: open(dir.join(format!("{name}.jsonl")))?,
+            csv: open(csv_path)?,
+            header,
+        })
+    }
+
+    fn write(&mut self, row: &impl Serialize) -> std::io::Result<()> {
+        let value = serde_json::to_value(row).expect("rows serialize");
+        writeln!(self.jsonl, "{value}")?;
+        let serde_json::Value::Object(map) = value else {
+            return Ok(());
+        };
+        if self.header {
+            writeln!(
+                self.csv,
+                "{}",
+                map.keys().cloned().collect::<Vec<_>>().join(",")
+            )?;
+            self.header = false;
+        }
+        let cells: Vec<String> = map
+            .values()
+            .map(|v| v.to_string().trim_matches('"').to_owned())
+            .collect();
+        writeln!(self.csv, "{}", cells.join(","))
+    }
+}
+
+/// Evaluates `model` with the arg-max policy on `episodes` episodes of the
+/// evaluation set.
+pub fn evaluate_model(
+    sim: &Sim,
+    method: Method,
+    model: ActorCritic,
+    episodes: usize,
+    eval_set: u64,
+    name: &str,
+) -> EvalReport {
+    let mut agent = ModelAgent::new(model, sim, input_kind(method), true);
+    EvalReport::from_episodes(name, &evaluate(sim, &mut agent, episodes, eval_set))
+}
+
+fn copy_model(model: &ActorCritic, sim: &Sim, method: Method) -> ActorCritic {
+    let kind = input_kind(method);
+    let dim =
+        dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim;
+    let mut copy = ActorCritic::new(model.config(), dim, model.num_actions(), Device::Cpu);
+    copy.load_flat(&model.to_flat()).expect("same architecture");
+    copy
+}
+
+/// What `learner local` needs besides the config.
+#[derive(Debug, Clone)]
+pub struct LocalOptions {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// Continue from `RUN_DIR/last`.
+    pub resume: bool,
+    /// The domain's TOML text (recorded in checkpoints).
+    pub domain_toml: String,
+}
+
+/// Trains in local mode until `config.train.total_steps`; writes the run
+/// directory and returns the summary.
+pub fn run_local(
+    config: &RunConfig,
+    opts: &LocalOptions,
+    out: &mut impl std::io::Write,
+) -> Result<Summary, LearnerError> {
+    let method = config.train.method;
+    if method == Method::DpP {
+        return Err(LearnerError::Option {
+            option: "--method",
+            message: "dp-p training is not available yet (the planner macro-step rollout is still to come); use joint"
+                .into(),
+        });
+    }
+    let domain = Domain::from_toml_str(&opts.domain_toml, "domain")?;
+    let sim = Arc::new(Sim::new(
+        Arc::new(domain),
+        config.env.clone(),
+        "run config [env]",
+    )?);
+    tch::set_num_threads(config.ppo.torch_threads);
+    let kind = input_kind(method);
+    let dim =
+        dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim;
+    let num_actions = sim.actions().len();
+    let seed = config.train.seed;
+    let run_dir = &opts.run_dir;
+    let last_dir = run_dir.join("last");
+    let write_err = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| LearnerError::Write { path, source }
+    };
+
+    let mut learner = Learner::new(&config.policy, &config.ppo, dim, num_actions, seed);
+    let mut state = RunState {
+        format: checkpoint::FORMAT,
+        env_steps: 0,
+        updates: 0,
+        adam_steps: 0,
+        learner_rng: learner.rng().clone(),
+        worker: None,
+        wall_seconds: 0.0,
+        next_eval_at: config.train.eval_interval,
+        best: None,
+    };
+    if opts.resume {
+        checkpoint::load_model(&last_dir, learner.model_mut())?;
+        state = checkpoint::load_training(&last_dir, learner.optimizer_mut())?;
+        learner.restore_counters(PolicyVersion(state.updates), state.learner_rng.clone());
+    } else if last_dir.exists() {
+        return Err(LearnerError::Option {
+            option: "--run-dir",
+            message: format!(
+                "{} already holds a run; pass --resume to continue it or choose another directory",
+                run_dir.display()
+            ),
+        });
+    }
+    std::fs::create_dir_all(run_dir).map_err(write_err(run_dir))?;
+    std::fs::write(run_dir.join("config.toml"), config.to_toml())
+        .map_err(write_err(&run_dir.join("config.toml")))?;
+
+    let worker_snapshot = state.worker.take();
+    let (sim_w, policy_w, ppo_w) = (sim.clone(), config.policy.clone(), config.ppo.clone());
+    let mut transport = LocalTransport::spawn(move || {
+        tch::set_num_threads(ppo_w.torch_threads);
+        match worker_snapshot {
+            Some(s) => RolloutWorker::restore(sim_w, &policy_w, s),
+            None => Ok(RolloutWorker::new(
+                sim_w,
+                kind,
+                &policy_w,
+                ppo_w.num_envs,
+                ppo_w.n_steps,
+                seed,
+            )),
+        }
+    });
+
+    let mut updates_log = Log::open(run_dir, "updates")?;
+    let mut evals_log = Log::open(run_dir, "evals")?;
+    let total = config.train.total_steps;
+    let progress = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} env steps ({per_sec}) {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    progress.set_position(state.env_steps.min(total));
+    writeln!(
+        out,
+        "training {} in local mode; run directory {}",
+        method.name(),
+        run_dir.display()
+    )?;
+    let session_start = Instant::now();
+    let wall_before = state.wall_seconds;
+    let started_steps = state.env_steps;
+
+    while state.env_steps < total {
+        transport
+            .publish(learner.version(), Arc::new(learner.model().to_flat()))
+            .map_err(LearnerError::Worker)?;
+        let chunk = transport.next_chunk().map_err(LearnerError::Worker)?;
+        let stats = learner.update(&chunk);
+        state.env_steps += (chunk.num_envs * chunk.n_steps) as u64;
+        state.updates = learner.version().0;
+        let elapsed = session_start.elapsed().as_secs_f64();
+        let sps = (state.env_steps - started_steps) as f64 / elapsed.max(1e-9);
+        let successes = chunk.episodes.iter().filter(|e| e.success).count();
+        updates_log
+            .write(&UpdateRow {
+                env_steps: state.env_steps,
+                env_steps_per_second: sps,
+                episodes: chunk.episodes.len(),
+                rollout_success_rate: successes as f64 / chunk.episodes.len().max(1) as f64,
+                stats: &stats,
+            })
+            .map_err(write_err(&run_dir.join("updates.jsonl")))?;
+        tracing::debug!(
+            env_steps = state.env_steps,
+            version = stats.policy_version,
+            loss = stats.policy_loss,
+            "update"
+        );
+        progress.set_position(state.env_steps.min(total));
+
+        let due = state.env_steps >= state.next_eval_at || state.env_steps >= total;
+        if due {
+            while state.next_eval_at <= state.env_steps {
+                state.next_eval_at += config.train.eval_interval;
+            }
+            let report = evaluate_model(
+                &sim,
+                method,
+                copy_model(learner.model(), &sim, method),
+                config.train.eval_episodes,
+                TRAINING_EVAL_SET,
+                method.name(),
+            );
+            evals_log
+                .write(&EvalRow {
+                    env_steps: state.env_steps,
+                    policy_version: learner.version().0,
+                    report: &report,
+                })
+                .map_err(write_err(&run_dir.join("evals.jsonl")))?;
+            progress.set_message(format!(
+                "eval: success {:.2}, length {:.1}, proximity {:.2}",
+                report.success_rate, report.episode_length, report.proximity_rate
+            ));
+            tracing::info!(
+                env_steps = state.env_steps,
+                success = report.success_rate,
+                "evaluation"
+            );
+            let candidate = Best {
+                env_steps: state.env_steps,
+                success_rate: report.success_rate,
+                episode_length: report.episode_length,
+                proximity_rate: report.proximity_rate,
+            };
+            state.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
+            state.adam_steps = learner.optimizer().steps();
+            state.learner_rng = learner.rng().clone();
+            if state.best.is_none_or(|b| candidate.beats(&b)) {
+                state.best = Some(candidate);
+                checkpoint::save(
+                    &run_dir.join("best"),
+                    learner.model(),
+                    learner.optimizer(),
+                    &state,
+                    config,
+                    &opts.domain_toml,
+                )?;
+            }
+            state.worker = transport.snapshot().map_err(LearnerError::Worker)?;
+            checkpoint::save(
+                &last_dir,
+                learner.model(),
+                learner.optimizer(),
+                &state,
+                config,
+                &opts.domain_toml,
+            )?;
+            state.worker = None;
+        }
+    }
+    progress.finish_and_clear();
+    drop(transport);
+    let wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
+    let summary = Summary {
+        method: method.name().to_owned(),
+        env_steps: state.env_steps,
+        updates: state.updates,
+        wall_seconds,
+        env_steps_per_second: (state.env_steps - started_steps) as f64
+            / session_start.elapsed().as_secs_f64().max(1e-9),
+        best: state.best,
+        run_dir: run_dir.display().to_string(),
+    };
+    let path = run_dir.join("summary.json");
+    // One line: the last line of the file is the JSON object.
+    let line = serde_json::to_string(&summary).expect("summaries serialize");
+    std::fs::write(&path, format!("{line}\n")).map_err(write_err(&path))?;
+    writeln!(out, "{line}")?;
+    Ok(summary)
+}
+
+/// Loads a learned policy from a checkpoint directory (its own config and
+/// domain), for `eval` and `transcript`.
+pub fn load_policy(dir: &Path) -> Result<(RunConfig, Sim, ActorCritic), LearnerError> {
+    let (config, domain_toml) = checkpoint::read_config(dir)?;
+    let domain =
+        Domain::from_toml_str(&domain_toml, &dir.join("domain.toml").display().to_string())?;
+    let sim = Sim::new(
+        Arc::new(domain),
+        config.env.clone(),
+        &dir.join("config.toml").display().to_string(),
+    )?;
+    let kind = input_kind(config.train.method);
+    let dim =
+        dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim;
+    let mut model = ActorCritic::new(&config.policy, dim, sim.actions().len(), Device::Cpu);
+    checkpoint::load_model(dir, &mut model)?;
+    Ok((config, sim, model))
+}

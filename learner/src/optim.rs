@@ -1,0 +1,210 @@
+//! Adam with its moments in our own tensors (tch's optimiser cannot save its
+//! state, and a resumed run must continue exactly), and global gradient-norm
+//! clipping. The arithmetic is PyTorch's `torch.optim.Adam` (no weight decay,
+//! no amsgrad).
+
+use tch::{Kind, Tensor};
+
+/// Adam's state for a list of parameters, in a fixed order.
+#[derive(Debug)]
+pub struct Adam {
+    /// The parameters, as the model's variables (sorted by name).
+    params: Vec<(String, Tensor)>,
+    /// First moments, one per parameter.
+    m: Vec<Tensor>,
+    /// Second moments, one per parameter.
+    v: Vec<Tensor>,
+    /// Steps taken.
+    step: i64,
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+}
+
+impl Adam {
+    /// Adam over `params` (name, variable), zero moments.
+    pub fn new(mut params: Vec<(String, Tensor)>, lr: f64, eps: f64) -> Adam {
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        let zeros = |p: &(String, Tensor)| p.1.zeros_like().detach();
+        Adam {
+            m: params.iter().map(zeros).collect(),
+            v: params.iter().map(zeros).collect(),
+            params,
+            step: 0,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps,
+        }
+    }
+
+    /// Steps taken so far.
+    pub fn steps(&self) -> i64 {
+        self.step
+    }
+
+    /// Zeroes every parameter's gradient.
+    pub fn zero_grad(&mut self) {
+        for (_, p) in &mut self.params {
+            let mut g = p.grad();
+            if g.defined() {
+                let _ = g.detach_().zero_();
+            }
+        }
+    }
+
+    /// Scales the gradients so their global L2 norm is at most `max_norm`
+    /// (as `torch.nn.utils.clip_grad_norm_`); returns the norm before.
+    pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
+        let grads: Vec<Tensor> = self
+            .params
+            .iter()
+            .map(|(_, p)| p.grad())
+            .filter(Tensor::defined)
+            .collect();
+        if grads.is_empty() {
+            return 0.0;
+        }
+        let total = tch::no_grad(|| {
+            let squares: Vec<Tensor> = grads.iter().map(|g| g.square().sum(Kind::Float)).collect();
+            Tensor::stack(&squares, 0).sum(Kind::Float).sqrt()
+        });
+        let total = f64::try_from(total).unwrap_or(f64::NAN);
+        let coef = max_norm / (total + 1e-6);
+        if coef < 1.0 {
+            tch::no_grad(|| {
+                for mut g in grads {
+                    let _ = g.g_mul_scalar_(coef);
+                }
+            });
+        }
+        total
+    }
+
+    /// One Adam step on the current gradients.
+    pub fn step(&mut self) {
+        self.step += 1;
+        let bc1 = 1.0 - self.beta1.powi(self.step as i32);
+        let bc2 = 1.0 - self.beta2.powi(self.step as i32);
+        tch::no_grad(|| {
+            for (i, (_, p)) in self.params.iter_mut().enumerate() {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                let m = &mut self.m[i];
+                let v = &mut self.v[i];
+                let _ = m
+                    .g_mul_scalar_(self.beta1)
+                    .g_add_(&(&g * (1.0 - self.beta1)));
+                let _ = v
+                    .g_mul_scalar_(self.beta2)
+                    .g_add_(&(g.square() * (1.0 - self.beta2)));
+                let denom = v.sqrt() / bc2.sqrt() + self.eps;
+                let update = (&*m / denom) * (self.lr / bc1);
+                let _ = p.g_sub_(&update);
+            }
+        });
+    }
+
+    /// The moments as named tensors (`m.<param>`, `v.<param>`), for a
+    /// checkpoint.
+    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(2 * self.params.len());
+        for (i, (name, _)) in self.params.iter().enumerate() {
+            out.push((format!("m.{name}"), self.m[i].shallow_clone()));
+            out.push((format!("v.{name}"), self.v[i].shallow_clone()));
+        }
+        out
+    }
+
+    /// Restores moments and step count; refuses missing or misshapen tensors.
+    pub fn load_state(&mut self, tensors: &[(String, Tensor)], step: i64) -> Result<(), String> {
+        let find = |key: &str| tensors.iter().find(|(n, _)| n == key).map(|(_, t)| t);
+        for (i, (name, p)) in self.params.iter().enumerate() {
+            for (prefix, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
+                let key = format!("{prefix}.{name}");
+                let t = find(&key).ok_or_else(|| format!("optimizer state lacks `{key}`"))?;
+                if t.size() != p.size() {
+                    return Err(format!(
+                        "optimizer tensor `{key}` has shape {:?}, expected {:?}",
+                        t.size(),
+                        p.size()
+                    ));
+                }
+                *slot = t.to_kind(Kind::Float).to_device(p.device()).detach();
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    /// Two Adam steps on f(x) = x² from x = 1 with lr 0.1, by hand:
+    /// step 1: g = 2, m = 0.2, v = 0.004, m̂ = 2, v̂ = 4 → x = 1 − 0.1·2/(2+ε) ≈ 0.9
+    /// step 2: g = 1.8, m = 0.18 + 0.18 = 0.36, v = 0.003996 + 0.00324 = 0.007236,
+    ///         m̂ = 0.36/0.19, v̂ = 0.007236/0.001999 → x ≈ 0.9 − 0.1·(1.8947/1.9026)
+    #[test]
+    fn adam_matches_hand_worked_steps() {
+        let x = Tensor::from_slice(&[1.0f32]).set_requires_grad(true);
+        let mut opt = Adam::new(vec![("x".into(), x.shallow_clone())], 0.1, 1e-8);
+        for _ in 0..2 {
+            opt.zero_grad();
+            x.square().sum(Kind::Float).backward();
+            opt.step();
+        }
+        let m_hat = 0.36 / 0.19;
+        let v_hat = (0.999f64 * 0.004 + 0.001 * 1.8 * 1.8) / (1.0 - 0.999f64.powi(2));
+        let expect = 0.9 - 0.1 * m_hat / (v_hat.sqrt() + 1e-8);
+        let got = f64::try_from(x.detach()).unwrap();
+        assert!((got - expect).abs() < 1e-5, "{got} vs {expect}");
+        assert_eq!(opt.steps(), 2);
+    }
+
+    #[test]
+    fn gradient_norm_is_clipped() {
+        let a = Tensor::from_slice(&[3.0f32]).set_requires_grad(true);
+        let b = Tensor::from_slice(&[4.0f32]).set_requires_grad(true);
+        let mut opt = Adam::new(
+            vec![
+                ("a".into(), a.shallow_clone()),
+                ("b".into(), b.shallow_clone()),
+            ],
+            0.1,
+            1e-8,
+        );
+        // Gradients (3, 4): norm 5, clipped to 0.5 → (0.3, 0.4).
+        ((&a * &a + &b * &b) * 0.5).sum(Kind::Float).backward();
+        let norm = opt.clip_grad_norm(0.5);
+        assert!((norm - 5.0).abs() < 1e-6);
+        assert!((f64::try_from(a.grad()).unwrap() - 0.3).abs() < 1e-5);
+        assert!((f64::try_from(b.grad()).unwrap() - 0.4).abs() < 1e-5);
+    }
+
+    #[test]
+    fn state_round_trips() {
+        let x = Tensor::ones([2, 2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let mut opt = Adam::new(vec![("x".into(), x.shallow_clone())], 0.1, 1e-8);
+        x.sum(Kind::Float).backward();
+        opt.step();
+        let saved = opt.state_tensors();
+        let y = Tensor::ones([2, 2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let mut other = Adam::new(vec![("x".into(), y.shallow_clone())], 0.1, 1e-8);
+        other.load_state(&saved, opt.steps()).unwrap();
+        assert_eq!(other.steps(), 1);
+        assert!(
+            other.state_tensors()[0]
+                .1
+                .allclose(&saved[0].1, 0.0, 0.0, false)
+        );
+        let z = Tensor::ones([3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let mut wrong = Adam::new(vec![("x".into(), z)], 0.1, 1e-8);
+        assert!(wrong.load_state(&saved, 1).unwrap_err().contains("shape"));
+    }
+}
