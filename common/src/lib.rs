@@ -10,6 +10,7 @@
 //! - [`baselines`]: the planner, RD+P and a random policy (§7);
 //! - [`metrics`] and [`eval`]: per-episode metrics and evaluations (§8);
 //! - [`policy`]: the recurrent actor-critic network (tch);
+//! - [`sequence`]: exact recurrent runs over sequences with episode starts;
 //! - [`rollout`]: rollout workers and trajectory chunks;
 //! - [`batch`]: B environments stepped into preallocated buffers;
 //! - [`seeds`]: disjoint evaluation and training episode seeds.
@@ -28,5 +29,6 @@ pub mod metrics;
 pub mod policy;
 pub mod rollout;
 pub mod seeds;
+pub mod sequence;
 pub mod sim;
 pub mod tracker;

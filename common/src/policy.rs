@@ -13,7 +13,9 @@
 //! threads as [`FlatWeights`].
 
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, Module, RNN};
+use tch::nn::{self, Module};
+
+use crate::sequence::{LstmParams, SequenceMethod, run_lstm, starts_from_tensor};
 use tch::{Device, Kind, Tensor};
 
 /// The network's shape.
@@ -74,7 +76,9 @@ impl PolicyConfig {
 struct Body {
     l1: nn::Linear,
     l2: nn::Linear,
-    lstm: nn::LSTM,
+    /// weight_ih, weight_hh, bias_ih, bias_hh (PyTorch's names, `l0`).
+    lstm: LstmParams,
+    hidden: i64,
     lstm_first: bool,
 }
 
@@ -91,74 +95,63 @@ fn orthogonal_linear(p: nn::Path<'_>, input: i64, output: i64, gain: f64) -> nn:
     )
 }
 
+/// A one-layer LSTM's parameters, PyTorch's default initialisation.
+fn lstm_params(p: nn::Path<'_>, input: i64, hidden: i64) -> LstmParams {
+    let k = 1.0 / (hidden as f64).sqrt();
+    let u = nn::Init::Uniform { lo: -k, up: k };
+    [
+        p.var("weight_ih_l0", &[4 * hidden, input], u),
+        p.var("weight_hh_l0", &[4 * hidden, hidden], u),
+        p.var("bias_ih_l0", &[4 * hidden], u),
+        p.var("bias_hh_l0", &[4 * hidden], u),
+    ]
+}
+
 impl Body {
     fn new(p: &nn::Path<'_>, input: i64, c: &PolicyConfig) -> Body {
-        let k = 1.0 / (c.lstm_hidden as f64).sqrt();
-        let uniform = nn::Init::Uniform { lo: -k, up: k };
-        let lstm_config = nn::RNNConfig {
-            w_ih_init: uniform,
-            w_hh_init: uniform,
-            b_ih_init: Some(uniform),
-            b_hh_init: Some(uniform),
-            ..Default::default()
-        };
         let gain = 2f64.sqrt();
-        if c.lstm_first {
-            Body {
-                lstm: nn::lstm(p / "lstm", input, c.lstm_hidden, lstm_config),
-                l1: orthogonal_linear(p / "l1", c.lstm_hidden, c.mlp_hidden, gain),
-                l2: orthogonal_linear(p / "l2", c.mlp_hidden, c.mlp_hidden, gain),
-                lstm_first: true,
-            }
-        } else {
-            Body {
-                l1: orthogonal_linear(p / "l1", input, c.mlp_hidden, gain),
-                l2: orthogonal_linear(p / "l2", c.mlp_hidden, c.mlp_hidden, gain),
-                lstm: nn::lstm(p / "lstm", c.mlp_hidden, c.lstm_hidden, lstm_config),
-                lstm_first: false,
-            }
+        let (h, m) = (c.lstm_hidden, c.mlp_hidden);
+        let (l1_in, lstm_in) = if c.lstm_first { (h, input) } else { (input, m) };
+        Body {
+            l1: orthogonal_linear(p / "l1", l1_in, m, gain),
+            l2: orthogonal_linear(p / "l2", m, m, gain),
+            lstm: lstm_params(p / "lstm", lstm_in, h),
+            hidden: h,
+            lstm_first: c.lstm_first,
         }
+    }
+
+    fn zero_state(&self, batch: i64) -> nn::LSTMState {
+        let z = Tensor::zeros(
+            [1, batch, self.hidden],
+            (Kind::Float, self.lstm[0].device()),
+        );
+        nn::LSTMState((z.shallow_clone(), z))
     }
 
     fn mlp(&self, x: &Tensor) -> Tensor {
         self.l2.forward(&self.l1.forward(x).tanh()).tanh()
     }
 
-    /// `x: [T, B, in]`, `keep: [T, B]` (0 where an episode starts), state
-    /// `[1, B, H]` each; returns features `[T, B, out]` and the final state.
-    fn seq(&self, x: &Tensor, keep: &Tensor, state: &nn::LSTMState) -> (Tensor, nn::LSTMState) {
+    /// `x: [T, B, in]`, `starts: [T, B]` row-major, state `[1, B, H]` each;
+    /// returns features `[T, B, out]` and, where the method gives it, the
+    /// final state.
+    fn seq(
+        &self,
+        x: &Tensor,
+        starts: &[bool],
+        state: &nn::LSTMState,
+        method: SequenceMethod,
+    ) -> (Tensor, Option<nn::LSTMState>) {
         let z = if self.lstm_first {
             x.shallow_clone()
         } else {
             self.mlp(x)
         };
-        let (out, state) = masked_lstm(&self.lstm, &z, keep, state);
+        let (out, last) = run_lstm(method, &self.lstm, &z, starts, &state.0.0, &state.0.1);
         let out = if self.lstm_first { self.mlp(&out) } else { out };
-        (out, state)
+        (out, last.map(nn::LSTMState))
     }
-}
-
-/// Runs an LSTM over `[T, B, in]`, zeroing each environment's state before
-/// the steps where `keep` is 0: a step loop, each step the fused kernel.
-fn masked_lstm(
-    lstm: &nn::LSTM,
-    z: &Tensor,
-    keep: &Tensor,
-    state: &nn::LSTMState,
-) -> (Tensor, nn::LSTMState) {
-    let t_len = z.size()[0];
-    let (mut h, mut c) = (state.0.0.shallow_clone(), state.0.1.shallow_clone());
-    let mut outs = Vec::with_capacity(t_len as usize);
-    for t in 0..t_len {
-        let k = keep.get(t).unsqueeze(0).unsqueeze(-1); // [1, B, 1]
-        h = &h * &k;
-        c = &c * &k;
-        let (out, nn::LSTMState((h2, c2))) =
-            lstm.seq_init(&z.get(t).unsqueeze(1), &nn::LSTMState((h, c)));
-        outs.push(out.squeeze_dim(1));
-        (h, c) = (h2, c2);
-    }
-    (Tensor::stack(&outs, 0), nn::LSTMState((h, c)))
 }
 
 /// Per-environment recurrent state of actor and critic, `[1, B, H]` each.
@@ -302,7 +295,7 @@ impl ActorCritic {
 
     /// Zero state for `batch` environments.
     pub fn zero_state(&self, batch: usize) -> RecurrentState {
-        let z = || self.actor.lstm.zero_state(batch as i64);
+        let z = || self.actor.zero_state(batch as i64);
         RecurrentState {
             actor: z(),
             critic: z(),
@@ -310,37 +303,51 @@ impl ActorCritic {
     }
 
     /// Sequences: `obs [T, B, in]`, `starts [T, B]` (1 where an episode
-    /// starts; the state is zeroed before that step), from `state`.
-    /// Returns the outputs and the state after the last step.
+    /// starts; the state is zeroed before that step), from `state`, by the
+    /// step loop. Returns the outputs and the state after the last step.
     pub fn forward_seq(
         &self,
         obs: &Tensor,
         starts: &Tensor,
         state: &RecurrentState,
     ) -> (SeqOutput, RecurrentState) {
-        let keep = starts.ones_like() - starts;
-        let (a, actor_state) = self.actor.seq(obs, &keep, &state.actor);
+        let (out, last) = self.forward_with(
+            obs,
+            &starts_from_tensor(starts),
+            state,
+            SequenceMethod::StepLoop,
+        );
+        (out, last.expect("the step loop gives the final state"))
+    }
+
+    /// Sequences as [`ActorCritic::forward_seq`], with `starts` given as
+    /// `[T, B]` booleans and the recurrent runs done by `method` (all exact);
+    /// the final state where the method gives it. What training calls.
+    pub fn forward_with(
+        &self,
+        obs: &Tensor,
+        starts: &[bool],
+        state: &RecurrentState,
+        method: SequenceMethod,
+    ) -> (SeqOutput, Option<RecurrentState>) {
+        let (a, actor_state) = self.actor.seq(obs, starts, &state.actor, method);
         let (c, critic_state) = match &self.critic {
-            Some(body) => body.seq(obs, &keep, &state.critic),
+            Some(body) => body.seq(obs, starts, &state.critic, method),
             None => (
                 a.detach(),
-                nn::LSTMState((
-                    actor_state.0.0.shallow_clone(),
-                    actor_state.0.1.shallow_clone(),
-                )),
+                actor_state
+                    .as_ref()
+                    .map(|s| nn::LSTMState((s.0.0.shallow_clone(), s.0.1.shallow_clone()))),
             ),
         };
         let out = SeqOutput {
             logits: self.pi.forward(&a),
             values: self.vf.forward(&c).squeeze_dim(-1),
         };
-        (
-            out,
-            RecurrentState {
-                actor: actor_state,
-                critic: critic_state,
-            },
-        )
+        let state = actor_state
+            .zip(critic_state)
+            .map(|(actor, critic)| RecurrentState { actor, critic });
+        (out, state)
     }
 
     /// One step for `B` environments (`obs [B, in]`, `starts [B]`):

@@ -2,6 +2,7 @@
 //! clipped surrogate, the value and entropy losses, per-minibatch advantage
 //! normalisation. Every loss takes a mask so padding never counts.
 
+use dialnav_common::sequence::SequenceMethod;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
@@ -36,8 +37,13 @@ pub struct PpoConfig {
     pub adam_eps: f64,
     /// Normalise advantages per minibatch (sb3: true).
     pub normalize_advantage: bool,
-    /// Torch intra-op threads of the learner (1 keeps 2-core machines fast).
+    /// Torch intra-op threads. Local mode alternates rollouts and updates, so
+    /// both cores of a 2-core machine serve the update (2: 1.35 s an update
+    /// against 2.27 s on 1); use 1 where other processes keep cores busy.
     pub torch_threads: i32,
+    /// How training runs the LSTM over sequences with episode starts (all
+    /// exact; `bucketed` measured fastest).
+    pub sequence: SequenceMethod,
 }
 
 impl Default for PpoConfig {
@@ -56,7 +62,8 @@ impl Default for PpoConfig {
             max_grad_norm: 0.5,
             adam_eps: 1e-5,
             normalize_advantage: true,
-            torch_threads: 1,
+            torch_threads: 2,
+            sequence: SequenceMethod::Bucketed,
         }
     }
 }

@@ -136,11 +136,6 @@ impl Learner {
         let ev = explained_variance(&chunk.values, &returns);
         let tb = |v: &[f32]| Tensor::from_slice(v).view([t_len, b]);
         let obs = Tensor::from_slice(&chunk.obs).view([t_len, b, dim]);
-        let starts = tb(&chunk
-            .episode_starts
-            .iter()
-            .map(|&s| f32::from(u8::from(s)))
-            .collect::<Vec<_>>());
         let actions = Tensor::from_slice(
             &chunk
                 .actions
@@ -168,7 +163,13 @@ impl Learner {
                     actor: tch::nn::LSTMState((pick(&init.actor.0.0), pick(&init.actor.0.1))),
                     critic: tch::nn::LSTMState((pick(&init.critic.0.0), pick(&init.critic.0.1))),
                 };
-                let (out, _) = self.model.forward_seq(&pick(&obs), &pick(&starts), &state);
+                let mb_starts: Vec<bool> = (0..chunk.n_steps)
+                    .flat_map(|t| mb.iter().map(move |&j| (t, j as usize)))
+                    .map(|(t, j)| chunk.episode_starts[t * chunk.num_envs + j])
+                    .collect();
+                let (out, _) = self
+                    .model
+                    .forward_with(&pick(&obs), &mb_starts, &state, p.sequence);
                 let mask = Tensor::ones([t_len, mb.len() as i64], (Kind::Float, Device::Cpu));
                 let log_p = out
                     .logits

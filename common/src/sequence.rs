@@ -1,0 +1,379 @@
+//! Running an LSTM over `[T, B]` rollout sequences whose episodes start
+//! anywhere inside them, exactly: the state is zeroed before every episode
+//! start and taken from the chunk's stored initial state otherwise.
+//!
+//! Three exact ways, selectable for measurement ([`SequenceMethod`]):
+//! - `StepLoop`: one fused LSTM call per time step, the state multiplied by a
+//!   keep-mask before each (what the rollout does);
+//! - `Packed`: the sequences cut at episode starts into segments, sorted by
+//!   length and packed (`lstm.data` with batch sizes) — every valid step
+//!   computed once, no padding;
+//! - `Padded`: the same segments padded to the longest and run through the
+//!   fused LSTM in one call; padding outputs are never read back;
+//! - `Bucketed`: the segments grouped by length into buckets, each padded to
+//!   its longest and run in one fused call (little padding, few calls).
+//!
+//! All three return outputs `[T, B, H]` in the input's order and the state
+//! after the last step.
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+/// How recurrent sequences are run in training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SequenceMethod {
+    /// One LSTM call per step with a keep-mask.
+    StepLoop,
+    /// Segments cut at episode starts, packed by length.
+    #[default]
+    Packed,
+    /// Segments cut at episode starts, padded to the longest.
+    Padded,
+    /// Segments cut at episode starts, grouped by length into buckets, each
+    /// padded to its longest.
+    Bucketed,
+}
+
+/// Segments of `[T, B]` sequences cut at episode starts, sorted by length
+/// (longest first, ties by position), as index plans.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SegmentPlan {
+    /// `(env, first step, length, continues the chunk's initial state)` per segment, sorted.
+    pub segments: Vec<(usize, usize, usize, bool)>,
+    /// Longest segment.
+    pub max_len: usize,
+    /// Packed order: flat index `t * B + b` of each packed element.
+    pub pack: Vec<i64>,
+    /// `batch_sizes[l]`: segments longer than l.
+    pub batch_sizes: Vec<i64>,
+    /// For each env, the sorted index of its last segment.
+    pub last_segment: Vec<usize>,
+}
+
+impl SegmentPlan {
+    /// The plan for `starts` (`[T, B]` row-major).
+    pub fn new(starts: &[bool], t_len: usize, b: usize) -> SegmentPlan {
+        assert_eq!(starts.len(), t_len * b);
+        let mut segments = Vec::new();
+        for env in 0..b {
+            let mut first = 0;
+            for t in 1..=t_len {
+                if t == t_len || starts[t * b + env] {
+                    segments.push((env, first, t - first, !starts[first * b + env]));
+                    first = t;
+                }
+            }
+        }
+        // Longest first; the sort is stable, so ties keep (env, first) order.
+        segments.sort_by_key(|s| std::cmp::Reverse(s.2));
+        let max_len = segments.first().map_or(0, |s| s.2);
+        let mut pack = Vec::with_capacity(t_len * b);
+        let mut batch_sizes = Vec::with_capacity(max_len);
+        for l in 0..max_len {
+            let active = segments.iter().take_while(|s| s.2 > l).count();
+            batch_sizes.push(active as i64);
+            pack.extend(
+                segments[..active]
+                    .iter()
+                    .map(|&(env, first, _, _)| ((first + l) * b + env) as i64),
+            );
+        }
+        let mut last_segment = vec![0; b];
+        let mut last_first = vec![0; b];
+        for (k, &(env, first, _, _)) in segments.iter().enumerate() {
+            if first >= last_first[env] {
+                last_first[env] = first;
+                last_segment[env] = k;
+            }
+        }
+        SegmentPlan {
+            segments,
+            max_len,
+            pack,
+            batch_sizes,
+            last_segment,
+        }
+    }
+
+    /// The inverse of `pack`: for each flat index, its packed position.
+    pub fn unpack(&self) -> Vec<i64> {
+        let mut inv = vec![0i64; self.pack.len()];
+        for (pos, &flat) in self.pack.iter().enumerate() {
+            inv[flat as usize] = pos as i64;
+        }
+        inv
+    }
+}
+
+/// The LSTM's parameters, in aten's order: weight_ih, weight_hh, bias_ih, bias_hh.
+pub type LstmParams = [Tensor; 4];
+
+fn state_per_segment(plan: &SegmentPlan, h0: &Tensor, c0: &Tensor) -> (Tensor, Tensor) {
+    // Row b of the padded state is zero: segments that start an episode read it.
+    let b = h0.size()[1];
+    let zero = h0.zeros_like().narrow(1, 0, 1);
+    let h_ext = Tensor::cat(&[h0, &zero], 1);
+    let c_ext = Tensor::cat(&[c0, &zero], 1);
+    let idx: Vec<i64> = plan
+        .segments
+        .iter()
+        .map(|&(env, _, _, cont)| if cont { env as i64 } else { b })
+        .collect();
+    let idx = Tensor::from_slice(&idx);
+    (h_ext.index_select(1, &idx), c_ext.index_select(1, &idx))
+}
+
+fn final_state(plan: &SegmentPlan, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
+    let idx: Vec<i64> = plan.last_segment.iter().map(|&k| k as i64).collect();
+    let idx = Tensor::from_slice(&idx);
+    (h.index_select(1, &idx), c.index_select(1, &idx))
+}
+
+/// Runs the LSTM over `z [T, B, in]` from `(h0, c0)` (`[1, B, H]`), zeroing
+/// the state before each step where `starts` (`[T, B]`, row-major) is set.
+pub fn run_lstm(
+    method: SequenceMethod,
+    params: &LstmParams,
+    z: &Tensor,
+    starts: &[bool],
+    h0: &Tensor,
+    c0: &Tensor,
+) -> (Tensor, Option<(Tensor, Tensor)>) {
+    let size = z.size();
+    let (t_len, b, input) = (size[0], size[1], size[2]);
+    let hidden = h0.size()[2];
+    let params: Vec<&Tensor> = params.iter().collect();
+    match method {
+        SequenceMethod::StepLoop => {
+            let keep: Vec<f32> = starts.iter().map(|&s| if s { 0.0 } else { 1.0 }).collect();
+            let keep = Tensor::from_slice(&keep)
+                .view([t_len, b])
+                .to_device(z.device());
+            let (mut h, mut c) = (h0.shallow_clone(), c0.shallow_clone());
+            let mut outs = Vec::with_capacity(t_len as usize);
+            for t in 0..t_len {
+                let k = keep.get(t).view([1, b, 1]);
+                h = &h * &k;
+                c = &c * &k;
+                let (out, h2, c2) = z.get(t).unsqueeze(0).lstm(
+                    &[&h, &c],
+                    &params,
+                    true,
+                    1,
+                    0.0,
+                    true,
+                    false,
+                    false,
+                );
+                outs.push(out.squeeze_dim(0));
+                (h, c) = (h2, c2);
+            }
+            (Tensor::stack(&outs, 0), Some((h, c)))
+        }
+        SequenceMethod::Packed => {
+            let plan = SegmentPlan::new(starts, t_len as usize, b as usize);
+            let flat = z.reshape([t_len * b, input]);
+            let data = flat.index_select(0, &Tensor::from_slice(&plan.pack).to_device(z.device()));
+            let (hs, cs) = state_per_segment(&plan, h0, c0);
+            let batch_sizes = Tensor::from_slice(&plan.batch_sizes);
+            let (out, h, c) = Tensor::lstm_data(
+                &data,
+                &batch_sizes,
+                &[&hs, &cs],
+                &params,
+                true,
+                1,
+                0.0,
+                true,
+                false,
+            );
+            let unpack = Tensor::from_slice(&plan.unpack()).to_device(z.device());
+            let out = out.index_select(0, &unpack).view([t_len, b, hidden]);
+            (out, Some(final_state(&plan, &h, &c)))
+        }
+        SequenceMethod::Padded => (padded_buckets(&params, z, starts, h0, c0, 0.0), None),
+        SequenceMethod::Bucketed => (
+            padded_buckets(&params, z, starts, h0, c0, BUCKET_MIN_RATIO),
+            None,
+        ),
+    }
+}
+
+/// A bucket holds segments at least this fraction of its longest one long,
+/// so padding is at most a third of its steps.
+pub const BUCKET_MIN_RATIO: f64 = 0.75;
+
+/// Segments sorted by length, grouped into buckets (a new bucket starts when
+/// a segment is shorter than `min_ratio` of the bucket's longest), each
+/// bucket padded and run through the fused LSTM in one call; the outputs are
+/// gathered back to `[T, B, H]`.
+fn padded_buckets(
+    params: &[&Tensor],
+    z: &Tensor,
+    starts: &[bool],
+    h0: &Tensor,
+    c0: &Tensor,
+    min_ratio: f64,
+) -> Tensor {
+    let size = z.size();
+    let (t_len, b, input) = (size[0], size[1], size[2]);
+    let hidden = h0.size()[2];
+    let plan = SegmentPlan::new(starts, t_len as usize, b as usize);
+    let n = t_len * b;
+    let flat = Tensor::cat(
+        &[
+            z.reshape([n, input]),
+            Tensor::zeros([1, input], (z.kind(), z.device())),
+        ],
+        0,
+    );
+    let (hs, cs) = state_per_segment(&plan, h0, c0);
+    let mut outputs = Vec::new();
+    let mut back = vec![0i64; n as usize];
+    let mut offset = 0i64;
+    let mut first = 0;
+    while first < plan.segments.len() {
+        let longest = plan.segments[first].2;
+        let end = plan.segments[first..]
+            .iter()
+            .position(|s| (s.2 as f64) < min_ratio * longest as f64)
+            .map_or(plan.segments.len(), |k| first + k);
+        let (l, count) = (longest as i64, (end - first) as i64);
+        // Bucket input [L, S_b, in]: row t*B+b of the flat input, or the zero row n.
+        let mut gather = vec![n; (l * count) as usize];
+        for (k, &(env, start, len, _)) in plan.segments[first..end].iter().enumerate() {
+            for step in 0..len {
+                let flat_index = ((start + step) * b as usize + env) as i64;
+                let pos = step as i64 * count + k as i64;
+                gather[pos as usize] = flat_index;
+                back[flat_index as usize] = offset + pos;
+            }
+        }
+        let x = flat
+            .index_select(0, &Tensor::from_slice(&gather).to_device(z.device()))
+            .view([l, count, input]);
+        let h = hs.narrow(1, first as i64, count);
+        let c = cs.narrow(1, first as i64, count);
+        let (out, _, _) = x.lstm(&[&h, &c], params, true, 1, 0.0, true, false, false);
+        outputs.push(out.reshape([l * count, hidden]));
+        offset += l * count;
+        first = end;
+    }
+    Tensor::cat(&outputs, 0)
+        .index_select(0, &Tensor::from_slice(&back).to_device(z.device()))
+        .view([t_len, b, hidden])
+}
+
+/// A `[T, B]` row-major boolean slice from a float tensor of 0/1.
+pub fn starts_from_tensor(starts: &Tensor) -> Vec<bool> {
+    let v: Vec<f32> = Vec::try_from(
+        starts
+            .to_device(Device::Cpu)
+            .to_kind(Kind::Float)
+            .flatten(0, -1),
+    )
+    .expect("f32 starts");
+    v.into_iter().map(|x| x != 0.0).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn segment_plan_by_hand() {
+        // T = 4, B = 2. env 0 starts at t = 2; env 1 at t = 0 and t = 1.
+        let starts = [false, true, false, true, true, false, false, false];
+        let plan = SegmentPlan::new(&starts, 4, 2);
+        // Segments: env0 [0,2) cont, env0 [2,4) new, env1 [0,1) new, env1 [1,4) new.
+        assert_eq!(
+            plan.segments,
+            vec![
+                (1, 1, 3, false),
+                (0, 0, 2, true),
+                (0, 2, 2, false),
+                (1, 0, 1, false)
+            ]
+        );
+        assert_eq!(plan.max_len, 3);
+        assert_eq!(plan.batch_sizes, vec![4, 3, 1]);
+        // l = 0: (t1,e1)=3, (t0,e0)=0, (t2,e0)=4, (t0,e1)=1; l = 1: 5, 2, 6; l = 2: 7.
+        assert_eq!(plan.pack, vec![3, 0, 4, 1, 5, 2, 6, 7]);
+        assert_eq!(plan.last_segment, vec![2, 0]);
+        let inv = plan.unpack();
+        for (pos, &flat) in plan.pack.iter().enumerate() {
+            assert_eq!(inv[flat as usize], pos as i64);
+        }
+    }
+
+    fn params(input: i64, hidden: i64) -> LstmParams {
+        let k = 1.0 / (hidden as f64).sqrt();
+        let u = |s: &[i64]| (Tensor::rand(s, (Kind::Float, Device::Cpu)) * 2.0 - 1.0) * k;
+        [
+            u(&[4 * hidden, input]),
+            u(&[4 * hidden, hidden]),
+            u(&[4 * hidden]),
+            u(&[4 * hidden]),
+        ]
+    }
+
+    #[test]
+    fn the_three_methods_agree_on_outputs_state_and_gradients() {
+        tch::manual_seed(5);
+        let (t, b, input, hidden) = (12, 5, 7, 6);
+        let mut starts = vec![false; t * b];
+        for (i, s) in starts.iter_mut().enumerate() {
+            *s = (i * 7919) % 5 == 0 || i < b && i % 2 == 0;
+        }
+        let z = Tensor::randn([t as i64, b as i64, input], (Kind::Float, Device::Cpu));
+        let h0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu));
+        let c0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu));
+        let p = params(input, hidden);
+        let mut results = Vec::new();
+        for method in [
+            SequenceMethod::StepLoop,
+            SequenceMethod::Packed,
+            SequenceMethod::Padded,
+            SequenceMethod::Bucketed,
+        ] {
+            let leaf: Vec<Tensor> = p
+                .iter()
+                .map(|x| x.detach().set_requires_grad(true))
+                .collect();
+            let zl = z.detach().set_requires_grad(true);
+            let lp = [
+                leaf[0].shallow_clone(),
+                leaf[1].shallow_clone(),
+                leaf[2].shallow_clone(),
+                leaf[3].shallow_clone(),
+            ];
+            let (out, state) = run_lstm(method, &lp, &zl, &starts, &h0, &c0);
+            (&out * &out).sum(Kind::Float).backward();
+            let state = state.map(|(h, c)| (h.detach(), c.detach()));
+            results.push((out.detach(), state, leaf[1].grad(), zl.grad()));
+        }
+        let (o, state, g, gz) = &results[0];
+        let (h, c) = state.as_ref().unwrap();
+        for (i, (o2, state2, g2, gz2)) in results.iter().enumerate().skip(1) {
+            assert!(
+                o.allclose(o2, 1e-5, 1e-6, false),
+                "outputs differ for method {i}"
+            );
+            if let Some((h2, c2)) = state2 {
+                assert!(
+                    h.allclose(h2, 1e-5, 1e-6, false) && c.allclose(c2, 1e-5, 1e-6, false),
+                    "state {i}"
+                );
+            }
+            assert!(
+                g.allclose(g2, 1e-4, 1e-5, false),
+                "weight gradients differ for method {i}"
+            );
+            assert!(
+                gz.allclose(gz2, 1e-4, 1e-5, false),
+                "input gradients differ for method {i}"
+            );
+        }
+    }
+}

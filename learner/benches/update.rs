@@ -1,0 +1,66 @@
+//! One RecurrentPPO update (the paper's hyperparameters: 10 epochs over a
+//! 32 × 128 rollout, minibatch 4096) for each exact way of running the LSTM
+//! over sequences cut by episode starts, on a rollout of the untrained joint
+//! policy (short episodes: the hardest case for segment-based methods).
+//! Torch runs on one thread, as `learner local` does by default
+//! (`DIALNAV_BENCH_THREADS=2` for two).
+//!
+//! `cargo bench -p dialnav-learner --bench update`
+
+use std::sync::Arc;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use dialnav_common::input::InputKind;
+use dialnav_common::policy::PolicyConfig;
+use dialnav_common::rollout::{PolicyVersion, RolloutWorker};
+use dialnav_common::sequence::SequenceMethod;
+use dialnav_common::sim::Sim;
+use dialnav_learner::ppo::PpoConfig;
+use dialnav_learner::train::Learner;
+
+fn update(c: &mut Criterion) {
+    let threads = std::env::var("DIALNAV_BENCH_THREADS")
+        .ok()
+        .and_then(|t| t.parse().ok())
+        .unwrap_or(1);
+    tch::set_num_threads(threads);
+    let sim = Arc::new(Sim::paper());
+    let policy = PolicyConfig::default();
+    let base = PpoConfig::default();
+    let probe = Learner::new(&policy, &base, 79, 20, 0);
+    let mut worker = RolloutWorker::new(
+        sim,
+        InputKind::Joint,
+        &policy,
+        base.num_envs,
+        base.n_steps,
+        0,
+    );
+    worker
+        .set_weights(PolicyVersion(0), &probe.model().to_flat())
+        .unwrap();
+    let chunk = worker.collect();
+    let episodes = chunk.episodes.len();
+    let mut group = c.benchmark_group("ppo_update_32x128_10_epochs");
+    group.sample_size(10);
+    for method in [
+        SequenceMethod::Bucketed,
+        SequenceMethod::Packed,
+        SequenceMethod::Padded,
+        SequenceMethod::StepLoop,
+    ] {
+        let ppo = PpoConfig {
+            sequence: method,
+            ..base.clone()
+        };
+        let mut learner = Learner::new(&policy, &ppo, 79, 20, 0);
+        group.bench_function(
+            format!("{method:?} ({episodes} episodes ended in the rollout)"),
+            |b| b.iter(|| learner.update(&chunk)),
+        );
+    }
+    group.finish();
+}
+
+criterion_group!(benches, update);
+criterion_main!(benches);
