@@ -164,9 +164,10 @@ pub struct RecurrentState {
 }
 
 impl RecurrentState {
-    /// A copy that shares no storage.
+    /// A detached copy that shares no storage.
     pub fn deep_clone(&self) -> RecurrentState {
-        let copy = |s: &nn::LSTMState| nn::LSTMState((s.0.0.copy(), s.0.1.copy()));
+        let copy =
+            |s: &nn::LSTMState| nn::LSTMState((s.0.0.detach().copy(), s.0.1.detach().copy()));
         RecurrentState {
             actor: copy(&self.actor),
             critic: copy(&self.critic),
@@ -222,6 +223,10 @@ pub struct FlatWeights {
     pub tensors: Vec<(String, Vec<i64>, Vec<f32>)>,
 }
 
+/// Serialises every use of torch's global generator (model initialisation),
+/// so seeded initialisation is reproducible with other threads around.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// The actor-critic: its variables, both bodies and both heads.
 #[derive(Debug)]
 pub struct ActorCritic {
@@ -236,9 +241,33 @@ pub struct ActorCritic {
 }
 
 impl ActorCritic {
-    /// A freshly initialised model (torch's global RNG draws the weights:
-    /// call `tch::manual_seed` first for reproducible weights).
+    /// A model initialised from torch's global generator seeded with
+    /// `seed`: the same seed gives the same weights, whatever other threads
+    /// do (they build models under the same lock).
+    pub fn new_seeded(
+        config: &PolicyConfig,
+        input_dim: usize,
+        num_actions: usize,
+        device: Device,
+        seed: u64,
+    ) -> ActorCritic {
+        let _guard = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+        tch::manual_seed(seed as i64);
+        ActorCritic::build(config, input_dim, num_actions, device)
+    }
+
+    /// A model with arbitrary initial weights (for loading weights into).
     pub fn new(
+        config: &PolicyConfig,
+        input_dim: usize,
+        num_actions: usize,
+        device: Device,
+    ) -> ActorCritic {
+        let _guard = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+        ActorCritic::build(config, input_dim, num_actions, device)
+    }
+
+    fn build(
         config: &PolicyConfig,
         input_dim: usize,
         num_actions: usize,
@@ -427,8 +456,7 @@ mod tests {
     use super::*;
 
     fn model(config: &PolicyConfig) -> ActorCritic {
-        tch::manual_seed(0);
-        ActorCritic::new(config, 79, 20, Device::Cpu)
+        ActorCritic::new_seeded(config, 79, 20, Device::Cpu, 0)
     }
 
     #[test]
@@ -520,8 +548,7 @@ mod tests {
     #[test]
     fn flat_weights_round_trip() {
         let a = model(&PolicyConfig::default());
-        tch::manual_seed(1);
-        let mut b = ActorCritic::new(&PolicyConfig::default(), 79, 20, Device::Cpu);
+        let mut b = ActorCritic::new_seeded(&PolicyConfig::default(), 79, 20, Device::Cpu, 1);
         assert_ne!(a.to_flat(), b.to_flat());
         b.load_flat(&a.to_flat()).unwrap();
         assert_eq!(a.to_flat(), b.to_flat());

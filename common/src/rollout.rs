@@ -325,8 +325,7 @@ mod tests {
             mlp_hidden: 8,
             ..PolicyConfig::default()
         };
-        tch::manual_seed(3);
-        let weights = ActorCritic::new(&config, 79, 20, Device::Cpu).to_flat();
+        let weights = ActorCritic::new_seeded(&config, 79, 20, Device::Cpu, 3).to_flat();
         let run = || {
             let mut w = RolloutWorker::new(sim.clone(), InputKind::Joint, &config, 4, 60, 11);
             w.set_weights(PolicyVersion(2), &weights).unwrap();

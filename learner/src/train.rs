@@ -67,8 +67,7 @@ impl Learner {
         num_actions: usize,
         seed: u64,
     ) -> Learner {
-        tch::manual_seed(seed as i64);
-        let model = ActorCritic::new(policy, input_dim, num_actions, Device::Cpu);
+        let model = ActorCritic::new_seeded(policy, input_dim, num_actions, Device::Cpu, seed);
         let params = model.var_store().variables().into_iter().collect();
         Learner {
             opt: Adam::new(params, ppo.learning_rate, ppo.adam_eps),

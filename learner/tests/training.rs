@@ -1,0 +1,110 @@
+//! Local-mode training end to end: an easy variant is learned, the same seed
+//! gives the same run, and a stopped-and-resumed run equals a straight one.
+
+use std::path::{Path, PathBuf};
+
+use dialnav_learner::config::RunConfig;
+use dialnav_learner::local::{LocalOptions, Summary, load_policy, run_local};
+
+fn data(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(name)
+}
+
+fn easy() -> (RunConfig, String) {
+    let config = RunConfig::load(&data("easy.toml")).unwrap();
+    let domain = std::fs::read_to_string(data("two_rooms.toml")).unwrap();
+    (config, domain)
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dialnav-training-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn train(config: &RunConfig, domain: &str, dir: &Path, resume: bool) -> Summary {
+    let opts = LocalOptions {
+        run_dir: dir.to_path_buf(),
+        resume,
+        domain_toml: domain.to_owned(),
+    };
+    run_local(config, &opts, &mut std::io::sink()).unwrap()
+}
+
+fn weights(checkpoint: &Path) -> dialnav_common::policy::FlatWeights {
+    load_policy(checkpoint).unwrap().2.to_flat()
+}
+
+#[test]
+fn easy_variant_is_learned_and_the_same_seed_gives_the_same_run() {
+    let (config, domain) = easy();
+    let (a, b) = (temp_dir("a"), temp_dir("b"));
+    let first = train(&config, &domain, &a, false);
+    let best = first.best.expect("evaluated");
+    assert!(
+        best.success_rate >= 0.9,
+        "best evaluation success {} < 0.9",
+        best.success_rate
+    );
+    for file in [
+        "summary.json",
+        "evals.jsonl",
+        "updates.csv",
+        "last/model.safetensors",
+        "best/config.toml",
+    ] {
+        assert!(a.join(file).exists(), "{file} missing");
+    }
+    let second = train(&config, &domain, &b, false);
+    assert_eq!(first.best, second.best);
+    assert_eq!(weights(&a.join("last")), weights(&b.join("last")));
+    let evals = |d: &Path| std::fs::read_to_string(d.join("evals.csv")).unwrap();
+    assert_eq!(evals(&a), evals(&b));
+}
+
+#[test]
+fn stop_and_resume_equals_a_straight_run() {
+    let (mut config, domain) = easy();
+    config.train.total_steps = 4096; // 8 updates of 512 steps
+    config.train.eval_interval = 2048;
+    config.train.eval_episodes = 10;
+    let straight = temp_dir("straight");
+    train(&config, &domain, &straight, false);
+
+    let resumed = temp_dir("resumed");
+    let mut half = config.clone();
+    half.train.total_steps = 2048;
+    train(&half, &domain, &resumed, false);
+    assert_ne!(
+        weights(&straight.join("last")),
+        weights(&resumed.join("last"))
+    );
+    let summary = train(&config, &domain, &resumed, true);
+    assert_eq!(summary.env_steps, 4096);
+    assert_eq!(summary.updates, 8);
+    assert_eq!(
+        weights(&straight.join("last")),
+        weights(&resumed.join("last"))
+    );
+    // The previous checkpoint is kept beside the last one.
+    assert!(resumed.join("last.prev/model.safetensors").exists());
+}
+
+#[test]
+fn a_run_directory_is_not_overwritten_without_resume() {
+    let (mut config, domain) = easy();
+    config.train.total_steps = 512;
+    config.train.eval_episodes = 5;
+    let dir = temp_dir("again");
+    train(&config, &domain, &dir, false);
+    let opts = LocalOptions {
+        run_dir: dir.clone(),
+        resume: false,
+        domain_toml: domain,
+    };
+    let err = run_local(&config, &opts, &mut std::io::sink()).unwrap_err();
+    assert_eq!(err.exit_code(), 2);
+    assert!(err.to_string().contains("--resume"), "{err}");
+}
