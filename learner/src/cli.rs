@@ -23,8 +23,8 @@ pub enum Command {
     /// Evaluate a policy on the fixed evaluation episodes and print a table
     /// (or JSON with --json).
     Eval(EvalArgs),
-    /// Evaluate every rule-based policy and print one table; optionally
-    /// write JSON and CSV.
+    /// Evaluate every rule-based policy (and learned ones with --checkpoint)
+    /// and print one table; optionally write JSON and CSV.
     Baselines(BaselinesArgs),
     /// Print one episode as the paper's dialog example.
     Transcript(TranscriptArgs),
@@ -120,6 +120,10 @@ pub struct BaselinesArgs {
     /// Also write `baselines.json` and `baselines.csv` into this directory.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// Also evaluate the learned policy of this checkpoint directory
+    /// (repeatable), on the same episodes.
+    #[arg(long = "checkpoint", value_name = "PATH")]
+    pub checkpoints: Vec<PathBuf>,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub env: EnvArgs,

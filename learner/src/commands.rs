@@ -230,18 +230,40 @@ pub const RULE_POLICIES: [RulePolicy; 3] = [RulePolicy::Random, RulePolicy::RdEl
 pub fn baselines(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), LearnerError> {
     check_episodes(args.episodes)?;
     let sim = load_sim(&args.env)?;
-    let reports: Vec<EvalReport> = RULE_POLICIES
-        .iter()
-        .map(|&p| {
-            tracing::info!(policy = p.name(), episodes = args.episodes, "evaluating");
-            evaluate_rule(&sim, p, args.episodes, args.seed)
-        })
-        .collect();
-    let labelled: Vec<(String, EvalReport)> = RULE_POLICIES
-        .iter()
-        .zip(&reports)
-        .map(|(p, r)| (p.paper_name().to_owned(), r.clone()))
-        .collect();
+    let mut labelled: Vec<(String, EvalReport)> = Vec::new();
+    for dir in &args.checkpoints {
+        let (config, trained_on, model) = load_policy(dir)?;
+        let method = config.train.method;
+        if trained_on.actions() != sim.actions()
+            || trained_on.config().max_steps != sim.config().max_steps
+        {
+            return Err(LearnerError::Option {
+                option: "--checkpoint",
+                message: format!("{} was trained on a domain of another shape", dir.display()),
+            });
+        }
+        tracing::info!(
+            policy = method.name(),
+            episodes = args.episodes,
+            "evaluating"
+        );
+        let r = evaluate_model(&sim, method, model, args.episodes, args.seed, method.name());
+        labelled.push((
+            format!(
+                "{} ({})",
+                paper_name(PolicyKind::Learned(method)),
+                dir.display()
+            ),
+            r,
+        ));
+    }
+    for &p in &RULE_POLICIES {
+        tracing::info!(policy = p.name(), episodes = args.episodes, "evaluating");
+        labelled.push((
+            p.paper_name().to_owned(),
+            evaluate_rule(&sim, p, args.episodes, args.seed),
+        ));
+    }
     writeln!(
         out,
         "{} evaluation episodes per policy on {} (evaluation set {})",
@@ -251,6 +273,7 @@ pub fn baselines(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), Learn
     )?;
     writeln!(out, "{}", report::table(&labelled))?;
     if let Some(dir) = &args.out {
+        let reports: Vec<EvalReport> = labelled.into_iter().map(|(_, r)| r).collect();
         write_file(
             &dir.join("baselines.json"),
             &serde_json::to_string_pretty(&reports).expect("reports serialize"),
