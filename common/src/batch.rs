@@ -9,6 +9,8 @@
 use std::sync::Arc;
 
 use crate::act::Action;
+use crate::baselines::Planner;
+use crate::ids::EntityId;
 use crate::input::{InputKind, InputLayout};
 use crate::seeds::train_episode_seed;
 use crate::sim::{EnvState, EpisodeStats, Observation, Sim};
@@ -79,6 +81,8 @@ pub struct EnvBatch {
     truncated: Vec<bool>,
     /// Episodes that ended on the last step: (environment, metrics).
     finished: Vec<(usize, EpisodeStats)>,
+    /// Environment steps the last step took (B, or more for DP+P macros).
+    env_steps: u64,
 }
 
 impl EnvBatch {
@@ -111,6 +115,7 @@ impl EnvBatch {
             terminated: vec![false; num_envs],
             truncated: vec![false; num_envs],
             finished: Vec::with_capacity(num_envs),
+            env_steps: 0,
             sim,
             layout,
             run_seed,
@@ -161,38 +166,107 @@ impl EnvBatch {
             });
         }
         self.finished.clear();
-        let dim = self.layout.dim;
         for (i, &index) in actions.iter().enumerate() {
             let action = space.decode(index as usize).expect("checked above");
-            let step = self.sim.step(&mut self.states[i], action);
-            self.trackers[i].update(action, step.observation.feedback);
-            let before_action = self.prev_actions[i].replace(action);
-            let before = std::mem::replace(&mut self.last_obs[i], step.observation);
+            let step = self.step_one(i, action);
             self.rewards[i] = step.reward;
             self.terminated[i] = step.terminated;
             self.truncated[i] = step.truncated;
-            let row = i * dim..(i + 1) * dim;
-            if step.done() {
-                self.layout.encode(
-                    &step.observation,
-                    &self.trackers[i],
-                    Some(action),
-                    &mut self.final_obs[row],
-                );
-                self.finished.push((i, self.states[i].stats()));
-                self.start_episode(i);
+        }
+        self.env_steps = actions.len() as u64;
+        Ok(())
+    }
+
+    /// DP+P's step: each environment takes one dialog decision (`inform e`
+    /// for e < E, `report` for E). An inform about another room than the
+    /// robot's runs the planner first (ENV_SPEC §7); the decision's reward
+    /// is the sum over its environment steps, and the macro stops where the
+    /// episode ends. Refuses the whole step if any decision is out of range.
+    pub fn step_dialog(&mut self, decisions: &[u32]) -> Result<(), BatchError> {
+        let b = self.states.len();
+        if decisions.len() != b {
+            return Err(BatchError::WrongCount {
+                expected: b,
+                got: decisions.len(),
+            });
+        }
+        let e = self.sim.domain().num_entities();
+        if let Some((env, &action)) = decisions.iter().enumerate().find(|(_, d)| **d as usize > e) {
+            return Err(BatchError::OutOfRange {
+                env,
+                action,
+                num_actions: e + 1,
+            });
+        }
+        self.finished.clear();
+        self.env_steps = 0;
+        let n = self.sim.domain().num_rooms();
+        for (i, &d) in decisions.iter().enumerate() {
+            let target = if d as usize == e {
+                Action::Report
             } else {
-                self.layout.update(
-                    &before,
-                    before_action,
-                    action,
-                    &step.observation,
-                    &self.trackers[i],
-                    &mut self.obs[row],
-                );
+                Action::Inform(EntityId(d as u8))
+            };
+            let mut planner = match target {
+                Action::Inform(x) => Some(Planner::new(self.sim.domain().entity_room(x), n)),
+                _ => None,
+            };
+            let mut reward = 0.0;
+            loop {
+                let robot = self.states[i].robot_room();
+                let action = planner
+                    .as_mut()
+                    .and_then(|p| p.next(robot))
+                    .unwrap_or(target);
+                let step = self.step_one(i, action);
+                self.env_steps += 1;
+                reward += step.reward;
+                self.terminated[i] = step.terminated;
+                self.truncated[i] = step.truncated;
+                if step.done() || action == target {
+                    break;
+                }
             }
+            self.rewards[i] = reward;
         }
         Ok(())
+    }
+
+    /// One environment step of environment i: simulator, tracker, input;
+    /// an episode that ends is recorded in `finished` and reset.
+    fn step_one(&mut self, i: usize, action: Action) -> crate::sim::Step {
+        let dim = self.layout.dim;
+        let step = self.sim.step(&mut self.states[i], action);
+        self.trackers[i].update(action, step.observation.feedback);
+        let before_action = self.prev_actions[i].replace(action);
+        let before = std::mem::replace(&mut self.last_obs[i], step.observation);
+        let row = i * dim..(i + 1) * dim;
+        if step.done() {
+            self.layout.encode(
+                &step.observation,
+                &self.trackers[i],
+                Some(action),
+                &mut self.final_obs[row],
+            );
+            self.finished.push((i, self.states[i].stats()));
+            self.start_episode(i);
+        } else {
+            self.layout.update(
+                &before,
+                before_action,
+                action,
+                &step.observation,
+                &self.trackers[i],
+                &mut self.obs[row],
+            );
+        }
+        step
+    }
+
+    /// Environment steps the last `step` or `step_dialog` took, over all
+    /// environments.
+    pub fn last_env_steps(&self) -> u64 {
+        self.env_steps
     }
 
     /// The state to continue from later.
@@ -234,6 +308,7 @@ impl EnvBatch {
             terminated: vec![false; b],
             truncated: vec![false; b],
             finished: Vec::with_capacity(b),
+            env_steps: 0,
             states: snapshot.states,
             trackers: snapshot.trackers,
             prev_actions: snapshot.prev_actions,

@@ -174,7 +174,10 @@ pub fn evaluate_rule(sim: &Sim, policy: RulePolicy, episodes: usize, eval_seed: 
 }
 
 /// A learned policy as an [`Agent`]: the model, its recurrent state and the
-/// previous action (for the input encoding). Arg-max or sampled.
+/// previous action (for the input encoding). Arg-max or sampled. For the
+/// DP+P input the model takes dialog decisions (E informs and report) and an
+/// inform about another room runs the planner first (ENV_SPEC §7); the model
+/// is consulted only at decisions.
 #[derive(Debug)]
 pub struct ModelAgent {
     model: crate::policy::ActorCritic,
@@ -185,6 +188,9 @@ pub struct ModelAgent {
     greedy: bool,
     rng: rand_xoshiro::Xoshiro256PlusPlus,
     buf: Vec<f32>,
+    /// DP+P: the planner toward the room of the pending inform, and the inform.
+    pending: Option<(crate::baselines::Planner, Action)>,
+    entity_rooms: Vec<RoomId>,
 }
 
 impl ModelAgent {
@@ -207,12 +213,32 @@ impl ModelAgent {
             start: true,
             greedy,
             rng: rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0),
+            pending: None,
+            entity_rooms: sim.domain().entities.iter().map(|e| e.room).collect(),
         }
     }
 
     /// The wrapped model.
     pub fn model(&self) -> &crate::policy::ActorCritic {
         &self.model
+    }
+
+    /// The model's choice for this observation.
+    fn decide(&mut self, obs: &Observation, tracker: &Tracker) -> usize {
+        use rand::RngExt;
+        self.layout
+            .encode(obs, tracker, self.prev_action, &mut self.buf);
+        let x = tch::Tensor::from_slice(&self.buf).view([1, self.layout.dim as i64]);
+        let starts = tch::Tensor::from_slice(&[f32::from(u8::from(self.start))]);
+        let (logits, _, next) = self.model.step(&x, &starts, &self.state);
+        self.state = next;
+        self.start = false;
+        if self.greedy {
+            return logits.argmax(-1, false).int64_value(&[0]) as usize;
+        }
+        let probs: Vec<f32> =
+            Vec::try_from(logits.softmax(-1, tch::Kind::Float).flatten(0, -1)).expect("f32 logits");
+        crate::rollout::sample_categorical(&probs, self.rng.random::<f32>())
     }
 }
 
@@ -222,31 +248,45 @@ impl Agent for ModelAgent {
         self.state = self.model.zero_state(1);
         self.prev_action = None;
         self.start = true;
+        self.pending = None;
         self.rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(policy_seed(episode_seed));
     }
 
     fn act(&mut self, obs: &Observation, tracker: &Tracker) -> Action {
-        use rand::RngExt;
-        self.layout
-            .encode(obs, tracker, self.prev_action, &mut self.buf);
-        let x = tch::Tensor::from_slice(&self.buf).view([1, self.layout.dim as i64]);
-        let starts = tch::Tensor::from_slice(&[f32::from(u8::from(self.start))]);
-        let (logits, _, next) = self.model.step(&x, &starts, &self.state);
-        self.state = next;
-        self.start = false;
-        let index = if self.greedy {
-            logits.argmax(-1, false).int64_value(&[0]) as usize
-        } else {
-            let probs: Vec<f32> =
-                Vec::try_from(logits.softmax(-1, tch::Kind::Float).flatten(0, -1))
-                    .expect("f32 logits");
-            crate::rollout::sample_categorical(&probs, self.rng.random::<f32>())
+        let action = match self.layout.kind {
+            crate::input::InputKind::Joint => {
+                let index = self.decide(obs, tracker);
+                self.layout
+                    .actions()
+                    .decode(index)
+                    .expect("the model has A outputs")
+            }
+            crate::input::InputKind::DpP => {
+                if self.pending.is_none() {
+                    let d = self.decide(obs, tracker);
+                    let target = if d < self.entity_rooms.len() {
+                        Action::Inform(crate::ids::EntityId::from_index(d))
+                    } else {
+                        Action::Report
+                    };
+                    let room = match target {
+                        Action::Inform(e) => self.entity_rooms[e.index()],
+                        _ => obs.robot_room,
+                    };
+                    let n = self.layout.num_rooms();
+                    self.pending = Some((crate::baselines::Planner::new(room, n), target));
+                }
+                let (planner, target) = self.pending.as_mut().expect("set above");
+                match planner.next(obs.robot_room) {
+                    Some(a) => a,
+                    None => {
+                        let t = *target;
+                        self.pending = None;
+                        t
+                    }
+                }
+            }
         };
-        let action = self
-            .layout
-            .actions()
-            .decode(index)
-            .expect("the model has A outputs");
         self.prev_action = Some(action);
         action
     }

@@ -69,6 +69,9 @@ pub struct TrajectoryChunk {
     pub truncation_values: Vec<f32>,
     /// `[B]` the critic's value of the observation after the chunk.
     pub last_values: Vec<f32>,
+    /// Environment steps the chunk took: `T × B` for the joint policy,
+    /// more for DP+P, whose decisions may run the planner first.
+    pub env_steps: u64,
     /// The recurrent state before step 0: actor h, actor c, critic h, critic c,
     /// each `[B, H]`.
     pub initial_state: [Vec<f32>; 4],
@@ -84,6 +87,15 @@ impl TrajectoryChunk {
             .zip(&self.truncated)
             .map(|(a, b)| *a || *b)
             .collect()
+    }
+}
+
+/// How many actions the policy of an input kind chooses among: all A
+/// environment actions for the joint policy, E informs and report for DP+P.
+pub fn policy_actions(kind: InputKind, sim: &Sim) -> usize {
+    match kind {
+        InputKind::Joint => sim.actions().len(),
+        InputKind::DpP => sim.domain().num_entities() + 1,
     }
 }
 
@@ -139,7 +151,7 @@ impl RolloutWorker {
         let model = ActorCritic::new(
             config,
             batch.layout().dim,
-            batch.sim().actions().len(),
+            policy_actions(batch.layout().kind, batch.sim()),
             Device::Cpu,
         );
         let state = model.zero_state(num_envs);
@@ -188,7 +200,7 @@ impl RolloutWorker {
         let model = ActorCritic::new(
             config,
             batch.layout().dim,
-            batch.sim().actions().len(),
+            policy_actions(batch.layout().kind, batch.sim()),
             Device::Cpu,
         );
         let hidden = config.lstm_hidden;
@@ -235,6 +247,7 @@ impl RolloutWorker {
             truncated: Vec::with_capacity(n),
             truncation_values: vec![0.0; n],
             last_values: Vec::new(),
+            env_steps: 0,
             initial_state: self.state.to_vecs(),
             episodes: Vec::new(),
         };
@@ -261,9 +274,12 @@ impl RolloutWorker {
             chunk.episode_starts.extend_from_slice(&self.starts);
             chunk.actions.extend_from_slice(&actions);
             chunk.values.extend_from_slice(&values);
-            self.batch
-                .step(&actions)
-                .expect("sampled actions are below A");
+            match self.batch.layout().kind {
+                InputKind::Joint => self.batch.step(&actions),
+                InputKind::DpP => self.batch.step_dialog(&actions),
+            }
+            .expect("sampled actions are below the policy's action count");
+            chunk.env_steps += self.batch.last_env_steps();
             self.state = next;
             chunk.rewards.extend_from_slice(self.batch.rewards());
             chunk.terminated.extend_from_slice(self.batch.terminated());
@@ -369,5 +385,28 @@ mod tests {
                 assert_eq!(a1.truncation_values[i], 0.0);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod dpp_tests {
+    use super::*;
+
+    #[test]
+    fn dpp_chunks_count_macro_steps() {
+        let sim = Arc::new(Sim::paper());
+        let config = PolicyConfig {
+            lstm_hidden: 16,
+            mlp_hidden: 8,
+            ..PolicyConfig::default()
+        };
+        let weights = ActorCritic::new_seeded(&config, 75, 13, Device::Cpu, 3).to_flat();
+        let mut w = RolloutWorker::new(sim, InputKind::DpP, &config, 4, 30, 5);
+        w.set_weights(PolicyVersion(0), &weights).unwrap();
+        let c = w.collect();
+        assert_eq!(c.obs_dim, 75);
+        assert!(c.actions.iter().all(|a| *a <= 12));
+        // Informs about other rooms run the planner: more env steps than decisions.
+        assert!(c.env_steps > 120, "{}", c.env_steps);
     }
 }

@@ -16,7 +16,9 @@ use dialnav_common::eval::{ModelAgent, evaluate};
 use dialnav_common::input::InputKind;
 use dialnav_common::metrics::EvalReport;
 use dialnav_common::policy::{ActorCritic, FlatWeights};
-use dialnav_common::rollout::{PolicyVersion, RolloutWorker, TrajectoryChunk, WorkerSnapshot};
+use dialnav_common::rollout::{
+    PolicyVersion, RolloutWorker, TrajectoryChunk, WorkerSnapshot, policy_actions,
+};
 use dialnav_common::sim::Sim;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -294,13 +296,6 @@ pub fn run_local(
     out: &mut impl std::io::Write,
 ) -> Result<Summary, LearnerError> {
     let method = config.train.method;
-    if method == Method::DpP {
-        return Err(LearnerError::Option {
-            option: "--method",
-            message: "dp-p training is not available yet (the planner macro-step rollout is still to come); use joint"
-                .into(),
-        });
-    }
     let domain = Domain::from_toml_str(&opts.domain_toml, "domain")?;
     let sim = Arc::new(Sim::new(
         Arc::new(domain),
@@ -311,7 +306,7 @@ pub fn run_local(
     let kind = input_kind(method);
     let dim =
         dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim;
-    let num_actions = sim.actions().len();
+    let num_actions = policy_actions(kind, &sim);
     let seed = config.train.seed;
     let run_dir = &opts.run_dir;
     let last_dir = run_dir.join("last");
@@ -393,7 +388,7 @@ pub fn run_local(
             .map_err(LearnerError::Worker)?;
         let chunk = transport.next_chunk().map_err(LearnerError::Worker)?;
         let stats = learner.update(&chunk);
-        state.env_steps += (chunk.num_envs * chunk.n_steps) as u64;
+        state.env_steps += chunk.env_steps;
         state.updates = learner.version().0;
         let elapsed = session_start.elapsed().as_secs_f64();
         let sps = (state.env_steps - started_steps) as f64 / elapsed.max(1e-9);
@@ -511,7 +506,7 @@ pub fn load_policy(dir: &Path) -> Result<(RunConfig, Sim, ActorCritic), LearnerE
     let kind = input_kind(config.train.method);
     let dim =
         dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim;
-    let mut model = ActorCritic::new(&config.policy, dim, sim.actions().len(), Device::Cpu);
+    let mut model = ActorCritic::new(&config.policy, dim, policy_actions(kind, &sim), Device::Cpu);
     checkpoint::load_model(dir, &mut model)?;
     Ok((config, sim, model))
 }

@@ -395,3 +395,40 @@ fn stepping_a_finished_episode_panics() {
     s.step(&mut st, Action::Report);
     s.step(&mut st, Action::Stay);
 }
+
+#[test]
+fn dpp_decision_runs_the_planner_then_informs() {
+    use dialnav_common::batch::EnvBatch;
+    use dialnav_common::input::InputKind;
+    let d = Domain::paper();
+    let star = d
+        .houses
+        .iter()
+        .find(|h| h.adjacent[0] == vec![K, B])
+        .unwrap()
+        .name
+        .clone();
+    let config = EnvConfig {
+        houses: vec![star],
+        p_user_start_with_robot: 1.0,
+        ..certain()
+    };
+    let s = Arc::new(Sim::new(Arc::new(d), config, "test").unwrap());
+    let mut batch = EnvBatch::new(s.clone(), InputKind::DpP, 1, 3);
+    let bedroom_entity = s.domain().room_entities[B.index()].start as u32;
+    batch.step_dialog(&[bedroom_entity]).unwrap();
+    // guidance bedroom, goto bedroom (one hop in the star house), inform.
+    assert_eq!(batch.last_env_steps(), 3);
+    assert!((batch.rewards()[0] - 3.0 * STEP_COST).abs() < 1e-6);
+    assert_eq!(batch.state(0).robot_room(), B);
+    assert_eq!(batch.state(0).user_room(), B, "guided, the user came along");
+    // An inform about the robot's own room is one step; report ends the episode.
+    batch.step_dialog(&[bedroom_entity + 1]).unwrap();
+    assert_eq!(batch.last_env_steps(), 1);
+    batch.step_dialog(&[12]).unwrap();
+    assert_eq!(batch.last_env_steps(), 1);
+    assert!(batch.terminated()[0]);
+    assert_eq!(batch.finished().len(), 1);
+    assert_eq!(batch.finished()[0].1.length, 5);
+    assert!(batch.step_dialog(&[13]).is_err(), "E + 1 decisions only");
+}
