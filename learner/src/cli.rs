@@ -30,6 +30,9 @@ pub enum Command {
     Transcript(TranscriptArgs),
     /// Train a learned policy (RecurrentPPO) in single-process local mode.
     Local(LocalArgs),
+    /// Plot learning curves (evaluation success against env steps) of run
+    /// directories as SVG.
+    Plot(PlotArgs),
     /// Print the libtorch build this binary runs on, and check it loads.
     Info,
 }
@@ -171,4 +174,18 @@ pub struct LocalArgs {
     /// Domain file; default: the paper's domain.
     #[arg(long, value_name = "FILE")]
     pub domain: Option<PathBuf>,
+}
+
+/// `learner plot`.
+#[derive(Debug, Clone, Args)]
+pub struct PlotArgs {
+    /// Run directories (each with `evals.jsonl`).
+    #[arg(required = true, value_name = "RUN_DIR")]
+    pub runs: Vec<PathBuf>,
+    /// The SVG file to write.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// The chart's title.
+    #[arg(long, default_value = "Evaluation success rate")]
+    pub title: String,
 }

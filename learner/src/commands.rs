@@ -30,6 +30,11 @@ pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
         Command::Baselines(args) => baselines(&args, out),
         Command::Transcript(args) => transcript(&args, out),
         Command::Local(args) => local(&args, out).map(|_| ()),
+        Command::Plot(args) => {
+            crate::plot::plot(&args.runs, &args.out, &args.title)?;
+            writeln!(out, "wrote {}", args.out.display())?;
+            Ok(())
+        }
         Command::Info => info(out),
     }
 }

@@ -10,6 +10,7 @@
 //! - [`optim`]: Adam with saveable moments, gradient clipping;
 //! - [`ppo`]: RecurrentPPO's config, GAE and losses;
 //! - [`train`]: the RecurrentPPO update on trajectory chunks;
+//! - [`plot`]: learning curves as SVG;
 //! - [`report`]: tables, JSON and CSV of evaluation reports.
 
 pub mod checkpoint;
@@ -18,6 +19,7 @@ pub mod commands;
 pub mod config;
 pub mod local;
 pub mod optim;
+pub mod plot;
 pub mod ppo;
 pub mod report;
 pub mod train;
