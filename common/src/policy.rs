@@ -13,7 +13,7 @@
 //! threads as [`FlatWeights`].
 
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, Module};
+use tch::nn;
 
 use crate::sequence::{LstmParams, SequenceMethod, run_lstm, starts_from_tensor};
 use tch::{Device, Kind, Tensor};
@@ -129,8 +129,8 @@ impl Body {
         nn::LSTMState((z.shallow_clone(), z))
     }
 
-    fn mlp(&self, x: &Tensor) -> Tensor {
-        self.l2.forward(&self.l1.forward(x).tanh()).tanh()
+    fn mlp(&self, x: &Tensor, kind: Kind) -> Tensor {
+        linear(&linear(x, &self.l1, kind).tanh(), &self.l2, kind).tanh()
     }
 
     /// `x: [T, B, in]`, `starts: [T, B]` row-major, state `[1, B, H]` each;
@@ -142,16 +142,46 @@ impl Body {
         starts: &[bool],
         state: &nn::LSTMState,
         method: SequenceMethod,
+        kind: Kind,
     ) -> (Tensor, Option<nn::LSTMState>) {
+        let x = cast(x, kind);
         let z = if self.lstm_first {
-            x.shallow_clone()
+            x
         } else {
-            self.mlp(x)
+            self.mlp(&x, kind)
         };
-        let (out, last) = run_lstm(method, &self.lstm, &z, starts, &state.0.0, &state.0.1);
-        let out = if self.lstm_first { self.mlp(&out) } else { out };
-        (out, last.map(nn::LSTMState))
+        let params = self.lstm.each_ref().map(|p| cast(p, kind));
+        let (out, last) = run_lstm(
+            method,
+            &params,
+            &z,
+            starts,
+            &cast(&state.0.0, kind),
+            &cast(&state.0.1, kind),
+        );
+        let out = if self.lstm_first {
+            self.mlp(&out, kind)
+        } else {
+            out
+        };
+        let last =
+            last.map(|(h, c)| nn::LSTMState((h.to_kind(Kind::Float), c.to_kind(Kind::Float))));
+        (out, last)
     }
+}
+
+/// `t` in `kind` (a differentiable cast; none when already there).
+fn cast(t: &Tensor, kind: Kind) -> Tensor {
+    if t.kind() == kind {
+        t.shallow_clone()
+    } else {
+        t.to_kind(kind)
+    }
+}
+
+/// A linear layer computed in `kind` from its f32 master weights.
+fn linear(x: &Tensor, l: &nn::Linear, kind: Kind) -> Tensor {
+    x.linear(&cast(&l.ws, kind), l.bs.as_ref().map(|b| cast(b, kind)))
 }
 
 /// Per-environment recurrent state of actor and critic, `[1, B, H]` each.
@@ -238,6 +268,8 @@ pub struct ActorCritic {
     config: PolicyConfig,
     input_dim: i64,
     num_actions: i64,
+    /// The precision of the forward pass (weights stay f32).
+    compute_kind: Kind,
 }
 
 impl ActorCritic {
@@ -294,6 +326,7 @@ impl ActorCritic {
             config: config.clone(),
             input_dim: input,
             num_actions: actions,
+            compute_kind: Kind::Float,
         }
     }
 
@@ -315,6 +348,12 @@ impl ActorCritic {
     /// The input width.
     pub fn input_dim(&self) -> usize {
         self.input_dim as usize
+    }
+
+    /// Computes the forward pass in bfloat16 (`true`) or f32 (the default);
+    /// the weights, their gradients and the outputs stay f32.
+    pub fn set_bf16(&mut self, bf16: bool) {
+        self.compute_kind = if bf16 { Kind::BFloat16 } else { Kind::Float };
     }
 
     /// The number of actions.
@@ -359,9 +398,10 @@ impl ActorCritic {
         state: &RecurrentState,
         method: SequenceMethod,
     ) -> (SeqOutput, Option<RecurrentState>) {
-        let (a, actor_state) = self.actor.seq(obs, starts, &state.actor, method);
+        let kind = self.compute_kind;
+        let (a, actor_state) = self.actor.seq(obs, starts, &state.actor, method, kind);
         let (c, critic_state) = match &self.critic {
-            Some(body) => body.seq(obs, starts, &state.critic, method),
+            Some(body) => body.seq(obs, starts, &state.critic, method, kind),
             None => (
                 a.detach(),
                 actor_state
@@ -370,8 +410,10 @@ impl ActorCritic {
             ),
         };
         let out = SeqOutput {
-            logits: self.pi.forward(&a),
-            values: self.vf.forward(&c).squeeze_dim(-1),
+            logits: linear(&a, &self.pi, kind).to_kind(Kind::Float),
+            values: linear(&c, &self.vf, kind)
+                .to_kind(Kind::Float)
+                .squeeze_dim(-1),
         };
         let state = actor_state
             .zip(critic_state)
@@ -543,6 +585,29 @@ mod tests {
             let tail = seq.logits.narrow(0, 4, 2).select(1, 0);
             assert!(tail.allclose(&other.logits.select(1, 0), 1e-5, 1e-6, false));
         }
+    }
+
+    #[test]
+    fn bf16_forward_is_close_to_f32_and_trains_f32_weights() {
+        let mut m = model(&PolicyConfig::default());
+        let obs = Tensor::randn([8, 4, 79], (Kind::Float, Device::Cpu));
+        let starts: Vec<bool> = (0..32).map(|i| i < 4 || i % 7 == 0).collect();
+        let state = m.zero_state(4);
+        let (f32_out, _) = m.forward_with(&obs, &starts, &state, SequenceMethod::Bucketed);
+        m.set_bf16(true);
+        for method in [
+            SequenceMethod::StepLoop,
+            SequenceMethod::Packed,
+            SequenceMethod::Bucketed,
+        ] {
+            let (out, _) = m.forward_with(&obs, &starts, &state, method);
+            assert_eq!(out.logits.kind(), Kind::Float);
+            let err = f64::try_from((&out.values - &f32_out.values).abs().max()).unwrap();
+            assert!(err < 0.05, "{method:?}: bf16 values differ by {err}");
+            out.values.sum(Kind::Float).backward();
+        }
+        let g = m.var_store().variables()["critic.lstm.weight_hh_l0"].grad();
+        assert!(g.defined() && g.kind() == Kind::Float);
     }
 
     #[test]

@@ -149,7 +149,8 @@ pub fn run_lstm(
             let keep: Vec<f32> = starts.iter().map(|&s| if s { 0.0 } else { 1.0 }).collect();
             let keep = Tensor::from_slice(&keep)
                 .view([t_len, b])
-                .to_device(z.device());
+                .to_device(z.device())
+                .to_kind(z.kind());
             let (mut h, mut c) = (h0.shallow_clone(), c0.shallow_clone());
             let mut outs = Vec::with_capacity(t_len as usize);
             for t in 0..t_len {

@@ -43,19 +43,23 @@ fn update(c: &mut Criterion) {
     let episodes = chunk.episodes.len();
     let mut group = c.benchmark_group("ppo_update_32x128_10_epochs");
     group.sample_size(10);
-    for method in [
-        SequenceMethod::Bucketed,
-        SequenceMethod::Packed,
-        SequenceMethod::Padded,
-        SequenceMethod::StepLoop,
-    ] {
+    let variants = [
+        (SequenceMethod::Bucketed, false),
+        (SequenceMethod::Bucketed, true),
+        (SequenceMethod::Packed, false),
+        (SequenceMethod::Padded, false),
+        (SequenceMethod::StepLoop, false),
+    ];
+    for (method, bf16) in variants {
         let ppo = PpoConfig {
             sequence: method,
+            bf16,
             ..base.clone()
         };
         let mut learner = Learner::new(&policy, &ppo, 79, 20, 0);
+        let precision = if bf16 { "bf16" } else { "f32" };
         group.bench_function(
-            format!("{method:?} ({episodes} episodes ended in the rollout)"),
+            format!("{method:?} {precision} ({episodes} episodes ended in the rollout)"),
             |b| b.iter(|| learner.update(&chunk)),
         );
     }

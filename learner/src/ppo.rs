@@ -44,6 +44,10 @@ pub struct PpoConfig {
     /// How training runs the LSTM over sequences with episode starts (all
     /// exact; `bucketed` measured fastest).
     pub sequence: SequenceMethod,
+    /// Compute the update's forward and backward passes in bfloat16 (the
+    /// weights, Adam and the losses stay f32). Measured 2.5× slower than f32
+    /// on the 2-core development CPU (`--bench update`), so off.
+    pub bf16: bool,
 }
 
 impl Default for PpoConfig {
@@ -64,6 +68,7 @@ impl Default for PpoConfig {
             normalize_advantage: true,
             torch_threads: 2,
             sequence: SequenceMethod::Bucketed,
+            bf16: false,
         }
     }
 }

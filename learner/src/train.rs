@@ -67,7 +67,8 @@ impl Learner {
         num_actions: usize,
         seed: u64,
     ) -> Learner {
-        let model = ActorCritic::new_seeded(policy, input_dim, num_actions, Device::Cpu, seed);
+        let mut model = ActorCritic::new_seeded(policy, input_dim, num_actions, Device::Cpu, seed);
+        model.set_bf16(ppo.bf16);
         let params = model.var_store().variables().into_iter().collect();
         Learner {
             opt: Adam::new(params, ppo.learning_rate, ppo.adam_eps),
