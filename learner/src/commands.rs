@@ -262,6 +262,21 @@ pub fn baselines(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), Learn
             r,
         ));
     }
+    for method in [Method::Joint, Method::DpP] {
+        let runs: Vec<&EvalReport> = labelled
+            .iter()
+            .map(|(_, r)| r)
+            .filter(|r| r.policy == method.name())
+            .collect();
+        if runs.len() >= 2 {
+            let name = format!(
+                "{} (mean ± SE across {} seeds)",
+                paper_name(PolicyKind::Learned(method)),
+                runs.len()
+            );
+            labelled.push((name, report::across_seeds(method.name(), &runs)));
+        }
+    }
     for &p in &RULE_POLICIES {
         tracing::info!(policy = p.name(), episodes = args.episodes, "evaluating");
         labelled.push((
