@@ -213,7 +213,8 @@ impl RecurrentState {
         }
     }
 
-    /// Environment `b`'s state as four flat vectors (actor h, c, critic h, c).
+    /// The whole batch's state as four flat `[B × H]` vectors (actor h, c,
+    /// critic h, c).
     pub fn to_vecs(&self) -> [Vec<f32>; 4] {
         let v = |t: &Tensor| {
             Vec::<f32>::try_from(t.flatten(0, -1).to_kind(Kind::Float)).expect("f32 state")

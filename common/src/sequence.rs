@@ -13,7 +13,7 @@
 //! - `Bucketed`: the segments grouped by length into buckets, each padded to
 //!   its longest and run in one fused call (little padding, few calls).
 //!
-//! All three return outputs `[T, B, H]` in the input's order and the state
+//! All four return outputs `[T, B, H]` in the input's order and the state
 //! after the last step.
 
 use serde::{Deserialize, Serialize};

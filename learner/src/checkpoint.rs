@@ -164,8 +164,28 @@ pub fn save(
         .map_err(io(parent))
 }
 
+/// The directory to read a checkpoint from: `dir`, or, when a crash
+/// interrupted a rotation after the old checkpoint moved aside and before
+/// the new one moved in, the previous one (`<dir>.prev`).
+pub fn resolve(dir: &Path) -> PathBuf {
+    if dir.join("model.safetensors").exists() {
+        return dir.to_path_buf();
+    }
+    let name = dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("checkpoint");
+    let prev = dir.with_file_name(format!("{name}.prev"));
+    if !dir.exists() && prev.join("model.safetensors").exists() {
+        tracing::warn!(checkpoint = %dir.display(), fallback = %prev.display(), "checkpoint missing; using the previous one");
+        return prev;
+    }
+    dir.to_path_buf()
+}
+
 /// The run config and domain text a checkpoint was trained with.
 pub fn read_config(dir: &Path) -> Result<(RunConfig, String), CheckpointError> {
+    let dir = &resolve(dir);
     let config_path = dir.join("config.toml");
     let text = fs::read_to_string(&config_path).map_err(io(&config_path))?;
     let config = RunConfig::from_toml_str(&text, &config_path.display().to_string())
@@ -177,6 +197,7 @@ pub fn read_config(dir: &Path) -> Result<(RunConfig, String), CheckpointError> {
 
 /// Loads the weights into `model`.
 pub fn load_model(dir: &Path, model: &mut ActorCritic) -> Result<(), CheckpointError> {
+    let dir = &resolve(dir);
     let path = dir.join("model.safetensors");
     if !path.exists() {
         return Err(invalid(&path, "missing: not a checkpoint directory"));
@@ -189,6 +210,7 @@ pub fn load_model(dir: &Path, model: &mut ActorCritic) -> Result<(), CheckpointE
 
 /// Loads Adam's moments and the run state.
 pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointError> {
+    let dir = &resolve(dir);
     let state_path = dir.join("state.json");
     let text = fs::read(&state_path).map_err(io(&state_path))?;
     let state: RunState =

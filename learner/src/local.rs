@@ -212,24 +212,50 @@ struct Log {
 }
 
 impl Log {
-    fn open(dir: &Path, name: &str) -> Result<Log, LearnerError> {
-        let open = |p: PathBuf| {
-            std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&p)
-                .map_err(|source| LearnerError::Write { path: p, source })
-        };
+    /// Opens `<name>.jsonl` and `<name>.csv` in `dir` for appending. A
+    /// resumed run passes the checkpoint's env steps: rows written after that
+    /// checkpoint (by the session that stopped) are dropped, so a resumed
+    /// run's logs read as a straight run's.
+    fn open(dir: &Path, name: &str, resumed_at: Option<u64>) -> Result<Log, LearnerError> {
+        let jsonl_path = dir.join(format!("{name}.jsonl"));
         let csv_path = dir.join(format!("{name}.csv"));
-        let header = !csv_path.exists()
-            || std::fs::metadata(&csv_path)
-                .map(|m| m.len() == 0)
-                .unwrap_or(true);
-        Ok(Log {
-            jsonl: open(dir.join(format!("{name}.jsonl")))?,
-            csv: open(csv_path)?,
-            header,
-        })
+        let err = |p: &Path| {
+            let p = p.to_path_buf();
+            move |source| LearnerError::Write { path: p, source }
+        };
+        let kept: Vec<serde_json::Value> = match resumed_at {
+            Some(limit) if jsonl_path.exists() => std::fs::read_to_string(&jsonl_path)
+                .map_err(err(&jsonl_path))?
+                .lines()
+                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                .filter(|v| v["env_steps"].as_u64().is_some_and(|n| n <= limit))
+                .collect(),
+            _ => Vec::new(),
+        };
+        let fresh = resumed_at.is_none() || !jsonl_path.exists();
+        let open = |p: &Path, truncate: bool| {
+            let mut o = std::fs::OpenOptions::new();
+            o.create(true);
+            if truncate {
+                o.write(true).truncate(true)
+            } else {
+                o.append(true)
+            };
+            o.open(p).map_err(err(p))
+        };
+        let truncate = !fresh;
+        let mut log = Log {
+            jsonl: open(&jsonl_path, truncate)?,
+            csv: open(&csv_path, truncate)?,
+            header: truncate
+                || std::fs::metadata(&csv_path)
+                    .map(|m| m.len() == 0)
+                    .unwrap_or(true),
+        };
+        for row in &kept {
+            log.write(row).map_err(err(&jsonl_path))?;
+        }
+        Ok(log)
     }
 
     fn write(&mut self, row: &impl Serialize) -> std::io::Result<()> {
@@ -361,8 +387,9 @@ pub fn run_local(
         }
     });
 
-    let mut updates_log = Log::open(run_dir, "updates")?;
-    let mut evals_log = Log::open(run_dir, "evals")?;
+    let resumed_at = opts.resume.then_some(state.env_steps);
+    let mut updates_log = Log::open(run_dir, "updates", resumed_at)?;
+    let mut evals_log = Log::open(run_dir, "evals", resumed_at)?;
     let total = config.train.total_steps;
     let progress = ProgressBar::new(total).with_style(
         ProgressStyle::with_template(

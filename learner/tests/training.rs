@@ -81,6 +81,13 @@ fn stop_and_resume_equals_a_straight_run() {
         weights(&straight.join("last")),
         weights(&resumed.join("last"))
     );
+    // A row written after the checkpoint (as by a session killed before its
+    // next checkpoint) is dropped on resume.
+    let mut log = std::fs::OpenOptions::new()
+        .append(true)
+        .open(resumed.join("updates.jsonl"))
+        .unwrap();
+    std::io::Write::write_all(&mut log, b"{\"env_steps\":2560}\n").unwrap();
     let summary = train(&config, &domain, &resumed, true);
     assert_eq!(summary.env_steps, 4096);
     assert_eq!(summary.updates, 8);
@@ -88,8 +95,50 @@ fn stop_and_resume_equals_a_straight_run() {
         weights(&straight.join("last")),
         weights(&resumed.join("last"))
     );
+    let steps = |d: &Path, file: &str| -> Vec<u64> {
+        std::fs::read_to_string(d.join(file))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["env_steps"]
+                    .as_u64()
+                    .unwrap()
+            })
+            .collect()
+    };
+    assert_eq!(
+        steps(&straight, "updates.jsonl"),
+        steps(&resumed, "updates.jsonl")
+    );
+    assert_eq!(
+        steps(&straight, "evals.jsonl"),
+        steps(&resumed, "evals.jsonl")
+    );
+    let csv_rows = |d: &Path| {
+        std::fs::read_to_string(d.join("updates.csv"))
+            .unwrap()
+            .lines()
+            .count()
+    };
+    assert_eq!(csv_rows(&straight), csv_rows(&resumed));
     // The previous checkpoint is kept beside the last one.
     assert!(resumed.join("last.prev/model.safetensors").exists());
+}
+
+#[test]
+fn a_checkpoint_interrupted_mid_rotation_falls_back_to_the_previous_one() {
+    let (mut config, domain) = easy();
+    config.train.total_steps = 1024;
+    config.train.eval_interval = 512;
+    config.train.eval_episodes = 5;
+    let dir = temp_dir("rotation");
+    train(&config, &domain, &dir, false);
+    // A crash between moving `last` aside and moving the new one in.
+    let prev = weights(&dir.join("last.prev"));
+    std::fs::remove_dir_all(dir.join("last")).unwrap();
+    assert_eq!(weights(&dir.join("last")), prev);
+    config.train.total_steps = 1536;
+    assert_eq!(train(&config, &domain, &dir, true).env_steps, 1536);
 }
 
 #[test]
