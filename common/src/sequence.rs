@@ -13,8 +13,8 @@
 //! - `Bucketed`: the segments grouped by length into buckets, each padded to
 //!   its longest and run in one fused call (little padding, few calls).
 //!
-//! All four return outputs `[T, B, H]` in the input's order and the state
-//! after the last step.
+//! All four return outputs `[T, B, H]` in the input's order; the step loop
+//! and the packed run also return the state after the last step.
 
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
