@@ -218,11 +218,6 @@ impl ModelAgent {
         }
     }
 
-    /// The wrapped model.
-    pub fn model(&self) -> &crate::policy::ActorCritic {
-        &self.model
-    }
-
     /// The model's choice for this observation.
     fn decide(&mut self, obs: &Observation, tracker: &Tracker) -> usize {
         use rand::RngExt;

@@ -194,25 +194,6 @@ pub struct RecurrentState {
 }
 
 impl RecurrentState {
-    /// A detached copy that shares no storage.
-    pub fn deep_clone(&self) -> RecurrentState {
-        let copy =
-            |s: &nn::LSTMState| nn::LSTMState((s.0.0.detach().copy(), s.0.1.detach().copy()));
-        RecurrentState {
-            actor: copy(&self.actor),
-            critic: copy(&self.critic),
-        }
-    }
-
-    /// Zeroes the state of the environments where `starts` is 1 (`[B]`).
-    pub fn reset_where(&mut self, starts: &Tensor) {
-        let keep = (starts.ones_like() - starts).view([1, -1, 1]);
-        for s in [&mut self.actor, &mut self.critic] {
-            s.0.0 = &s.0.0 * &keep;
-            s.0.1 = &s.0.1 * &keep;
-        }
-    }
-
     /// The whole batch's state as four flat `[B × H]` vectors (actor h, c,
     /// critic h, c).
     pub fn to_vecs(&self) -> [Vec<f32>; 4] {

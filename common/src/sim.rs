@@ -180,11 +180,6 @@ impl Sim {
         &self.domain
     }
 
-    /// The shared domain handle.
-    pub fn domain_arc(&self) -> &Arc<Domain> {
-        &self.domain
-    }
-
     /// The config.
     pub fn config(&self) -> &EnvConfig {
         &self.config

@@ -294,11 +294,18 @@ pub fn evaluate_model(
     EvalReport::from_episodes(name, &evaluate(sim, &mut agent, episodes, eval_set))
 }
 
-fn copy_model(model: &ActorCritic, sim: &Sim, method: Method) -> ActorCritic {
-    let kind = input_kind(method);
-    let dim =
-        dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim;
-    let mut copy = ActorCritic::new(model.config(), dim, model.num_actions(), Device::Cpu);
+/// The width of the input `kind` on `sim`.
+fn input_dim(kind: InputKind, sim: &Sim) -> usize {
+    dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim
+}
+
+fn copy_model(model: &ActorCritic) -> ActorCritic {
+    let mut copy = ActorCritic::new(
+        model.config(),
+        model.input_dim(),
+        model.num_actions(),
+        Device::Cpu,
+    );
     copy.load_flat(&model.to_flat()).expect("same architecture");
     copy
 }
@@ -330,8 +337,7 @@ pub fn run_local(
     )?);
     tch::set_num_threads(config.ppo.torch_threads);
     let kind = input_kind(method);
-    let dim =
-        dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim;
+    let dim = input_dim(kind, &sim);
     let num_actions = policy_actions(kind, &sim);
     let seed = config.train.seed;
     let run_dir = &opts.run_dir;
@@ -388,6 +394,16 @@ pub fn run_local(
     });
 
     let resumed_at = opts.resume.then_some(state.env_steps);
+    let save = |dir: &Path, learner: &Learner, state: &RunState| {
+        checkpoint::save(
+            dir,
+            learner.model(),
+            learner.optimizer(),
+            state,
+            config,
+            &opts.domain_toml,
+        )
+    };
     let mut updates_log = Log::open(run_dir, "updates", resumed_at)?;
     let mut evals_log = Log::open(run_dir, "evals", resumed_at)?;
     let total = config.train.total_steps;
@@ -445,7 +461,7 @@ pub fn run_local(
             let report = evaluate_model(
                 &sim,
                 method,
-                copy_model(learner.model(), &sim, method),
+                copy_model(learner.model()),
                 config.train.eval_episodes,
                 TRAINING_EVAL_SET,
                 method.name(),
@@ -477,24 +493,10 @@ pub fn run_local(
             state.learner_rng = learner.rng().clone();
             if state.best.is_none_or(|b| candidate.beats(&b)) {
                 state.best = Some(candidate);
-                checkpoint::save(
-                    &run_dir.join("best"),
-                    learner.model(),
-                    learner.optimizer(),
-                    &state,
-                    config,
-                    &opts.domain_toml,
-                )?;
+                save(&run_dir.join("best"), &learner, &state)?;
             }
             state.worker = transport.snapshot().map_err(LearnerError::Worker)?;
-            checkpoint::save(
-                &last_dir,
-                learner.model(),
-                learner.optimizer(),
-                &state,
-                config,
-                &opts.domain_toml,
-            )?;
+            save(&last_dir, &learner, &state)?;
             state.worker = None;
         }
     }
@@ -531,8 +533,7 @@ pub fn load_policy(dir: &Path) -> Result<(RunConfig, Sim, ActorCritic), LearnerE
         &dir.join("config.toml").display().to_string(),
     )?;
     let kind = input_kind(config.train.method);
-    let dim =
-        dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim;
+    let dim = input_dim(kind, &sim);
     let mut model = ActorCritic::new(&config.policy, dim, policy_actions(kind, &sim), Device::Cpu);
     checkpoint::load_model(dir, &mut model)?;
     Ok((config, sim, model))
