@@ -37,6 +37,32 @@ impl PolicyVersion {
     }
 }
 
+/// Which chunks an update may use, by how many versions older than the
+/// learner's policy they are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum StalenessPolicy {
+    /// Only chunks of the current version (reproducible with fixed seeds).
+    Sync,
+    /// Chunks at most `max_policy_lag` versions old; the PPO ratio is taken
+    /// against their behaviour log-probabilities.
+    Async {
+        /// Most versions a chunk may lag.
+        max_policy_lag: u32,
+    },
+}
+
+impl StalenessPolicy {
+    /// Whether a chunk of `chunk` may train the policy at `current`.
+    pub fn accepts(self, chunk: PolicyVersion, current: PolicyVersion) -> bool {
+        match self {
+            StalenessPolicy::Sync => chunk == current,
+            StalenessPolicy::Async { max_policy_lag } => {
+                chunk <= current && current.0 - chunk.0 <= u64::from(max_policy_lag)
+            }
+        }
+    }
+}
+
 /// `n_steps` steps of `num_envs` environments, time-major (`[T, B, …]`,
 /// index `t * B + b`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -80,6 +106,71 @@ pub struct TrajectoryChunk {
 }
 
 impl TrajectoryChunk {
+    /// Chunks of the same `n_steps` and `obs_dim` side by side along the
+    /// environment axis: each environment's sequence keeps its own initial
+    /// state and bootstrap value, so one update can train on chunks from
+    /// several workers. The result carries the oldest policy version.
+    ///
+    /// Panics on an empty list or mismatched `n_steps` / `obs_dim` (callers
+    /// validate chunks first).
+    pub fn concat_envs(chunks: Vec<TrajectoryChunk>) -> TrajectoryChunk {
+        assert!(!chunks.is_empty(), "concat_envs of no chunks");
+        if chunks.len() == 1 {
+            return chunks.into_iter().next().expect("one chunk");
+        }
+        let (t_len, dim) = (chunks[0].n_steps, chunks[0].obs_dim);
+        assert!(
+            chunks.iter().all(|c| c.n_steps == t_len && c.obs_dim == dim),
+            "concat_envs: chunks differ in n_steps or obs_dim"
+        );
+        let b: usize = chunks.iter().map(|c| c.num_envs).sum();
+        let n = t_len * b;
+        let mut out = TrajectoryChunk {
+            policy_version: chunks.iter().map(|c| c.policy_version).min().expect("chunks"),
+            num_envs: b,
+            n_steps: t_len,
+            obs_dim: dim,
+            obs: Vec::with_capacity(n * dim),
+            episode_starts: Vec::with_capacity(n),
+            actions: Vec::with_capacity(n),
+            log_probs: Vec::with_capacity(n),
+            values: Vec::with_capacity(n),
+            rewards: Vec::with_capacity(n),
+            terminated: Vec::with_capacity(n),
+            truncated: Vec::with_capacity(n),
+            truncation_values: Vec::with_capacity(n),
+            last_values: Vec::with_capacity(b),
+            env_steps: chunks.iter().map(|c| c.env_steps).sum(),
+            initial_state: Default::default(),
+            episodes: Vec::new(),
+        };
+        for t in 0..t_len {
+            for c in &chunks {
+                let rows = t * c.num_envs..(t + 1) * c.num_envs;
+                out.obs
+                    .extend_from_slice(&c.obs[rows.start * dim..rows.end * dim]);
+                out.episode_starts
+                    .extend_from_slice(&c.episode_starts[rows.clone()]);
+                out.actions.extend_from_slice(&c.actions[rows.clone()]);
+                out.log_probs.extend_from_slice(&c.log_probs[rows.clone()]);
+                out.values.extend_from_slice(&c.values[rows.clone()]);
+                out.rewards.extend_from_slice(&c.rewards[rows.clone()]);
+                out.terminated.extend_from_slice(&c.terminated[rows.clone()]);
+                out.truncated.extend_from_slice(&c.truncated[rows.clone()]);
+                out.truncation_values
+                    .extend_from_slice(&c.truncation_values[rows]);
+            }
+        }
+        for c in chunks {
+            out.last_values.extend_from_slice(&c.last_values);
+            for (dst, src) in out.initial_state.iter_mut().zip(&c.initial_state) {
+                dst.extend_from_slice(src);
+            }
+            out.episodes.extend(c.episodes);
+        }
+        out
+    }
+
     /// `[T, B]`: the episode ended on this step, either way.
     pub fn episode_ends(&self) -> Vec<bool> {
         self.terminated
@@ -323,6 +414,53 @@ fn bools(xs: &[bool]) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn staleness_policies_accept_by_lag() {
+        let v = PolicyVersion;
+        assert!(StalenessPolicy::Sync.accepts(v(4), v(4)));
+        assert!(!StalenessPolicy::Sync.accepts(v(3), v(4)));
+        let lag2 = StalenessPolicy::Async { max_policy_lag: 2 };
+        assert!(lag2.accepts(v(2), v(4)));
+        assert!(!lag2.accepts(v(1), v(4)));
+        assert!(!lag2.accepts(v(5), v(4)), "a future version is never accepted");
+    }
+
+    #[test]
+    fn concatenated_chunks_keep_every_environment_sequence() {
+        let sim = Arc::new(Sim::paper());
+        let config = PolicyConfig {
+            lstm_hidden: 8,
+            mlp_hidden: 8,
+            ..PolicyConfig::default()
+        };
+        let weights = ActorCritic::new_seeded(&config, 79, 20, Device::Cpu, 3).to_flat();
+        let collect = |envs: usize, seed: u64, v: u64| {
+            let mut w = RolloutWorker::new(sim.clone(), InputKind::Joint, &config, envs, 7, seed);
+            w.set_weights(PolicyVersion(v), &weights).unwrap();
+            let _ = w.collect();
+            w.collect()
+        };
+        let (a, b) = (collect(2, 1, 5), collect(3, 2, 4));
+        let c = TrajectoryChunk::concat_envs(vec![a.clone(), b.clone()]);
+        assert_eq!((c.num_envs, c.n_steps), (5, 7));
+        assert_eq!(c.policy_version, PolicyVersion(4), "the oldest version");
+        assert_eq!(c.env_steps, a.env_steps + b.env_steps);
+        for t in 0..7 {
+            for e in 0..5 {
+                let (src, se) = if e < 2 { (&a, e) } else { (&b, e - 2) };
+                let (i, j) = (t * 5 + e, t * src.num_envs + se);
+                assert_eq!(c.actions[i], src.actions[j]);
+                assert_eq!(c.rewards[i], src.rewards[j]);
+                assert_eq!(c.episode_starts[i], src.episode_starts[j]);
+                assert_eq!(c.obs[i * 79..(i + 1) * 79], src.obs[j * 79..(j + 1) * 79]);
+            }
+        }
+        assert_eq!(c.last_values[2..], b.last_values[..]);
+        assert_eq!(c.initial_state[1][2 * 8..], b.initial_state[1][..]);
+        assert_eq!(c.episodes.len(), a.episodes.len() + b.episodes.len());
+        assert_eq!(TrajectoryChunk::concat_envs(vec![a.clone()]), a);
+    }
 
     #[test]
     fn categorical_sampling_by_inverse_cdf() {

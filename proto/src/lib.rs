@@ -1,6 +1,127 @@
-//! dialnav-proto: the only wire boundary of dialnav.
+//! dialnav's wire boundary: the `dialnav.v1` gRPC contract (compiled from
+//! `dialnav/v1/dialnav.proto` by protox and tonic-prost-build), every
+//! conversion between wire and domain types, the shared-token check, and
+//! the Prometheus `/metrics` endpoint both binaries serve.
 //!
-//! The `dialnav.v1` gRPC contract (`Join`, `Weights`, `PushTrajectories`) and
-//! every conversion between wire and domain types arrive with the
-//! distributed-training issue; until then no crate talks over the network, and
-//! this crate holds no code.
+//! Nothing outside this crate builds or reads a wire message field by
+//! field: learner and actor call [`convert`], [`weights`] and
+//! [`trajectory`], which validate everything that arrives.
+
+pub mod auth;
+pub mod convert;
+pub mod metrics_http;
+pub mod trajectory;
+pub mod weights;
+
+/// The generated messages and gRPC stubs of `dialnav.v1`.
+#[allow(missing_docs, clippy::all, unused_qualifications)]
+pub mod pb {
+    tonic::include_proto!("dialnav.v1");
+}
+
+/// The wire contract's version; a join from another version is refused.
+pub const PROTO_VERSION: u32 = 1;
+
+/// Largest message either side decodes: a trajectory chunk of the paper's
+/// size is about 2 MiB, so 64 MiB leaves room for bigger batches while an
+/// oversized frame is still refused (`OUT_OF_RANGE`).
+pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+/// Size of one weights piece on the wire (weights never travel as one
+/// oversized message).
+pub const WEIGHTS_PIECE_BYTES: usize = 1024 * 1024;
+
+/// How a refused message maps onto gRPC.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WireCode {
+    /// Malformed: wrong shapes, non-finite numbers, unknown ids.
+    InvalidArgument,
+    /// A value outside its range (actions, counts, sizes).
+    OutOfRange,
+    /// The two sides cannot work together (versions, sizes, methods).
+    FailedPrecondition,
+}
+
+/// Why a chunk was refused, as a closed set (the label of the learner's
+/// rejected-chunks counter).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Rejection {
+    /// An array's length does not fit the chunk's shape.
+    Shape,
+    /// A NaN or infinity.
+    NonFinite,
+    /// A value out of range (an action index, a count).
+    OutOfRange,
+    /// A run id no join gave, or a stale learner incarnation.
+    UnknownRun,
+    /// A frame over the decoding limit, or one that does not decode.
+    Oversized,
+    /// A policy version the learner never published.
+    FutureVersion,
+}
+
+impl Rejection {
+    /// Every reason, for registering the counter's label values up front.
+    pub const ALL: [Rejection; 6] = [
+        Rejection::Shape,
+        Rejection::NonFinite,
+        Rejection::OutOfRange,
+        Rejection::UnknownRun,
+        Rejection::Oversized,
+        Rejection::FutureVersion,
+    ];
+
+    /// The label value.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Rejection::Shape => "shape",
+            Rejection::NonFinite => "non_finite",
+            Rejection::OutOfRange => "out_of_range",
+            Rejection::UnknownRun => "unknown_run",
+            Rejection::Oversized => "oversized",
+            Rejection::FutureVersion => "future_version",
+        }
+    }
+}
+
+/// A message refused at the wire boundary: which field, what is wrong.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct WireError {
+    /// The gRPC code it maps to.
+    pub code: WireCode,
+    /// Why, as a metric label.
+    pub reason: Rejection,
+    /// The field, as `Message.field` (with an index where one applies).
+    pub field: String,
+    /// What is wrong with it.
+    pub message: String,
+}
+
+impl WireError {
+    /// A new error.
+    pub fn new(
+        code: WireCode,
+        reason: Rejection,
+        field: impl Into<String>,
+        message: impl Into<String>,
+    ) -> WireError {
+        WireError {
+            code,
+            reason,
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}
+
+impl From<WireError> for tonic::Status {
+    fn from(e: WireError) -> tonic::Status {
+        let message = e.to_string();
+        match e.code {
+            WireCode::InvalidArgument => tonic::Status::invalid_argument(message),
+            WireCode::OutOfRange => tonic::Status::out_of_range(message),
+            WireCode::FailedPrecondition => tonic::Status::failed_precondition(message),
+        }
+    }
+}

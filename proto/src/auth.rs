@@ -1,0 +1,149 @@
+//! Shared-token authentication: with a token, every call carries
+//! `authorization: Bearer <token>`, compared in constant time on the server.
+//! The token is never logged (its `Debug` is redacted).
+
+use std::path::Path;
+use std::sync::Arc;
+
+use subtle::ConstantTimeEq;
+use tonic::metadata::MetadataValue;
+use tonic::{Request, Status};
+
+/// A shared secret.
+#[derive(Clone)]
+pub struct BearerToken(Arc<str>);
+
+impl std::fmt::Debug for BearerToken {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("BearerToken(<redacted>)")
+    }
+}
+
+/// Why a token file was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum TokenError {
+    /// The file could not be read.
+    #[error("token file {file}: {source}")]
+    Read {
+        /// The file.
+        file: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// Empty, or not a valid header value.
+    #[error("token file {file}: {message}")]
+    Invalid {
+        /// The file.
+        file: String,
+        /// What is wrong.
+        message: &'static str,
+    },
+}
+
+impl BearerToken {
+    /// Reads a token file (surrounding whitespace trimmed).
+    pub fn from_file(path: &Path) -> Result<BearerToken, TokenError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| TokenError::Read {
+            file: file.clone(),
+            source,
+        })?;
+        BearerToken::new(text.trim()).map_err(|message| TokenError::Invalid { file, message })
+    }
+
+    /// A token from its text: non-empty visible ASCII.
+    pub fn new(text: &str) -> Result<BearerToken, &'static str> {
+        if text.is_empty() {
+            return Err("the token is empty");
+        }
+        if !text.bytes().all(|b| b.is_ascii_graphic()) {
+            return Err("the token must be visible ASCII without spaces");
+        }
+        Ok(BearerToken(text.into()))
+    }
+
+    fn header(&self) -> MetadataValue<tonic::metadata::Ascii> {
+        format!("Bearer {}", self.0)
+            .parse()
+            .expect("visible ASCII is a valid header value")
+    }
+}
+
+/// The server side: refuses a call without the right token
+/// (`UNAUTHENTICATED`); lets everything through when `expected` is `None`.
+pub fn require_bearer(
+    expected: Option<BearerToken>,
+) -> impl FnMut(Request<()>) -> Result<Request<()>, Status> + Clone {
+    move |req: Request<()>| {
+        let Some(expected) = &expected else {
+            return Ok(req);
+        };
+        let given = req
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
+        match given {
+            Some(g) if bool::from(g.as_bytes().ct_eq(expected.0.as_bytes())) => Ok(req),
+            Some(_) => Err(Status::unauthenticated("wrong bearer token")),
+            None => Err(Status::unauthenticated(
+                "missing `authorization: Bearer` token",
+            )),
+        }
+    }
+}
+
+/// The client side: adds the token to every call (nothing when `None`).
+pub fn attach_bearer(
+    token: Option<BearerToken>,
+) -> impl FnMut(Request<()>) -> Result<Request<()>, Status> + Clone {
+    let header = token.map(|t| t.header());
+    move |mut req: Request<()>| {
+        if let Some(h) = &header {
+            req.metadata_mut().insert("authorization", h.clone());
+        }
+        Ok(req)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn call(token: Option<&str>) -> Request<()> {
+        let mut req = Request::new(());
+        if let Some(t) = token {
+            req.metadata_mut()
+                .insert("authorization", format!("Bearer {t}").parse().unwrap());
+        }
+        req
+    }
+
+    #[test]
+    fn the_right_token_passes_and_others_are_unauthenticated() {
+        let mut check = require_bearer(Some(BearerToken::new("s3cret").unwrap()));
+        assert!(check(call(Some("s3cret"))).is_ok());
+        for bad in [None, Some("s3cre"), Some("s3cret!"), Some("other")] {
+            let e = check(call(bad)).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::Unauthenticated, "{bad:?}");
+            assert!(!e.message().contains("s3cret"));
+        }
+        let mut open = require_bearer(None);
+        assert!(open(call(None)).is_ok());
+    }
+
+    #[test]
+    fn attached_tokens_pass_the_check() {
+        let token = BearerToken::new("abc").unwrap();
+        let mut attach = attach_bearer(Some(token.clone()));
+        let mut check = require_bearer(Some(token));
+        assert!(check(attach(Request::new(())).unwrap()).is_ok());
+        assert_eq!(format!("{:?}", BearerToken::new("abc").unwrap()), "BearerToken(<redacted>)");
+    }
+
+    #[test]
+    fn empty_or_spaced_tokens_are_refused() {
+        assert!(BearerToken::new("").is_err());
+        assert!(BearerToken::new("a b").is_err());
+    }
+}
