@@ -1,8 +1,12 @@
 //! dialnav-actor: the `actor` command's library.
 //!
-//! Today it runs simulator batches locally and measures them (`actor
-//! bench`); streaming trajectories to a learner (`actor --connect`) arrives
-//! with the distributed-training issue.
+//! - [`connect`]: `actor --connect URL`, a stateless actor that joins a
+//!   learner, follows its weights and streams trajectory chunks to it;
+//! - [`metrics`]: the actor's Prometheus metrics;
+//! - [`bench`]: `actor bench`, simulator throughput on this core.
+
+pub mod connect;
+pub mod metrics;
 
 use std::sync::Arc;
 use std::time::Instant;

@@ -1,18 +1,50 @@
-//! `actor`: parses the command line and runs the subcommand; bad input
-//! exits 2.
+//! `actor`: parses the command line and runs the actor (`--connect`) or a
+//! subcommand; bad input exits 2, a learner's refusal 1. Logs go to stderr
+//! through tracing (`RUST_LOG` sets the level; default `info`).
 
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
+use std::time::Duration;
 
-use clap::{Parser, Subcommand};
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use dialnav_actor::connect::{ConnectOptions, run};
+use dialnav_actor::metrics::ActorMetrics;
 use dialnav_common::sim::Sim;
+use dialnav_proto::auth::BearerToken;
 
-/// Runs simulator batches for dialnav.
+/// Runs simulator batches for dialnav: with --connect, a stateless actor
+/// streaming trajectories to `learner serve`.
 #[derive(Debug, Parser)]
-#[command(name = "actor", version, about)]
+#[command(name = "actor", version, about, args_conflicts_with_subcommands = true)]
 struct Cli {
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
+    #[command(flatten)]
+    connect: ConnectArgs,
+}
+
+#[derive(Debug, Args)]
+struct ConnectArgs {
+    /// The learner's gRPC URL, e.g. http://learner:50051.
+    #[arg(long, value_name = "URL")]
+    connect: Option<String>,
+    /// Environments to run (default: the learner's ppo.num_envs).
+    #[arg(long)]
+    envs: Option<usize>,
+    /// Seed of the environments and sampling (default: the learner assigns one).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Address for Prometheus `/metrics` (none by default).
+    #[arg(long, value_name = "ADDR")]
+    metrics_listen: Option<String>,
+    /// File holding the learner's shared bearer token.
+    #[arg(long, value_name = "FILE")]
+    token_file: Option<PathBuf>,
+    /// A name for the learner's logs (default: host name and pid).
+    #[arg(long)]
+    id: Option<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -32,19 +64,119 @@ enum Command {
     },
 }
 
+/// Bad input: exit 2.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct Usage(String);
+
 fn main() -> ExitCode {
-    match Cli::parse().command {
-        Command::Bench { envs, steps, seed } => {
-            if envs == 0 || steps == 0 {
-                eprintln!("error: --envs and --steps must be at least 1");
-                return ExitCode::from(2);
-            }
-            let report = dialnav_actor::bench(Arc::new(Sim::paper()), envs, steps, seed);
-            println!(
-                "{}",
-                serde_json::to_string(&report).expect("reports serialize")
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
+    let result = match cli.command {
+        Some(Command::Bench { envs, steps, seed }) => bench(envs, steps, seed),
+        None => connect(cli.connect),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            let options = matches!(
+                e.downcast_ref::<dialnav_actor::connect::ActorError>(),
+                Some(dialnav_actor::connect::ActorError::Options(_))
             );
-            ExitCode::SUCCESS
+            if options || e.downcast_ref::<Usage>().is_some() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
         }
+    }
+}
+
+fn bench(envs: usize, steps: u64, seed: u64) -> anyhow::Result<()> {
+    if envs == 0 || steps == 0 {
+        return Err(Usage("--envs and --steps must be at least 1".into()).into());
+    }
+    let report = dialnav_actor::bench(Arc::new(Sim::paper()), envs, steps, seed);
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}
+
+fn connect(args: ConnectArgs) -> anyhow::Result<()> {
+    let Some(url) = args.connect else {
+        return Err(Usage("pass --connect URL (or a subcommand: see --help)".into()).into());
+    };
+    if args.envs == Some(0) {
+        return Err(Usage("--envs must be at least 1".into()).into());
+    }
+    let token = match &args.token_file {
+        Some(path) => {
+            Some(BearerToken::from_file(path).map_err(|e| Usage(format!("--token-file: {e}")))?)
+        }
+        None => None,
+    };
+    let actor_id = args.id.unwrap_or_else(|| {
+        let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "actor".into());
+        format!("{host}-{}", std::process::id())
+    });
+    let opts = ConnectOptions {
+        url,
+        envs: args.envs,
+        seed: args.seed,
+        token,
+        actor_id,
+        backoff_base: Duration::from_millis(200),
+        backoff_max: Duration::from_secs(10),
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    runtime.block_on(async move {
+        let metrics = Arc::new(ActorMetrics::new());
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let metrics_task = match &args.metrics_listen {
+            Some(addr) => {
+                let listener = tokio::net::TcpListener::bind(addr)
+                    .await
+                    .map_err(|e| Usage(format!("--metrics-listen {addr}: {e}")))?;
+                eprintln!("metrics on http://{}/metrics", listener.local_addr()?);
+                let mut rx = stop_rx.clone();
+                Some(tokio::spawn(dialnav_proto::metrics_http::serve_metrics(
+                    listener,
+                    metrics.registry.clone(),
+                    None,
+                    async move {
+                        let _ = rx.wait_for(|v| *v).await;
+                    },
+                )))
+            }
+            None => None,
+        };
+        let result = run(opts, metrics, stop_signal()).await;
+        stop_tx.send_replace(true);
+        if let Some(task) = metrics_task {
+            let _ = task.await;
+        }
+        result.map_err(anyhow::Error::from)
+    })
+}
+
+/// Completes at SIGTERM or Ctrl-C.
+async fn stop_signal() {
+    let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        Ok(t) => t,
+        Err(_) => return std::future::pending().await,
+    };
+    tokio::select! {
+        _ = term.recv() => {}
+        _ = tokio::signal::ctrl_c() => {}
     }
 }

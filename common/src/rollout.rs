@@ -120,13 +120,19 @@ impl TrajectoryChunk {
         }
         let (t_len, dim) = (chunks[0].n_steps, chunks[0].obs_dim);
         assert!(
-            chunks.iter().all(|c| c.n_steps == t_len && c.obs_dim == dim),
+            chunks
+                .iter()
+                .all(|c| c.n_steps == t_len && c.obs_dim == dim),
             "concat_envs: chunks differ in n_steps or obs_dim"
         );
         let b: usize = chunks.iter().map(|c| c.num_envs).sum();
         let n = t_len * b;
         let mut out = TrajectoryChunk {
-            policy_version: chunks.iter().map(|c| c.policy_version).min().expect("chunks"),
+            policy_version: chunks
+                .iter()
+                .map(|c| c.policy_version)
+                .min()
+                .expect("chunks"),
             num_envs: b,
             n_steps: t_len,
             obs_dim: dim,
@@ -155,7 +161,8 @@ impl TrajectoryChunk {
                 out.log_probs.extend_from_slice(&c.log_probs[rows.clone()]);
                 out.values.extend_from_slice(&c.values[rows.clone()]);
                 out.rewards.extend_from_slice(&c.rewards[rows.clone()]);
-                out.terminated.extend_from_slice(&c.terminated[rows.clone()]);
+                out.terminated
+                    .extend_from_slice(&c.terminated[rows.clone()]);
                 out.truncated.extend_from_slice(&c.truncated[rows.clone()]);
                 out.truncation_values
                     .extend_from_slice(&c.truncation_values[rows]);
@@ -423,7 +430,10 @@ mod tests {
         let lag2 = StalenessPolicy::Async { max_policy_lag: 2 };
         assert!(lag2.accepts(v(2), v(4)));
         assert!(!lag2.accepts(v(1), v(4)));
-        assert!(!lag2.accepts(v(5), v(4)), "a future version is never accepted");
+        assert!(
+            !lag2.accepts(v(5), v(4)),
+            "a future version is never accepted"
+        );
     }
 
     #[test]

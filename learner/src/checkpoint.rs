@@ -208,8 +208,8 @@ pub fn load_model(dir: &Path, model: &mut ActorCritic) -> Result<(), CheckpointE
         .map_err(|e| invalid(&path, e.to_string()))
 }
 
-/// Loads Adam's moments and the run state.
-pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointError> {
+/// The run state alone (counters, generators), without the optimiser.
+pub fn read_state(dir: &Path) -> Result<RunState, CheckpointError> {
     let dir = &resolve(dir);
     let state_path = dir.join("state.json");
     let text = fs::read(&state_path).map_err(io(&state_path))?;
@@ -221,6 +221,13 @@ pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointE
             format!("format {} (this build reads {FORMAT})", state.format),
         ));
     }
+    Ok(state)
+}
+
+/// Loads Adam's moments and the run state.
+pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointError> {
+    let state = read_state(dir)?;
+    let dir = &resolve(dir);
     let opt_path = dir.join("optimizer.safetensors");
     let tensors =
         Tensor::read_safetensors(&opt_path).map_err(|e| invalid(&opt_path, e.to_string()))?;

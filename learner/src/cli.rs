@@ -30,6 +30,9 @@ pub enum Command {
     Transcript(TranscriptArgs),
     /// Train a learned policy (RecurrentPPO) in single-process local mode.
     Local(LocalArgs),
+    /// Train behind gRPC: remote `actor --connect` processes run the
+    /// simulator and stream trajectories; weights are broadcast back.
+    Serve(ServeArgs),
     /// Plot learning curves (evaluation success against env steps) of run
     /// directories as SVG.
     Plot(PlotArgs),
@@ -174,6 +177,48 @@ pub struct LocalArgs {
     /// Domain file; default: the paper's domain.
     #[arg(long, value_name = "FILE")]
     pub domain: Option<PathBuf>,
+}
+
+/// How updates treat chunks of older policy versions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ModeName {
+    /// Only chunks of the current version (reproducible with fixed seeds).
+    Sync,
+    /// Chunks up to --max-policy-lag versions old.
+    Async,
+}
+
+/// `learner serve`.
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    #[allow(missing_docs)]
+    pub run: LocalArgs,
+    /// gRPC address to listen on.
+    #[arg(long, default_value = "0.0.0.0:50051", value_name = "ADDR")]
+    pub listen: String,
+    /// Address for Prometheus `/metrics` (none by default).
+    #[arg(long, value_name = "ADDR")]
+    pub metrics_listen: Option<String>,
+    /// Actors to wait for before the first update.
+    #[arg(long, default_value_t = 1)]
+    pub min_actors: usize,
+    /// File holding the shared bearer token every call must carry.
+    #[arg(long, value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
+    /// sync: updates use only the current version's chunks; async: chunks
+    /// up to --max-policy-lag versions old.
+    #[arg(long, value_enum, default_value_t = ModeName::Sync)]
+    pub mode: ModeName,
+    /// Async mode: most versions a chunk may lag the learner.
+    #[arg(long, default_value_t = 2)]
+    pub max_policy_lag: u32,
+    /// Chunks the queue between the service and the engine holds.
+    #[arg(long, default_value_t = 8)]
+    pub queue_chunks: usize,
+    /// Write RUN_DIR/last at least this often, in seconds (besides evaluations).
+    #[arg(long, default_value_t = 60.0)]
+    pub checkpoint_seconds: f64,
 }
 
 /// `learner plot`.

@@ -12,16 +12,20 @@ use dialnav_common::eval::{Agent, ModelAgent, RulePolicy, StepRecord, evaluate_r
 use dialnav_common::ids::{EntityId, HouseId};
 use dialnav_common::metrics::EvalReport;
 use dialnav_common::policy::ActorCritic;
+use dialnav_common::rollout::StalenessPolicy;
 use dialnav_common::seeds::eval_episode_seed;
 use dialnav_common::sim::Sim;
+use dialnav_proto::auth::BearerToken;
 
 use crate::LearnerError;
 use crate::cli::{
-    BaselinesArgs, Command, EnvArgs, EvalArgs, LocalArgs, PolicyKind, TranscriptArgs,
+    BaselinesArgs, Command, EnvArgs, EvalArgs, LocalArgs, ModeName, PolicyKind, ServeArgs,
+    TranscriptArgs,
 };
 use crate::config::{Method, RunConfig};
 use crate::local::{LocalOptions, Summary, evaluate_model, input_kind, load_policy, run_local};
 use crate::report;
+use crate::serve::{Listeners, ServeOptions};
 
 /// Runs one subcommand.
 pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
@@ -30,6 +34,7 @@ pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
         Command::Baselines(args) => baselines(&args, out),
         Command::Transcript(args) => transcript(&args, out),
         Command::Local(args) => local(&args, out).map(|_| ()),
+        Command::Serve(args) => serve(&args, out).map(|_| ()),
         Command::Plot(args) => {
             crate::plot::plot(&args.runs, &args.out, &args.title)?;
             writeln!(out, "wrote {}", args.out.display())?;
@@ -151,8 +156,103 @@ pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
 
 /// `learner local`: trains in local mode; prints progress and the summary.
 pub fn local(args: &LocalArgs, out: &mut impl Write) -> Result<Summary, LearnerError> {
+    let (config, opts) = resolve_run(args, "local")?;
+    run_local(&config, &opts, out)
+}
+
+/// `learner serve`: binds the listeners, prints their addresses, trains
+/// until the total steps or SIGTERM / Ctrl-C (then a final checkpoint).
+pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerError> {
+    let (config, opts) = resolve_run(&args.run, "serve")?;
+    let option = |option: &'static str, message: String| LearnerError::Option { option, message };
+    if args.queue_chunks == 0 {
+        return Err(option("--queue-chunks", "must be at least 1".into()));
+    }
+    if !(args.checkpoint_seconds.is_finite() && args.checkpoint_seconds > 0.0) {
+        return Err(option(
+            "--checkpoint-seconds",
+            "must be a positive number".into(),
+        ));
+    }
+    let token = match &args.token_file {
+        Some(path) => {
+            Some(BearerToken::from_file(path).map_err(|e| option("--token-file", e.to_string()))?)
+        }
+        None => None,
+    };
+    let options = ServeOptions {
+        token,
+        staleness: match args.mode {
+            ModeName::Sync => StalenessPolicy::Sync,
+            ModeName::Async => StalenessPolicy::Async {
+                max_policy_lag: args.max_policy_lag,
+            },
+        },
+        min_actors: args.min_actors,
+        queue_chunks: args.queue_chunks,
+        checkpoint_seconds: args.checkpoint_seconds,
+        ..ServeOptions::default()
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let bind = |option: &'static str, addr: String| async move {
+            tokio::net::TcpListener::bind(&addr)
+                .await
+                .map_err(|e| LearnerError::Option {
+                    option,
+                    message: format!("cannot listen on {addr}: {e}"),
+                })
+        };
+        let grpc = bind("--listen", args.listen.clone()).await?;
+        let metrics = match &args.metrics_listen {
+            Some(addr) => Some(bind("--metrics-listen", addr.clone()).await?),
+            None => None,
+        };
+        writeln!(out, "listening on {}", grpc.local_addr()?)?;
+        if let Some(m) = &metrics {
+            writeln!(out, "metrics on http://{}/metrics", m.local_addr()?)?;
+        }
+        out.flush()?;
+        crate::serve::serve(
+            Listeners { grpc, metrics },
+            config,
+            opts,
+            options,
+            stop_signal(),
+        )
+        .await
+    })
+}
+
+/// Completes at SIGTERM or Ctrl-C.
+async fn stop_signal() {
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("a SIGTERM handler");
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = tokio::signal::ctrl_c() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+/// The run a `local` or `serve` command line describes: a resumed run's own
+/// config and domain, or the given (default: the paper's) with overrides;
+/// the run directory defaults to `runs/<mode>-<method>-seed<S>`.
+pub fn resolve_run(
+    args: &LocalArgs,
+    mode: &str,
+) -> Result<(RunConfig, LocalOptions), LearnerError> {
     let default_dir = |method: Method, seed: u64| {
-        PathBuf::from(format!("runs/local-{}-seed{seed}", method.name()))
+        PathBuf::from(format!("runs/{mode}-{}-seed{seed}", method.name()))
     };
     let (mut config, domain_toml, run_dir) = if args.resume {
         let run_dir = args.run_dir.clone().unwrap_or_else(|| {
@@ -216,15 +316,14 @@ pub fn local(args: &LocalArgs, out: &mut impl Write) -> Result<Summary, LearnerE
         config.train.total_steps = n;
     }
     config.validate("command line")?;
-    run_local(
-        &config,
-        &LocalOptions {
+    Ok((
+        config,
+        LocalOptions {
             run_dir,
             resume: args.resume,
             domain_toml,
         },
-        out,
-    )
+    ))
 }
 
 /// Every rule-based policy.

@@ -5,6 +5,8 @@
 //! - [`cli`]: the command-line types (clap);
 //! - [`config`]: the run config (`[env]`, `[ppo]`, `[policy]`, `[train]`);
 //! - [`local`]: local-mode training, the transport interface, run directories;
+//! - [`serve`]: `learner serve`, the engine behind gRPC for remote actors;
+//! - [`metrics`]: the learner's Prometheus metrics;
 //! - [`checkpoint`]: atomic checkpoints that resume exactly;
 //! - [`commands`]: `eval`, `baselines`, `transcript`, `info`;
 //! - [`optim`]: Adam with saveable moments, gradient clipping;
@@ -18,10 +20,12 @@ pub mod cli;
 pub mod commands;
 pub mod config;
 pub mod local;
+pub mod metrics;
 pub mod optim;
 pub mod plot;
 pub mod ppo;
 pub mod report;
+pub mod serve;
 pub mod train;
 
 use std::path::PathBuf;

@@ -45,11 +45,53 @@ pub trait Transport {
         version: PolicyVersion,
         weights: Arc<FlatWeights>,
     ) -> Result<(), TransportError>;
-    /// The next rollout chunk.
-    fn next_chunk(&mut self) -> Result<TrajectoryChunk, TransportError>;
+    /// The next rollout batch for an update, or `None` when the run should
+    /// stop now (a shutdown request: the engine checkpoints and returns).
+    fn next_chunk(&mut self) -> Result<Option<TrajectoryChunk>, TransportError>;
     /// The workers' state, when the transport can give it (local mode), for
     /// an exact resume.
     fn snapshot(&mut self) -> Result<Option<WorkerSnapshot>, TransportError>;
+}
+
+/// What the engine reports as it goes (the distributed mode's Prometheus
+/// metrics); every method defaults to doing nothing.
+pub trait EngineObserver {
+    /// The run starts at `env_steps` and `version` (non-zero when resumed).
+    fn started(&self, _env_steps: u64, _version: PolicyVersion) {}
+    /// An update on `chunk` finished; the run is at `env_steps`.
+    fn updated(&self, _env_steps: u64, _chunk: &TrajectoryChunk, _stats: &UpdateStats, _sps: f64) {}
+    /// An evaluation finished.
+    fn evaluated(&self, _report: &EvalReport) {}
+    /// `RUN_DIR/last` was written.
+    fn checkpointed(&self) {}
+}
+
+/// Observes nothing (local mode).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoObserver;
+
+impl EngineObserver for NoObserver {}
+
+/// How the engine was started, for building its transport.
+#[derive(Debug)]
+pub struct EngineStart {
+    /// The run's simulator.
+    pub sim: Arc<Sim>,
+    /// The policy input.
+    pub kind: InputKind,
+    /// The workers' state saved in the checkpoint (local mode only).
+    pub worker: Option<WorkerSnapshot>,
+    /// The run continues from a checkpoint.
+    pub resumed: bool,
+}
+
+/// The engine's hooks besides the transport.
+pub struct EngineHooks<'a> {
+    /// Told of updates, evaluations and checkpoints.
+    pub observer: &'a dyn EngineObserver,
+    /// Also write `RUN_DIR/last` when this many seconds passed since the
+    /// last one (besides every evaluation); `None`: only at evaluations.
+    pub checkpoint_seconds: Option<f64>,
 }
 
 enum ToWorker {
@@ -132,9 +174,9 @@ impl Transport for LocalTransport {
         self.send(ToWorker::Weights(version, weights))
     }
 
-    fn next_chunk(&mut self) -> Result<TrajectoryChunk, TransportError> {
+    fn next_chunk(&mut self) -> Result<Option<TrajectoryChunk>, TransportError> {
         match self.recv()? {
-            FromWorker::Chunk(c) => Ok(*c),
+            FromWorker::Chunk(c) => Ok(Some(*c)),
             _ => Err(TransportError("expected a chunk".into())),
         }
     }
@@ -295,7 +337,7 @@ pub fn evaluate_model(
 }
 
 /// The width of the input `kind` on `sim`.
-fn input_dim(kind: InputKind, sim: &Sim) -> usize {
+pub fn input_dim(kind: InputKind, sim: &Sim) -> usize {
     dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim
 }
 
@@ -326,6 +368,42 @@ pub struct LocalOptions {
 pub fn run_local(
     config: &RunConfig,
     opts: &LocalOptions,
+    out: &mut impl std::io::Write,
+) -> Result<Summary, LearnerError> {
+    let (policy, ppo, seed) = (config.policy.clone(), config.ppo.clone(), config.train.seed);
+    let make = move |start: EngineStart| {
+        LocalTransport::spawn(move || {
+            tch::set_num_threads(ppo.torch_threads);
+            match start.worker {
+                Some(s) => RolloutWorker::restore(start.sim, &policy, s),
+                None => Ok(RolloutWorker::new(
+                    start.sim,
+                    start.kind,
+                    &policy,
+                    ppo.num_envs,
+                    ppo.n_steps,
+                    seed,
+                )),
+            }
+        })
+    };
+    let hooks = EngineHooks {
+        observer: &NoObserver,
+        checkpoint_seconds: None,
+    };
+    run_engine(config, opts, "local", make, &hooks, out)
+}
+
+/// The training engine both modes share: RecurrentPPO updates on the
+/// transport's batches until `config.train.total_steps` (or until the
+/// transport says stop), evaluations every `eval_interval`, best/last
+/// checkpoints, logs and `summary.json`. `mode` names the mode in output.
+pub fn run_engine<T: Transport>(
+    config: &RunConfig,
+    opts: &LocalOptions,
+    mode: &str,
+    make_transport: impl FnOnce(EngineStart) -> T,
+    hooks: &EngineHooks<'_>,
     out: &mut impl std::io::Write,
 ) -> Result<Summary, LearnerError> {
     let method = config.train.method;
@@ -376,22 +454,13 @@ pub fn run_local(
     std::fs::write(run_dir.join("config.toml"), config.to_toml())
         .map_err(write_err(&run_dir.join("config.toml")))?;
 
-    let worker_snapshot = state.worker.take();
-    let (sim_w, policy_w, ppo_w) = (sim.clone(), config.policy.clone(), config.ppo.clone());
-    let mut transport = LocalTransport::spawn(move || {
-        tch::set_num_threads(ppo_w.torch_threads);
-        match worker_snapshot {
-            Some(s) => RolloutWorker::restore(sim_w, &policy_w, s),
-            None => Ok(RolloutWorker::new(
-                sim_w,
-                kind,
-                &policy_w,
-                ppo_w.num_envs,
-                ppo_w.n_steps,
-                seed,
-            )),
-        }
+    let mut transport = make_transport(EngineStart {
+        sim: sim.clone(),
+        kind,
+        worker: state.worker.take(),
+        resumed: opts.resume,
     });
+    hooks.observer.started(state.env_steps, learner.version());
 
     let resumed_at = opts.resume.then_some(state.env_steps);
     let save = |dir: &Path, learner: &Learner, state: &RunState| {
@@ -417,7 +486,7 @@ pub fn run_local(
     progress.set_position(state.env_steps.min(total));
     writeln!(
         out,
-        "training {} in local mode; run directory {}",
+        "training {} in {mode} mode; run directory {}",
         method.name(),
         run_dir.display()
     )?;
@@ -425,11 +494,16 @@ pub fn run_local(
     let wall_before = state.wall_seconds;
     let started_steps = state.env_steps;
 
+    let mut last_checkpoint = Instant::now();
+    let mut stopped = false;
     while state.env_steps < total {
         transport
             .publish(learner.version(), Arc::new(learner.model().to_flat()))
             .map_err(LearnerError::Worker)?;
-        let chunk = transport.next_chunk().map_err(LearnerError::Worker)?;
+        let Some(chunk) = transport.next_chunk().map_err(LearnerError::Worker)? else {
+            stopped = true;
+            break;
+        };
         let stats = learner.update(&chunk);
         state.env_steps += chunk.env_steps;
         state.updates = learner.version().0;
@@ -452,6 +526,7 @@ pub fn run_local(
             "update"
         );
         progress.set_position(state.env_steps.min(total));
+        hooks.observer.updated(state.env_steps, &chunk, &stats, sps);
 
         let due = state.env_steps >= state.next_eval_at || state.env_steps >= total;
         if due {
@@ -491,14 +566,39 @@ pub fn run_local(
             state.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
             state.adam_steps = learner.optimizer().steps();
             state.learner_rng = learner.rng().clone();
+            state.worker = None;
+            hooks.observer.evaluated(&report);
             if state.best.is_none_or(|b| candidate.beats(&b)) {
                 state.best = Some(candidate);
                 save(&run_dir.join("best"), &learner, &state)?;
             }
+        }
+        let timely = hooks
+            .checkpoint_seconds
+            .is_some_and(|s| last_checkpoint.elapsed().as_secs_f64() >= s);
+        if due || timely {
+            state.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
+            state.adam_steps = learner.optimizer().steps();
+            state.learner_rng = learner.rng().clone();
             state.worker = transport.snapshot().map_err(LearnerError::Worker)?;
             save(&last_dir, &learner, &state)?;
             state.worker = None;
+            last_checkpoint = Instant::now();
+            hooks.observer.checkpointed();
         }
+    }
+    if stopped {
+        tracing::info!(
+            env_steps = state.env_steps,
+            "stop requested: final checkpoint"
+        );
+        state.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
+        state.adam_steps = learner.optimizer().steps();
+        state.learner_rng = learner.rng().clone();
+        state.worker = transport.snapshot().map_err(LearnerError::Worker)?;
+        save(&last_dir, &learner, &state)?;
+        state.worker = None;
+        hooks.observer.checkpointed();
     }
     progress.finish_and_clear();
     drop(transport);

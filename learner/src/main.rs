@@ -17,7 +17,7 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .init();
-    match dialnav_learner::commands::run(cli.command, &mut std::io::stdout().lock()) {
+    match dialnav_learner::commands::run(cli.command, &mut std::io::stdout()) {
         Ok(()) => ExitCode::SUCCESS,
         // A closed pipe (`learner ... | head`) is the reader's choice, not a failure.
         Err(LearnerError::Output(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => {

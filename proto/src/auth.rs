@@ -94,12 +94,23 @@ pub fn require_bearer(
 }
 
 /// The client side: adds the token to every call (nothing when `None`).
-pub fn attach_bearer(
-    token: Option<BearerToken>,
-) -> impl FnMut(Request<()>) -> Result<Request<()>, Status> + Clone {
-    let header = token.map(|t| t.header());
-    move |mut req: Request<()>| {
-        if let Some(h) = &header {
+#[derive(Clone, Default)]
+pub struct AttachBearer(Option<MetadataValue<tonic::metadata::Ascii>>);
+
+impl std::fmt::Debug for AttachBearer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("AttachBearer(<redacted>)")
+    }
+}
+
+/// An interceptor that sends `token` with every call.
+pub fn attach_bearer(token: Option<BearerToken>) -> AttachBearer {
+    AttachBearer(token.map(|t| t.header()))
+}
+
+impl tonic::service::Interceptor for AttachBearer {
+    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
+        if let Some(h) = &self.0 {
             req.metadata_mut().insert("authorization", h.clone());
         }
         Ok(req)
@@ -137,8 +148,12 @@ mod tests {
         let token = BearerToken::new("abc").unwrap();
         let mut attach = attach_bearer(Some(token.clone()));
         let mut check = require_bearer(Some(token));
-        assert!(check(attach(Request::new(())).unwrap()).is_ok());
-        assert_eq!(format!("{:?}", BearerToken::new("abc").unwrap()), "BearerToken(<redacted>)");
+        use tonic::service::Interceptor;
+        assert!(check(attach.call(Request::new(())).unwrap()).is_ok());
+        assert_eq!(
+            format!("{:?}", BearerToken::new("abc").unwrap()),
+            "BearerToken(<redacted>)"
+        );
     }
 
     #[test]

@@ -100,7 +100,10 @@ fn check_len<T>(field: &str, v: &[T], want: usize) -> Result<(), WireError> {
     if v.len() == want {
         return Ok(());
     }
-    Err(shape(field, format!("{} values, the shape needs {want}", v.len())))
+    Err(shape(
+        field,
+        format!("{} values, the shape needs {want}", v.len()),
+    ))
 }
 
 fn check_finite(field: &str, v: &[f32]) -> Result<(), WireError> {
@@ -193,7 +196,10 @@ pub fn trajectory_from_wire(
     {
         return Err(range(
             format!("actions[{i}]"),
-            format!("{}, the policy has {} actions", t.actions[i], spec.num_actions),
+            format!(
+                "{}, the policy has {} actions",
+                t.actions[i], spec.num_actions
+            ),
         ));
     }
     let most_steps = n as u64 * u64::from(spec.max_steps.max(1));
@@ -318,13 +324,19 @@ mod tests {
     #[test]
     fn every_malformed_field_is_named() {
         let e = refused(|t| t.obs.pop().map(drop).unwrap_or(()));
-        assert_eq!((e.field.as_str(), e.reason), ("Trajectory.obs", Rejection::Shape));
+        assert_eq!(
+            (e.field.as_str(), e.reason),
+            ("Trajectory.obs", Rejection::Shape)
+        );
         assert_eq!(e.code, WireCode::InvalidArgument);
         let e = refused(|t| t.rewards[2] = f32::NAN);
         assert_eq!(e.field, "Trajectory.rewards[2]");
         assert_eq!(e.reason, Rejection::NonFinite);
         let e = refused(|t| t.actions[1] = 4);
-        assert_eq!((e.field.as_str(), e.code), ("Trajectory.actions[1]", WireCode::OutOfRange));
+        assert_eq!(
+            (e.field.as_str(), e.code),
+            ("Trajectory.actions[1]", WireCode::OutOfRange)
+        );
         let e = refused(|t| t.num_envs = 9);
         assert_eq!(e.field, "Trajectory.num_envs");
         let e = refused(|t| t.n_steps = 3);
@@ -343,6 +355,10 @@ mod tests {
         assert_eq!(e.field, "Trajectory.last_values");
         let status: tonic::Status = refused(|t| t.terminated.push(true)).into();
         assert_eq!(status.code(), tonic::Code::InvalidArgument);
-        assert!(status.message().starts_with("Trajectory.terminated:"), "{}", status.message());
+        assert!(
+            status.message().starts_with("Trajectory.terminated:"),
+            "{}",
+            status.message()
+        );
     }
 }

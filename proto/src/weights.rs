@@ -118,7 +118,11 @@ impl WeightsAssembler {
         if self.buf.len() as u64 != head.total_bytes {
             return Err(bad(
                 "WeightsChunk.total_bytes",
-                format!("{} announced, {} received", head.total_bytes, self.buf.len()),
+                format!(
+                    "{} announced, {} received",
+                    head.total_bytes,
+                    self.buf.len()
+                ),
             ));
         }
         if crc32fast::hash(&self.buf) != head.crc32 {

@@ -1,0 +1,392 @@
+//! `actor --connect`: a stateless actor. Everything it runs comes from the
+//! learner's `Join`; it follows the weights stream, swaps weights only
+//! between chunks (a version is applied once all its pieces arrived and the
+//! checksum holds), collects chunks with batched inference (no autograd) and
+//! pushes them. Any failure ends the session: the actor joins again with a
+//! new run id after an exponential backoff with jitter, so a restarted
+//! learner (new incarnation) is met with fresh weights before more chunks.
+//! A refused handshake or token ends the actor with an error instead.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use dialnav_common::domain::Domain;
+use dialnav_common::input::{InputKind, InputLayout};
+use dialnav_common::policy::FlatWeights;
+use dialnav_common::rollout::{PolicyVersion, RolloutWorker, StalenessPolicy, policy_actions};
+use dialnav_common::sim::Sim;
+use dialnav_proto::auth::{AttachBearer, BearerToken, attach_bearer};
+use dialnav_proto::convert::{
+    env_config_from_wire, method_from_wire, method_to_wire, policy_config_from_wire,
+    staleness_from_wire,
+};
+use dialnav_proto::pb::{self, learner_client::LearnerClient};
+use dialnav_proto::trajectory::{ChunkIds, trajectory_to_wire};
+use dialnav_proto::weights::WeightsAssembler;
+use dialnav_proto::{MAX_MESSAGE_BYTES, PROTO_VERSION};
+use prost::Message;
+use rand::RngExt;
+use tokio::sync::watch;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Code, Request, Status};
+
+use crate::metrics::ActorMetrics;
+
+/// Deadline of a `Join`.
+const JOIN_DEADLINE: Duration = Duration::from_secs(10);
+/// Deadline of a `PushTrajectories` call (it waits while the learner's
+/// queue is full).
+const PUSH_DEADLINE: Duration = Duration::from_secs(300);
+
+/// What `actor --connect` was given.
+#[derive(Debug, Clone)]
+pub struct ConnectOptions {
+    /// The learner, e.g. `http://learner:50051`.
+    pub url: String,
+    /// Environments to run; `None`: the learner's `ppo.num_envs`.
+    pub envs: Option<usize>,
+    /// Seed of the environments and sampling; `None`: the learner assigns one.
+    pub seed: Option<u64>,
+    /// Bearer token to send.
+    pub token: Option<BearerToken>,
+    /// A name for the learner's logs.
+    pub actor_id: String,
+    /// First reconnect delay.
+    pub backoff_base: Duration,
+    /// Longest reconnect delay.
+    pub backoff_max: Duration,
+}
+
+/// Why the actor stopped instead of retrying.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    /// The learner refused the handshake or the token.
+    #[error("the learner refused: {0}")]
+    Refused(String),
+    /// The learner's run cannot be run here.
+    #[error("cannot run the learner's configuration: {0}")]
+    Incompatible(String),
+    /// The options are unusable.
+    #[error("{0}")]
+    Options(String),
+}
+
+enum Failure {
+    Retry(String),
+    Fatal(ActorError),
+}
+
+fn retry(what: &str) -> impl FnOnce(Status) -> Failure + '_ {
+    move |s| {
+        if matches!(s.code(), Code::Unauthenticated | Code::PermissionDenied) {
+            return Failure::Fatal(ActorError::Refused(format!("{what}: {}", s.message())));
+        }
+        Failure::Retry(format!("{what}: {:?}: {}", s.code(), s.message()))
+    }
+}
+
+/// The newest complete weights the stream delivered, or how it ended.
+#[derive(Debug, Clone)]
+enum Latest {
+    Nothing,
+    Weights(PolicyVersion, Arc<FlatWeights>),
+    Complete,
+    Ended(String),
+}
+
+/// Exponential backoff with jitter: the k-th delay is uniform in
+/// [½, 1] × min(max, base × 2^k).
+#[derive(Debug)]
+struct Backoff {
+    base: Duration,
+    max: Duration,
+    attempt: u32,
+}
+
+impl Backoff {
+    fn next(&mut self) -> Duration {
+        let cap = self
+            .base
+            .saturating_mul(1u32 << self.attempt.min(16))
+            .min(self.max);
+        self.attempt += 1;
+        cap.mul_f64(rand::rng().random_range(0.5..=1.0))
+    }
+}
+
+/// Runs sessions until the learner says the run is complete (`Ok`), a
+/// refusal (`Err`), or `shutdown`.
+pub async fn run(
+    opts: ConnectOptions,
+    metrics: Arc<ActorMetrics>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), ActorError> {
+    let endpoint = Endpoint::from_shared(opts.url.clone())
+        .map_err(|e| ActorError::Options(format!("--connect {}: {e}", opts.url)))?
+        .connect_timeout(Duration::from_secs(5))
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(10))
+        .keep_alive_while_idle(true)
+        .tcp_nodelay(true);
+    let mut backoff = Backoff {
+        base: opts.backoff_base,
+        max: opts.backoff_max,
+        attempt: 0,
+    };
+    tokio::pin!(shutdown);
+    loop {
+        let mut progressed = false;
+        let outcome = tokio::select! {
+            o = session(&endpoint, &opts, &metrics, &mut progressed) => o,
+            _ = &mut shutdown => {
+                tracing::info!("stop requested");
+                return Ok(());
+            }
+        };
+        metrics.connected.set(0);
+        match outcome {
+            Ok(()) => {
+                tracing::info!("the learner's run is complete");
+                return Ok(());
+            }
+            Err(Failure::Fatal(e)) => return Err(e),
+            Err(Failure::Retry(why)) => {
+                if progressed {
+                    backoff.attempt = 0;
+                }
+                let delay = backoff.next();
+                metrics.reconnects.inc();
+                tracing::warn!(%why, delay_ms = delay.as_millis() as u64, "session ended; reconnecting");
+                tokio::select! {
+                    _ = tokio::time::sleep(delay) => {}
+                    _ = &mut shutdown => return Ok(()),
+                }
+            }
+        }
+    }
+}
+
+/// Follows the weights stream, publishing each complete version.
+async fn follow_weights(
+    mut stream: tonic::Streaming<pb::WeightsChunk>,
+    incarnation: u64,
+    tx: watch::Sender<Latest>,
+) {
+    let mut asm = WeightsAssembler::default();
+    let end = loop {
+        let piece = match stream.message().await {
+            Ok(Some(p)) => p,
+            Ok(None) => break Latest::Ended("the learner ended the weights stream".into()),
+            Err(s) => {
+                break Latest::Ended(format!("weights stream: {:?}: {}", s.code(), s.message()));
+            }
+        };
+        if piece.run_complete {
+            break Latest::Complete;
+        }
+        if piece.incarnation != incarnation {
+            break Latest::Ended("the learner restarted (new incarnation)".into());
+        }
+        match asm.push(piece) {
+            Ok(Some((_, version, weights))) => {
+                tx.send_replace(Latest::Weights(version, Arc::new(weights)));
+            }
+            Ok(None) => {}
+            Err(e) => break Latest::Ended(format!("weights stream: {e}")),
+        }
+    };
+    tx.send_replace(end);
+}
+
+async fn session(
+    endpoint: &Endpoint,
+    opts: &ConnectOptions,
+    metrics: &ActorMetrics,
+    progressed: &mut bool,
+) -> Result<(), Failure> {
+    let channel: Channel = endpoint
+        .connect()
+        .await
+        .map_err(|e| Failure::Retry(format!("connect to {}: {e}", opts.url)))?;
+    let mut client = LearnerClient::with_interceptor(channel, attach_bearer(opts.token.clone()))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let run_id: u64 = rand::random();
+    let mut join = Request::new(pb::JoinRequest {
+        actor_id: opts.actor_id.clone(),
+        run_id,
+        proto_version: PROTO_VERSION,
+        methods: vec![
+            method_to_wire(InputKind::Joint) as i32,
+            method_to_wire(InputKind::DpP) as i32,
+        ],
+        num_envs: opts.envs.unwrap_or(0) as u32,
+        seed: opts.seed,
+        input_dim: 0,
+        num_actions: 0,
+    });
+    join.set_timeout(JOIN_DEADLINE);
+    let r = match client.join(join).await {
+        Ok(r) => r.into_inner(),
+        Err(s)
+            if matches!(
+                s.code(),
+                Code::FailedPrecondition | Code::InvalidArgument | Code::OutOfRange
+            ) =>
+        {
+            return Err(Failure::Fatal(ActorError::Refused(format!(
+                "Join: {}",
+                s.message()
+            ))));
+        }
+        Err(s) => return Err(retry("Join")(s)),
+    };
+    let incompatible = |m: String| Failure::Fatal(ActorError::Incompatible(m));
+    let kind = method_from_wire(r.method, "JoinResponse.method")
+        .map_err(|e| incompatible(e.to_string()))?;
+    let env = env_config_from_wire(
+        r.env
+            .as_ref()
+            .ok_or_else(|| incompatible("JoinResponse.env: missing".into()))?,
+    );
+    let policy = policy_config_from_wire(
+        r.policy
+            .as_ref()
+            .ok_or_else(|| incompatible("JoinResponse.policy: missing".into()))?,
+    )
+    .map_err(|e| incompatible(e.to_string()))?;
+    let staleness =
+        staleness_from_wire(r.mode, r.max_policy_lag).map_err(|e| incompatible(e.to_string()))?;
+    let domain = Domain::from_toml_str(&r.domain_toml, "JoinResponse.domain_toml")
+        .map_err(|e| incompatible(e.to_string()))?;
+    let sim = Sim::new(Arc::new(domain), env, "JoinResponse.env")
+        .map_err(|e| incompatible(e.to_string()))?;
+    let dim = InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim;
+    let actions = policy_actions(kind, &sim);
+    if dim != r.input_dim as usize || actions != r.num_actions as usize {
+        return Err(incompatible(format!(
+            "the learner's input/action sizes are {}/{}, this actor's simulator gives {dim}/{actions}",
+            r.input_dim, r.num_actions
+        )));
+    }
+    if r.num_envs == 0 || r.n_steps == 0 {
+        return Err(incompatible("JoinResponse.num_envs/n_steps: zero".into()));
+    }
+    tch::set_num_threads(r.torch_threads.max(1) as i32);
+    let mut worker = Some(RolloutWorker::new(
+        Arc::new(sim),
+        kind,
+        &policy,
+        r.num_envs as usize,
+        r.n_steps as usize,
+        r.seed,
+    ));
+    tracing::info!(
+        run_id,
+        incarnation = r.incarnation,
+        num_envs = r.num_envs,
+        seed = r.seed,
+        "joined"
+    );
+    metrics.connected.set(1);
+
+    let stream = client
+        .weights(Request::new(pb::WeightsRequest { run_id }))
+        .await
+        .map_err(retry("Weights"))?
+        .into_inner();
+    let (tx, mut latest) = watch::channel(Latest::Nothing);
+    let follower = tokio::spawn(follow_weights(stream, r.incarnation, tx));
+    let ids = ChunkIds {
+        run_id,
+        incarnation: r.incarnation,
+    };
+    let result = collect_and_push(
+        &mut client,
+        &mut latest,
+        &mut worker,
+        staleness,
+        ids,
+        metrics,
+        progressed,
+    )
+    .await;
+    follower.abort();
+    let _ = follower.await;
+    result
+}
+
+/// The learner's client, with the token attached to every call.
+type Client = LearnerClient<InterceptedService<Channel, AttachBearer>>;
+
+async fn collect_and_push(
+    client: &mut Client,
+    latest: &mut watch::Receiver<Latest>,
+    worker: &mut Option<RolloutWorker>,
+    staleness: StalenessPolicy,
+    ids: ChunkIds,
+    metrics: &ActorMetrics,
+    progressed: &mut bool,
+) -> Result<(), Failure> {
+    let mut applied: Option<PolicyVersion> = None;
+    let mut last_pushed: Option<PolicyVersion> = None;
+    let mut want_more = true;
+    loop {
+        // The newest complete version this chunk may use.
+        let (version, weights) = loop {
+            let current = latest.borrow_and_update().clone();
+            match current {
+                Latest::Complete => return Ok(()),
+                Latest::Ended(why) => return Err(Failure::Retry(why)),
+                Latest::Weights(v, w) => {
+                    let fresh = match (staleness, last_pushed) {
+                        (StalenessPolicy::Sync, Some(p)) if !want_more => v > p,
+                        _ => true,
+                    };
+                    if fresh {
+                        break (v, w);
+                    }
+                }
+                Latest::Nothing => {}
+            }
+            if latest.changed().await.is_err() {
+                return Err(Failure::Retry("the weights follower stopped".into()));
+            }
+        };
+        let mut w = worker.take().expect("the worker is back after each chunk");
+        if applied != Some(version) {
+            w.set_weights(version, &weights)
+                .map_err(|e| Failure::Fatal(ActorError::Incompatible(format!("weights: {e}"))))?;
+            applied = Some(version);
+            metrics.policy_version.set(version.0 as i64);
+        }
+        let (w, chunk, seconds) = tokio::task::spawn_blocking(move || {
+            let start = Instant::now();
+            let chunk = tch::no_grad(|| w.collect());
+            (w, chunk, start.elapsed().as_secs_f64())
+        })
+        .await
+        .map_err(|e| Failure::Retry(format!("rollout task: {e}")))?;
+        *worker = Some(w);
+        metrics.rollout_duration.observe(seconds);
+        metrics.env_steps.inc_by(chunk.env_steps);
+        metrics.episodes.inc_by(chunk.episodes.len() as u64);
+        let msg = trajectory_to_wire(&chunk, ids, seconds);
+        let bytes = msg.encoded_len() as u64;
+        let mut push = Request::new(tokio_stream::once(msg));
+        push.set_timeout(PUSH_DEADLINE);
+        let reply = client
+            .push_trajectories(push)
+            .await
+            .map_err(retry("PushTrajectories"))?
+            .into_inner();
+        metrics.sent_bytes.inc_by(bytes);
+        metrics.chunks_accepted.inc_by(reply.accepted);
+        metrics.chunks_stale.inc_by(reply.dropped_stale);
+        *progressed = true;
+        want_more = reply.want_more;
+        last_pushed = Some(chunk.policy_version);
+    }
+}

@@ -1,0 +1,305 @@
+//! The learner's Prometheus metrics: one struct, one field per metric (the
+//! closed set of names the README's table documents), registered in their
+//! own registry. The engine reports through [`EngineObserver`]; the gRPC
+//! service counts chunks, bytes, actors and rejections.
+
+use std::sync::Mutex;
+use std::time::Instant;
+
+use dialnav_common::metrics::EvalReport;
+use dialnav_common::rollout::{PolicyVersion, TrajectoryChunk};
+use dialnav_proto::Rejection;
+use prometheus::{
+    Gauge, Histogram, HistogramOpts, IntCounter, IntCounterVec, IntGauge, Opts, Registry,
+};
+
+use crate::local::EngineObserver;
+use crate::train::UpdateStats;
+
+/// Every learner metric.
+#[derive(Debug)]
+pub struct LearnerMetrics {
+    /// The registry `/metrics` serves.
+    pub registry: Registry,
+    /// Environment steps trained on (continues from the checkpoint on resume).
+    pub env_steps: IntCounter,
+    /// Episodes finished in trained-on chunks.
+    pub episodes: IntCounter,
+    /// PPO updates.
+    pub updates: IntCounter,
+    /// The current policy version.
+    pub policy_version: IntGauge,
+    /// Actors following the weights stream.
+    pub connected_actors: IntGauge,
+    /// Last evaluation's success rate.
+    pub eval_success_rate: Gauge,
+    /// Last evaluation's mean episode length.
+    pub eval_episode_length: Gauge,
+    /// Last evaluation's proximity rate.
+    pub eval_proximity_rate: Gauge,
+    /// Training env steps per second of this session.
+    pub env_steps_per_second: Gauge,
+    /// Seconds per PPO update.
+    pub update_duration: Histogram,
+    /// Seconds an actor took to collect a chunk.
+    pub rollout_duration: Histogram,
+    /// Versions an accepted chunk lags the learner.
+    pub policy_lag: Histogram,
+    /// Chunks dropped because their policy version was too old.
+    pub stale_chunks: IntCounter,
+    /// Chunks accepted for training.
+    pub accepted_chunks: IntCounter,
+    /// Chunks refused, by reason.
+    pub rejected_chunks: IntCounterVec,
+    /// Encoded trajectory bytes received.
+    pub received_bytes: IntCounter,
+    /// Last update's clipped surrogate loss.
+    pub policy_loss: Gauge,
+    /// Last update's value loss.
+    pub value_loss: Gauge,
+    /// Last update's policy entropy.
+    pub entropy: Gauge,
+    /// Last update's approximate KL.
+    pub approx_kl: Gauge,
+    /// Last update's clip fraction.
+    pub clip_fraction: Gauge,
+    /// Seconds since `RUN_DIR/last` was written (refreshed at each scrape).
+    pub seconds_since_checkpoint: Gauge,
+    last_checkpoint: Mutex<Instant>,
+}
+
+fn counter(r: &Registry, name: &str, help: &str) -> IntCounter {
+    let c = IntCounter::new(name, help).expect("valid metric");
+    r.register(Box::new(c.clone())).expect("unique metric");
+    c
+}
+
+fn gauge(r: &Registry, name: &str, help: &str) -> Gauge {
+    let g = Gauge::new(name, help).expect("valid metric");
+    r.register(Box::new(g.clone())).expect("unique metric");
+    g
+}
+
+fn int_gauge(r: &Registry, name: &str, help: &str) -> IntGauge {
+    let g = IntGauge::new(name, help).expect("valid metric");
+    r.register(Box::new(g.clone())).expect("unique metric");
+    g
+}
+
+fn histogram(r: &Registry, name: &str, help: &str, buckets: Vec<f64>) -> Histogram {
+    let h = Histogram::with_opts(HistogramOpts::new(name, help).buckets(buckets))
+        .expect("valid metric");
+    r.register(Box::new(h.clone())).expect("unique metric");
+    h
+}
+
+impl Default for LearnerMetrics {
+    fn default() -> Self {
+        LearnerMetrics::new()
+    }
+}
+
+impl LearnerMetrics {
+    /// Every metric, registered in a fresh registry.
+    pub fn new() -> LearnerMetrics {
+        let r = Registry::new();
+        let seconds = prometheus::exponential_buckets(0.01, 2.0, 14).expect("buckets");
+        let rejected = IntCounterVec::new(
+            Opts::new(
+                "dialnav_learner_rejected_chunks_total",
+                "Trajectory chunks refused, by reason.",
+            ),
+            &["reason"],
+        )
+        .expect("valid metric");
+        r.register(Box::new(rejected.clone()))
+            .expect("unique metric");
+        for reason in Rejection::ALL {
+            rejected.with_label_values(&[reason.as_str()]);
+        }
+        LearnerMetrics {
+            env_steps: counter(
+                &r,
+                "dialnav_learner_env_steps_total",
+                "Environment steps trained on.",
+            ),
+            episodes: counter(
+                &r,
+                "dialnav_learner_episodes_total",
+                "Episodes finished in trained-on chunks.",
+            ),
+            updates: counter(&r, "dialnav_learner_updates_total", "PPO updates."),
+            policy_version: int_gauge(
+                &r,
+                "dialnav_learner_policy_version",
+                "The current policy version.",
+            ),
+            connected_actors: int_gauge(
+                &r,
+                "dialnav_learner_connected_actors",
+                "Actors following the weights stream.",
+            ),
+            eval_success_rate: gauge(
+                &r,
+                "dialnav_learner_eval_success_rate",
+                "Success rate of the last evaluation.",
+            ),
+            eval_episode_length: gauge(
+                &r,
+                "dialnav_learner_eval_episode_length_steps",
+                "Mean episode length of the last evaluation.",
+            ),
+            eval_proximity_rate: gauge(
+                &r,
+                "dialnav_learner_eval_proximity_rate",
+                "Proximity rate of the last evaluation.",
+            ),
+            env_steps_per_second: gauge(
+                &r,
+                "dialnav_learner_env_steps_per_second",
+                "Training throughput of this session.",
+            ),
+            update_duration: histogram(
+                &r,
+                "dialnav_learner_update_duration_seconds",
+                "Seconds per PPO update.",
+                seconds.clone(),
+            ),
+            rollout_duration: histogram(
+                &r,
+                "dialnav_learner_rollout_duration_seconds",
+                "Seconds an actor took to collect an accepted chunk.",
+                seconds,
+            ),
+            policy_lag: histogram(
+                &r,
+                "dialnav_learner_policy_lag_versions",
+                "Versions an accepted chunk lags the learner's policy.",
+                vec![0.0, 1.0, 2.0, 4.0, 8.0, 16.0],
+            ),
+            stale_chunks: counter(
+                &r,
+                "dialnav_learner_stale_chunks_dropped_total",
+                "Chunks dropped because their policy version was too old.",
+            ),
+            accepted_chunks: counter(
+                &r,
+                "dialnav_learner_accepted_chunks_total",
+                "Chunks accepted for training.",
+            ),
+            rejected_chunks: rejected,
+            received_bytes: counter(
+                &r,
+                "dialnav_learner_received_bytes_total",
+                "Encoded trajectory bytes received.",
+            ),
+            policy_loss: gauge(
+                &r,
+                "dialnav_learner_policy_loss",
+                "Clipped surrogate loss of the last update.",
+            ),
+            value_loss: gauge(
+                &r,
+                "dialnav_learner_value_loss",
+                "Value loss of the last update.",
+            ),
+            entropy: gauge(
+                &r,
+                "dialnav_learner_entropy",
+                "Policy entropy of the last update.",
+            ),
+            approx_kl: gauge(
+                &r,
+                "dialnav_learner_approx_kl",
+                "Approximate KL of the last update.",
+            ),
+            clip_fraction: gauge(
+                &r,
+                "dialnav_learner_clip_fraction",
+                "Clip fraction of the last update.",
+            ),
+            seconds_since_checkpoint: gauge(
+                &r,
+                "dialnav_learner_seconds_since_checkpoint",
+                "Seconds since RUN_DIR/last was written.",
+            ),
+            last_checkpoint: Mutex::new(Instant::now()),
+            registry: r,
+        }
+    }
+
+    /// Counts a refused chunk.
+    pub fn rejected(&self, reason: Rejection) {
+        self.rejected_chunks
+            .with_label_values(&[reason.as_str()])
+            .inc();
+    }
+
+    /// Refreshes the gauges computed at scrape time.
+    pub fn before_scrape(&self) {
+        let since = self
+            .last_checkpoint
+            .lock()
+            .map(|t| t.elapsed().as_secs_f64())
+            .unwrap_or(0.0);
+        self.seconds_since_checkpoint.set(since);
+    }
+}
+
+impl EngineObserver for LearnerMetrics {
+    fn started(&self, env_steps: u64, version: PolicyVersion) {
+        // Idempotent: `serve` reports a resumed run's counters before it
+        // opens its ports, the engine again when it starts.
+        let now = self.env_steps.get();
+        self.env_steps.inc_by(env_steps.saturating_sub(now));
+        self.policy_version.set(version.0 as i64);
+    }
+
+    fn updated(&self, _env_steps: u64, chunk: &TrajectoryChunk, stats: &UpdateStats, sps: f64) {
+        self.env_steps.inc_by(chunk.env_steps);
+        self.episodes.inc_by(chunk.episodes.len() as u64);
+        self.updates.inc();
+        self.policy_version.set(stats.policy_version as i64);
+        self.env_steps_per_second.set(sps);
+        self.update_duration.observe(stats.update_seconds);
+        self.policy_loss.set(stats.policy_loss);
+        self.value_loss.set(stats.value_loss);
+        self.entropy.set(stats.entropy);
+        self.approx_kl.set(stats.approx_kl);
+        self.clip_fraction.set(stats.clip_fraction);
+    }
+
+    fn evaluated(&self, report: &EvalReport) {
+        self.eval_success_rate.set(report.success_rate);
+        self.eval_episode_length.set(report.episode_length);
+        self.eval_proximity_rate.set(report.proximity_rate);
+    }
+
+    fn checkpointed(&self) {
+        if let Ok(mut t) = self.last_checkpoint.lock() {
+            *t = Instant::now();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_follow_the_conventions_and_the_readme_documents_each() {
+        let m = LearnerMetrics::new();
+        let readme = include_str!("../../README.md");
+        for family in m.registry.gather() {
+            let name = family.name();
+            assert!(name.starts_with("dialnav_learner_"), "{name}");
+            if family.get_field_type() == prometheus::proto::MetricType::COUNTER {
+                assert!(name.ends_with("_total"), "counter {name} lacks _total");
+            }
+            assert!(
+                readme.contains(&format!("`{name}`")),
+                "README's metric table lacks {name}"
+            );
+        }
+    }
+}

@@ -1,0 +1,377 @@
+//! Distributed training end to end on loopback, with real processes:
+//! `learner serve` and `actor --connect` (built by `scripts/test` before the
+//! tests run). Every wait polls a condition (a metric, a file, an exit) up
+//! to a deadline; none sleeps for a fixed time and hopes.
+
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::{Receiver, channel};
+use std::time::{Duration, Instant};
+
+use dialnav_common::policy::FlatWeights;
+use dialnav_learner::local::load_policy;
+
+fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable");
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>");
+    let path = dir.join(name);
+    assert!(
+        path.exists(),
+        "{} is missing: build the binaries first (cargo build --workspace --bins; scripts/test does)",
+        path.display()
+    );
+    path
+}
+
+fn data(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../learner/tests/data")
+        .join(name)
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dialnav-dist-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// A child process, killed when dropped; its stdout lines arrive on a channel.
+struct Proc {
+    child: Child,
+    lines: Receiver<String>,
+}
+
+impl Proc {
+    fn spawn(program: &Path, args: &[String], log: &Path) -> Proc {
+        let mut child = Command::new(program)
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(log).expect("log file"))
+            .spawn()
+            .expect("spawn");
+        let stdout = child.stdout.take().expect("piped stdout");
+        let (tx, lines) = channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    return;
+                }
+            }
+        });
+        Proc { child, lines }
+    }
+
+    /// The first stdout line starting with `prefix`, within `timeout`.
+    fn line(&self, prefix: &str, timeout: Duration) -> String {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(l) if l.starts_with(prefix) => return l,
+                Ok(_) => {}
+                Err(e) => panic!("no line starting with {prefix:?}: {e}"),
+            }
+        }
+    }
+
+    fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([format!("-{sig}"), self.child.id().to_string()])
+            .status()
+            .expect("kill")
+            .success();
+        assert!(ok, "kill -{sig} failed");
+    }
+
+    /// Waits for the exit, up to `timeout`.
+    fn wait(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(s) = self.child.try_wait().expect("try_wait") {
+                return Some(s);
+            }
+            if Instant::now() > deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+struct Learner {
+    proc: Proc,
+    grpc: String,
+    metrics: String,
+}
+
+fn serve(run_dir: &Path, extra: &[&str], log: &Path) -> Learner {
+    let mut args: Vec<String> = [
+        "serve",
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--metrics-listen",
+        "127.0.0.1:0",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    if !extra.contains(&"--resume") {
+        // A resumed run keeps its own config and domain.
+        for (flag, file) in [("--config", "easy.toml"), ("--domain", "two_rooms.toml")] {
+            args.extend([flag.to_owned(), data(file).display().to_string()]);
+        }
+    }
+    if !extra.contains(&"--listen") {
+        args.extend(["--listen".into(), "127.0.0.1:0".into()]);
+    }
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let proc = Proc::spawn(&bin("learner"), &args, log);
+    let grpc =
+        proc.line("listening on ", Duration::from_secs(60))["listening on ".len()..].to_owned();
+    let metrics = proc.line("metrics on http://", Duration::from_secs(10))
+        ["metrics on http://".len()..]
+        .trim_end_matches("/metrics")
+        .to_owned();
+    Learner {
+        proc,
+        grpc: format!("http://{grpc}"),
+        metrics,
+    }
+}
+
+fn actor(url: &str, extra: &[&str], log: &Path) -> Proc {
+    let mut args = vec!["--connect".to_string(), url.to_string()];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    Proc::spawn(&bin("actor"), &args, log)
+}
+
+/// One scrape of `/metrics`, as `name{labels} -> value`; `None` when the
+/// endpoint does not answer. Panics on a line that is not the text format.
+fn scrape(addr: &str) -> Option<HashMap<String, f64>> {
+    let mut s = TcpStream::connect(addr).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    write!(s, "GET /metrics HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    let (head, body) = text.split_once("\r\n\r\n")?;
+    assert!(
+        head.starts_with("HTTP/1.0 200") || head.starts_with("HTTP/1.1 200"),
+        "{head}"
+    );
+    let mut out = HashMap::new();
+    for line in body
+        .lines()
+        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+    {
+        let (name, value) = line
+            .rsplit_once(' ')
+            .unwrap_or_else(|| panic!("bad line {line:?}"));
+        let value: f64 = value
+            .parse()
+            .unwrap_or_else(|_| panic!("bad value in {line:?}"));
+        out.insert(name.to_owned(), value);
+    }
+    Some(out)
+}
+
+fn metric(addr: &str, name: &str) -> Option<f64> {
+    scrape(addr)?.get(name).copied()
+}
+
+/// Polls `f` until it gives `Some`, up to `timeout`.
+fn wait_for<T>(timeout: Duration, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn weights(checkpoint: &Path) -> FlatWeights {
+    load_policy(checkpoint)
+        .expect("checkpoint loads")
+        .2
+        .to_flat()
+}
+
+fn checkpoint_steps(run_dir: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(run_dir.join("last/state.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v["env_steps"].as_u64()
+}
+
+#[test]
+fn serve_with_one_actor_in_sync_mode_equals_local_mode() {
+    // 6 updates of 16 envs × 32 steps.
+    let steps = "3072";
+    let local_dir = temp_dir("parity-local");
+    let status = Command::new(bin("learner"))
+        .args(["local", "--config"])
+        .arg(data("easy.toml"))
+        .arg("--domain")
+        .arg(data("two_rooms.toml"))
+        .args(["--total-steps", steps, "--seed", "5", "--run-dir"])
+        .arg(&local_dir)
+        .stdout(Stdio::null())
+        .status()
+        .expect("learner local");
+    assert!(status.success());
+
+    let serve_dir = temp_dir("parity-serve");
+    let mut learner = serve(
+        &serve_dir,
+        &["--total-steps", steps, "--seed", "5"],
+        &temp_dir("parity-serve.log"),
+    );
+    let mut a = actor(&learner.grpc, &[], &temp_dir("parity-actor.log"));
+    let summary = learner.proc.line("{", Duration::from_secs(120));
+    assert!(summary.contains("\"env_steps\":3072"), "{summary}");
+    assert!(
+        learner
+            .proc
+            .wait(Duration::from_secs(20))
+            .is_some_and(|s| s.success())
+    );
+    assert!(
+        a.wait(Duration::from_secs(20)).is_some_and(|s| s.success()),
+        "the actor exits 0 once the run is complete"
+    );
+    assert_eq!(
+        weights(&local_dir.join("last")),
+        weights(&serve_dir.join("last")),
+        "local mode and serve + one actor (sync, same seeds) give the same weights"
+    );
+    let evals = |d: &Path| std::fs::read_to_string(d.join("evals.csv")).unwrap();
+    assert_eq!(evals(&local_dir), evals(&serve_dir));
+}
+
+#[test]
+fn two_actors_train_one_killed_does_not_stop_training_and_sigterm_ends_cooperatively() {
+    let dir = temp_dir("two");
+    let mut learner = serve(
+        &dir,
+        &["--total-steps", "100000000", "--min-actors", "2"],
+        &temp_dir("two-serve.log"),
+    );
+    let m = learner.metrics.clone();
+    let a = actor(&learner.grpc, &["--envs", "8"], &temp_dir("two-a.log"));
+    let _b = actor(&learner.grpc, &["--envs", "8"], &temp_dir("two-b.log"));
+    wait_for(Duration::from_secs(60), "two connected actors", || {
+        (metric(&m, "dialnav_learner_connected_actors")? == 2.0).then_some(())
+    });
+    let before = wait_for(Duration::from_secs(60), "a few updates", || {
+        let s = scrape(&m)?;
+        (s["dialnav_learner_updates_total"] >= 3.0).then_some(s)
+    });
+    for name in [
+        "dialnav_learner_env_steps_total",
+        "dialnav_learner_policy_version",
+        "dialnav_learner_episodes_total",
+        "dialnav_learner_accepted_chunks_total",
+        "dialnav_learner_received_bytes_total",
+        "dialnav_learner_update_duration_seconds_count",
+        "dialnav_learner_rejected_chunks_total{reason=\"shape\"}",
+    ] {
+        assert!(before.contains_key(name), "/metrics lacks {name}");
+    }
+    assert!(before["dialnav_learner_env_steps_total"] > 0.0);
+    assert!(before["dialnav_learner_received_bytes_total"] > 0.0);
+
+    a.signal("KILL");
+    wait_for(
+        Duration::from_secs(30),
+        "the killed actor to drop off",
+        || (metric(&m, "dialnav_learner_connected_actors")? == 1.0).then_some(()),
+    );
+    let at_kill = metric(&m, "dialnav_learner_updates_total").unwrap();
+    wait_for(
+        Duration::from_secs(60),
+        "updates with one actor left",
+        || (metric(&m, "dialnav_learner_updates_total")? >= at_kill + 3.0).then_some(()),
+    );
+
+    // SIGTERM with an actor's streams open: final checkpoint, exit in bounded time.
+    let steps = metric(&m, "dialnav_learner_env_steps_total").unwrap() as u64;
+    learner.proc.signal("TERM");
+    let status = learner.proc.wait(Duration::from_secs(30));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "exit after SIGTERM: {status:?}"
+    );
+    let saved = checkpoint_steps(&dir).expect("a final checkpoint");
+    assert!(
+        saved >= steps,
+        "final checkpoint at {saved} < {steps} seen before SIGTERM"
+    );
+}
+
+#[test]
+fn a_killed_learner_resumes_and_its_actors_reconnect_by_themselves() {
+    let dir = temp_dir("restart");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let listen = format!("127.0.0.1:{port}");
+    let common = [
+        "--total-steps",
+        "100000000",
+        "--checkpoint-seconds",
+        "1",
+        "--listen",
+        listen.as_str(),
+    ];
+    let first = serve(&dir, &common, &temp_dir("restart-1.log"));
+    let actor_log = temp_dir("restart-actor.log");
+    let mut a = actor(&first.grpc, &[], &actor_log);
+    let saved = wait_for(
+        Duration::from_secs(90),
+        "a checkpoint with progress",
+        || checkpoint_steps(&dir).filter(|s| *s >= 2048),
+    );
+    first.proc.signal("KILL");
+    drop(first);
+    let saved = checkpoint_steps(&dir).unwrap_or(saved);
+
+    let mut resume = common.to_vec();
+    resume.push("--resume");
+    let second = serve(&dir, &resume, &temp_dir("restart-2.log"));
+    let m = second.metrics.clone();
+    let resumed_at = wait_for(Duration::from_secs(30), "the resumed counter", || {
+        metric(&m, "dialnav_learner_env_steps_total")
+    });
+    assert!(
+        resumed_at >= saved as f64,
+        "env steps went back: {resumed_at} < checkpoint {saved}"
+    );
+    wait_for(
+        Duration::from_secs(90),
+        "training with the reconnected actor",
+        || (metric(&m, "dialnav_learner_env_steps_total")? > resumed_at).then_some(()),
+    );
+    assert!(
+        a.child.try_wait().unwrap().is_none(),
+        "the actor was never restarted"
+    );
+    let log = std::fs::read_to_string(&actor_log).unwrap();
+    assert!(log.contains("reconnecting"), "the actor reconnected: {log}");
+    drop(second);
+    let _ = a.wait(Duration::ZERO);
+}

@@ -1,0 +1,300 @@
+//! The learner's gRPC service in-process, on port 0: handshake mismatches,
+//! missing and wrong tokens, malformed, unknown and oversized chunks each
+//! get their status and a message naming the field; what was accepted
+//! before a refused chunk still trains, and the learner stays healthy.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use dialnav_common::domain::Domain;
+use dialnav_common::input::InputKind;
+use dialnav_common::rollout::{PolicyVersion, RolloutWorker};
+use dialnav_common::sim::Sim;
+use dialnav_learner::config::RunConfig;
+use dialnav_learner::local::LocalOptions;
+use dialnav_learner::serve::{Listeners, ServeOptions, serve};
+use dialnav_proto::PROTO_VERSION;
+use dialnav_proto::auth::{AttachBearer, BearerToken, attach_bearer};
+use dialnav_proto::convert::{env_config_from_wire, method_to_wire, policy_config_from_wire};
+use dialnav_proto::pb::{self, learner_client::LearnerClient};
+use dialnav_proto::trajectory::{ChunkIds, trajectory_to_wire};
+use dialnav_proto::weights::WeightsAssembler;
+use tonic::Code;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+
+type Client = LearnerClient<InterceptedService<Channel, AttachBearer>>;
+
+fn data(name: &str) -> String {
+    std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../learner/tests/data")
+            .join(name),
+    )
+    .unwrap()
+}
+
+struct Running {
+    url: String,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<
+        Result<dialnav_learner::local::Summary, dialnav_learner::LearnerError>,
+    >,
+}
+
+async fn start(token: Option<&str>, max_message_bytes: usize) -> Running {
+    let mut config: RunConfig = toml::from_str(&data("easy.toml")).unwrap();
+    config.train.total_steps = 100_000_000;
+    let dir = std::env::temp_dir().join(format!(
+        "dialnav-wire-{}-{}",
+        std::process::id(),
+        max_message_bytes
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("http://{}", listener.local_addr().unwrap());
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let options = ServeOptions {
+        token: token.map(|t| BearerToken::new(t).unwrap()),
+        min_actors: 0,
+        max_message_bytes,
+        ..ServeOptions::default()
+    };
+    let opts = LocalOptions {
+        run_dir: dir,
+        resume: false,
+        domain_toml: data("two_rooms.toml"),
+    };
+    let task = tokio::spawn(serve(
+        Listeners {
+            grpc: listener,
+            metrics: None,
+        },
+        config,
+        opts,
+        options,
+        async move {
+            let _ = stopped.await;
+        },
+    ));
+    Running {
+        url,
+        stop: Some(stop),
+        task,
+    }
+}
+
+async fn client(url: &str, token: Option<&str>) -> Client {
+    let channel = Channel::from_shared(url.to_owned())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    LearnerClient::with_interceptor(
+        channel,
+        attach_bearer(token.map(|t| BearerToken::new(t).unwrap())),
+    )
+    .max_encoding_message_size(256 * 1024 * 1024)
+}
+
+fn join_request(run_id: u64) -> pb::JoinRequest {
+    pb::JoinRequest {
+        actor_id: "test".into(),
+        run_id,
+        proto_version: PROTO_VERSION,
+        methods: vec![method_to_wire(InputKind::Joint) as i32],
+        num_envs: 0,
+        seed: Some(1),
+        input_dim: 0,
+        num_actions: 0,
+    }
+}
+
+/// A valid chunk for the run `r` describes, acted by version 0's weights.
+async fn valid_chunk(c: &mut Client, r: &pb::JoinResponse, run_id: u64) -> pb::Trajectory {
+    let mut stream = c
+        .weights(pb::WeightsRequest { run_id })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut asm = WeightsAssembler::default();
+    let (version, weights) = loop {
+        let piece = stream.message().await.unwrap().expect("weights");
+        if let Some((_, v, w)) = asm.push(piece).unwrap() {
+            break (v, w);
+        }
+    };
+    assert_eq!(version, PolicyVersion(0));
+    let domain = Domain::from_toml_str(&r.domain_toml, "join").unwrap();
+    let sim = Sim::new(
+        Arc::new(domain),
+        env_config_from_wire(r.env.as_ref().unwrap()),
+        "join",
+    )
+    .unwrap();
+    let policy = policy_config_from_wire(r.policy.as_ref().unwrap()).unwrap();
+    let mut w = RolloutWorker::new(
+        Arc::new(sim),
+        InputKind::Joint,
+        &policy,
+        r.num_envs as usize,
+        r.n_steps as usize,
+        r.seed,
+    );
+    w.set_weights(version, &weights).unwrap();
+    let chunk = w.collect();
+    trajectory_to_wire(
+        &chunk,
+        ChunkIds {
+            run_id,
+            incarnation: r.incarnation,
+        },
+        0.1,
+    )
+}
+
+async fn push(c: &mut Client, chunks: Vec<pb::Trajectory>) -> Result<pb::PushReply, tonic::Status> {
+    c.push_trajectories(tokio_stream::iter(chunks))
+        .await
+        .map(|r| r.into_inner())
+}
+
+async fn healthy(url: &str) -> bool {
+    let channel = Channel::from_shared(url.to_owned())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let r = HealthClient::new(channel)
+        .check(HealthCheckRequest {
+            service: "dialnav.v1.Learner".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    r.status == ServingStatus::Serving as i32
+}
+
+fn expect(result: Result<impl std::fmt::Debug, tonic::Status>, code: Code, needle: &str) {
+    let status = result.expect_err("refused");
+    assert_eq!(status.code(), code, "{}", status.message());
+    assert!(
+        status.message().contains(needle),
+        "{:?} does not name {needle}",
+        status.message()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_is_lost() {
+    let mut running = start(Some("s3cret"), 4 * 1024 * 1024).await;
+    let url = running.url.clone();
+
+    for token in [None, Some("wrong")] {
+        let mut c = client(&url, token).await;
+        expect(
+            c.join(join_request(1)).await,
+            Code::Unauthenticated,
+            "token",
+        );
+    }
+    let mut c = client(&url, Some("s3cret")).await;
+    let mut bad = join_request(2);
+    bad.proto_version = PROTO_VERSION + 1;
+    expect(c.join(bad).await, Code::FailedPrecondition, "proto_version");
+    let mut bad = join_request(2);
+    bad.input_dim = 3;
+    expect(c.join(bad).await, Code::FailedPrecondition, "input_dim");
+    let mut bad = join_request(2);
+    bad.methods = vec![method_to_wire(InputKind::DpP) as i32];
+    expect(c.join(bad).await, Code::FailedPrecondition, "methods");
+    expect(
+        c.weights(pb::WeightsRequest { run_id: 12345 }).await,
+        Code::InvalidArgument,
+        "run_id",
+    );
+
+    let run_id = 77;
+    let r = c.join(join_request(run_id)).await.unwrap().into_inner();
+    assert_eq!((r.num_envs, r.n_steps), (16, 32));
+    let good = valid_chunk(&mut c, &r, run_id).await;
+
+    let mut wrong = good.clone();
+    wrong.obs.pop();
+    expect(
+        push(&mut c, vec![wrong]).await,
+        Code::InvalidArgument,
+        "Trajectory.obs",
+    );
+    let mut nan = good.clone();
+    nan.values[5] = f32::NAN;
+    expect(
+        push(&mut c, vec![nan]).await,
+        Code::InvalidArgument,
+        "Trajectory.values[5]",
+    );
+    let mut action = good.clone();
+    action.actions[0] = r.num_actions;
+    expect(
+        push(&mut c, vec![action]).await,
+        Code::OutOfRange,
+        "Trajectory.actions[0]",
+    );
+    let mut stranger = good.clone();
+    stranger.run_id = 999;
+    expect(
+        push(&mut c, vec![stranger]).await,
+        Code::InvalidArgument,
+        "run_id",
+    );
+    let mut huge = good.clone();
+    huge.obs = vec![0.0; 2 * 1024 * 1024];
+    expect(
+        push(&mut c, vec![huge]).await,
+        Code::OutOfRange,
+        "too large",
+    );
+
+    // A good chunk, then a bad one in the same call: the call fails, the
+    // good chunk still trains (16 envs: one whole batch, so an update).
+    let mut bad = good.clone();
+    bad.rewards[0] = f32::INFINITY;
+    expect(
+        push(&mut c, vec![good.clone(), bad]).await,
+        Code::InvalidArgument,
+        "rewards",
+    );
+    let mut stream = c
+        .weights(pb::WeightsRequest { run_id })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut asm = WeightsAssembler::default();
+    let newest = tokio::time::timeout(Duration::from_secs(60), async {
+        loop {
+            let piece = stream.message().await.unwrap().expect("weights");
+            if let Some((_, v, _)) = asm.push(piece).unwrap()
+                && v > PolicyVersion(0)
+            {
+                return v;
+            }
+        }
+    })
+    .await
+    .expect("an update on the accepted chunk");
+    assert_eq!(newest, PolicyVersion(1));
+    // A version-0 chunk is now stale in sync mode: dropped, not an error.
+    let reply = push(&mut c, vec![good]).await.unwrap();
+    assert_eq!((reply.accepted, reply.dropped_stale), (0, 1));
+    assert!(healthy(&url).await, "the learner keeps serving");
+
+    running.stop.take().unwrap().send(()).unwrap();
+    let summary = tokio::time::timeout(Duration::from_secs(30), running.task)
+        .await
+        .expect("stops in bounded time with streams open")
+        .unwrap()
+        .unwrap();
+    assert_eq!(summary.updates, 1);
+}
