@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use dialnav_common::eval::RulePolicy;
 
-use crate::config::Method;
+use crate::config::{Method, Preset};
 
 /// Learns and evaluates joint dialog-and-navigation policies on the paper's
 /// real-estate agent domain.
@@ -156,9 +156,14 @@ pub struct TranscriptArgs {
 /// `learner local`.
 #[derive(Debug, Clone, Args)]
 pub struct LocalArgs {
-    /// Run config TOML (`[env]`, `[ppo]`, `[policy]`, `[train]`); default: the paper's values.
-    #[arg(long, value_name = "FILE")]
+    /// Run config TOML (`[env]`, `[ppo]`, `[policy]`, `[train]`); keys it
+    /// leaves out take the paper's values.
+    #[arg(long, value_name = "FILE", conflicts_with = "preset")]
     pub config: Option<PathBuf>,
+    /// A named config instead of --config: `paper` (the default) or
+    /// `annealed` (the learning rate decays linearly to 0).
+    #[arg(long, value_enum)]
+    pub preset: Option<Preset>,
     /// The method to train (overrides `train.method`).
     #[arg(long, value_enum)]
     pub method: Option<Method>,

@@ -258,11 +258,11 @@ pub fn resolve_run(
         let run_dir = args.run_dir.clone().unwrap_or_else(|| {
             default_dir(args.method.unwrap_or(Method::Joint), args.seed.unwrap_or(0))
         });
-        if args.config.is_some() || args.domain.is_some() {
+        if args.config.is_some() || args.preset.is_some() || args.domain.is_some() {
             return Err(LearnerError::Option {
                 option: "--resume",
                 message:
-                    "a resumed run keeps its own config and domain; drop --config and --domain"
+                    "a resumed run keeps its own config and domain; drop --config, --preset and --domain"
                         .into(),
             });
         }
@@ -283,9 +283,10 @@ pub fn resolve_run(
         }
         (config, domain, run_dir)
     } else {
-        let mut config = match &args.config {
-            Some(path) => RunConfig::load(path)?,
-            None => RunConfig::default(),
+        let mut config = match (&args.config, args.preset) {
+            (Some(path), _) => RunConfig::load(path)?,
+            (None, Some(preset)) => preset.config(),
+            (None, None) => RunConfig::default(),
         };
         if let Some(m) = args.method {
             config.train.method = m;

@@ -58,6 +58,27 @@ impl Default for TrainConfig {
     }
 }
 
+/// A named starting point for a run config.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// The paper's hyperparameters (section VI-B), constant learning rate.
+    Paper,
+    /// The paper's hyperparameters with the learning rate annealed linearly
+    /// to 0 over `train.total_steps` (docs/RESULTS.md).
+    Annealed,
+}
+
+impl Preset {
+    /// The preset's run config.
+    pub fn config(self) -> RunConfig {
+        let mut c = RunConfig::default();
+        if self == Preset::Annealed {
+            c.ppo.lr_schedule = crate::ppo::LrSchedule::Linear;
+        }
+        c
+    }
+}
+
 /// Everything a run needs besides the domain.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

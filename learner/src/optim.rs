@@ -39,6 +39,16 @@ impl Adam {
         }
     }
 
+    /// Sets the learning rate of the following steps (schedules).
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.lr = lr;
+    }
+
+    /// The learning rate of the next step.
+    pub fn learning_rate(&self) -> f64 {
+        self.lr
+    }
+
     /// Steps taken so far.
     pub fn steps(&self) -> i64 {
         self.step

@@ -25,6 +25,8 @@ pub struct PpoConfig {
     pub gae_lambda: f64,
     /// Adam learning rate α (the paper: 0.002).
     pub learning_rate: f64,
+    /// How the learning rate moves over the run (the paper: constant).
+    pub lr_schedule: LrSchedule,
     /// PPO clip range ε (the paper: 0.1).
     pub clip_range: f64,
     /// Weight of the value loss (sb3: 0.5).
@@ -60,6 +62,7 @@ impl Default for PpoConfig {
             gamma: 0.99,
             gae_lambda: 0.95,
             learning_rate: 0.002,
+            lr_schedule: LrSchedule::Constant,
             clip_range: 0.1,
             vf_coef: 0.5,
             ent_coef: 0.0,
@@ -69,6 +72,28 @@ impl Default for PpoConfig {
             torch_threads: 2,
             sequence: SequenceMethod::Bucketed,
             bf16: false,
+        }
+    }
+}
+
+/// The learning rate over a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// `learning_rate` throughout (the paper, sb3's default).
+    Constant,
+    /// From `learning_rate` at the first update down to 0 at
+    /// `train.total_steps` (CleanRL's `anneal_lr`).
+    Linear,
+}
+
+/// The learning rate of the update that starts at `env_steps` of `total`.
+pub fn scheduled_learning_rate(base: f64, schedule: LrSchedule, env_steps: u64, total: u64) -> f64 {
+    match schedule {
+        LrSchedule::Constant => base,
+        LrSchedule::Linear => {
+            let left = 1.0 - env_steps as f64 / total.max(1) as f64;
+            base * left.clamp(0.0, 1.0)
         }
     }
 }
@@ -279,6 +304,19 @@ pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn linear_schedule_anneals_to_zero_at_the_total() {
+        let lr = |steps| scheduled_learning_rate(0.002, LrSchedule::Linear, steps, 1000);
+        assert_eq!(lr(0), 0.002);
+        assert!((lr(250) - 0.0015).abs() < 1e-12);
+        assert_eq!(lr(1000), 0.0);
+        assert_eq!(lr(2000), 0.0, "a run extended past its total stays at 0");
+        assert_eq!(
+            scheduled_learning_rate(0.002, LrSchedule::Constant, 900, 1000),
+            0.002
+        );
+    }
 
     fn t(xs: &[f32]) -> Tensor {
         Tensor::from_slice(xs)

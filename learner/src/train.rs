@@ -45,6 +45,8 @@ pub struct UpdateStats {
     pub grad_norm: f64,
     /// Seconds the update took.
     pub update_seconds: f64,
+    /// The learning rate the update used.
+    pub learning_rate: f64,
 }
 
 /// The learner's model, optimiser and counters.
@@ -206,6 +208,7 @@ impl Learner {
         }
         self.version = self.version.next();
         UpdateStats {
+            learning_rate: self.opt.learning_rate(),
             policy_version: self.version.0,
             policy_loss: sums[0] / count,
             value_loss: sums[1] / count,
