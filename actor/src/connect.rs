@@ -200,12 +200,18 @@ async fn follow_weights(
     tx.send_replace(end);
 }
 
-async fn session(
-    endpoint: &Endpoint,
-    opts: &ConnectOptions,
-    metrics: &ActorMetrics,
-    progressed: &mut bool,
-) -> Result<(), Failure> {
+/// A joined session: the client, the run id, the learner's answer and a
+/// worker built from it.
+struct Joined {
+    client: Client,
+    run_id: u64,
+    response: pb::JoinResponse,
+    staleness: StalenessPolicy,
+    worker: RolloutWorker,
+}
+
+/// Connects, joins and builds the worker the learner's answer describes.
+async fn join_learner(endpoint: &Endpoint, opts: &ConnectOptions) -> Result<Joined, Failure> {
     let channel: Channel = endpoint
         .connect()
         .await
@@ -275,14 +281,14 @@ async fn session(
         return Err(incompatible("JoinResponse.num_envs/n_steps: zero".into()));
     }
     tch::set_num_threads(r.torch_threads.max(1) as i32);
-    let mut worker = Some(RolloutWorker::new(
+    let worker = RolloutWorker::new(
         Arc::new(sim),
         kind,
         &policy,
         r.num_envs as usize,
         r.n_steps as usize,
         r.seed,
-    ));
+    );
     tracing::info!(
         run_id,
         incarnation = r.incarnation,
@@ -290,6 +296,29 @@ async fn session(
         seed = r.seed,
         "joined"
     );
+    Ok(Joined {
+        client,
+        run_id,
+        response: r,
+        staleness,
+        worker,
+    })
+}
+
+async fn session(
+    endpoint: &Endpoint,
+    opts: &ConnectOptions,
+    metrics: &ActorMetrics,
+    progressed: &mut bool,
+) -> Result<(), Failure> {
+    let Joined {
+        mut client,
+        run_id,
+        response: r,
+        staleness,
+        worker,
+    } = join_learner(endpoint, opts).await?;
+    let mut worker = Some(worker);
     metrics.connected.set(1);
 
     let stream = client
@@ -389,4 +418,117 @@ async fn collect_and_push(
         want_more = reply.want_more;
         last_pushed = Some(chunk.policy_version);
     }
+}
+
+/// What `actor bench-push` measured: the learner's ingest of one real chunk
+/// pushed over and over.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct PushBenchReport {
+    /// Concurrent push calls.
+    pub streams: usize,
+    /// Environments in the chunk.
+    pub num_envs: u32,
+    /// Environment steps in the chunk.
+    pub chunk_env_steps: u64,
+    /// Encoded size of the chunk.
+    pub chunk_bytes: u64,
+    /// Wire bytes per environment step (encoded trajectory only).
+    pub bytes_per_env_step: f64,
+    /// Seconds pushed.
+    pub seconds: f64,
+    /// Chunks the learner accepted.
+    pub chunks_accepted: u64,
+    /// Chunks the learner dropped as stale.
+    pub chunks_stale: u64,
+    /// Accepted environment steps per second.
+    pub env_steps_per_second: f64,
+}
+
+/// Joins, collects one chunk with the learner's weights, then pushes it on
+/// `streams` concurrent calls for `seconds` (run the learner with
+/// `--ingest-only --mode async` to measure its ingest capacity).
+pub async fn bench_push(
+    opts: ConnectOptions,
+    streams: usize,
+    seconds: f64,
+) -> Result<PushBenchReport, ActorError> {
+    let endpoint = Endpoint::from_shared(opts.url.clone())
+        .map_err(|e| ActorError::Options(format!("--connect {}: {e}", opts.url)))?;
+    let failed = |f: Failure| match f {
+        Failure::Fatal(e) => e,
+        Failure::Retry(m) => ActorError::Refused(m),
+    };
+    let Joined {
+        mut client,
+        run_id,
+        response: r,
+        mut worker,
+        ..
+    } = join_learner(&endpoint, &opts).await.map_err(failed)?;
+    let stream = client
+        .weights(Request::new(pb::WeightsRequest { run_id }))
+        .await
+        .map_err(|s| ActorError::Refused(s.message().to_owned()))?
+        .into_inner();
+    let (tx, mut latest) = watch::channel(Latest::Nothing);
+    let follower = tokio::spawn(follow_weights(stream, r.incarnation, tx));
+    let (version, weights) = loop {
+        if let Latest::Weights(v, w) = latest.borrow_and_update().clone() {
+            break (v, w);
+        }
+        if latest.changed().await.is_err() {
+            return Err(ActorError::Refused("no weights".into()));
+        }
+    };
+    follower.abort();
+    let _ = follower.await;
+    worker
+        .set_weights(version, &weights)
+        .map_err(ActorError::Incompatible)?;
+    let chunk = tch::no_grad(|| worker.collect());
+    let ids = ChunkIds {
+        run_id,
+        incarnation: r.incarnation,
+    };
+    let msg = trajectory_to_wire(&chunk, ids, 0.0);
+    let chunk_bytes = msg.encoded_len() as u64;
+    let deadline = Instant::now() + Duration::from_secs_f64(seconds);
+    let start = Instant::now();
+    let mut tasks = Vec::new();
+    for _ in 0..streams.max(1) {
+        let (mut client, msg) = (client.clone(), msg.clone());
+        tasks.push(tokio::spawn(async move {
+            let (mut accepted, mut stale) = (0u64, 0u64);
+            while Instant::now() < deadline {
+                let reply = client
+                    .push_trajectories(Request::new(tokio_stream::once(msg.clone())))
+                    .await?
+                    .into_inner();
+                accepted += reply.accepted;
+                stale += reply.dropped_stale;
+            }
+            Ok::<_, Status>((accepted, stale))
+        }));
+    }
+    let (mut accepted, mut stale) = (0, 0);
+    for t in tasks {
+        let (a, s) = t
+            .await
+            .map_err(|e| ActorError::Refused(e.to_string()))?
+            .map_err(|s| ActorError::Refused(format!("PushTrajectories: {}", s.message())))?;
+        accepted += a;
+        stale += s;
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    Ok(PushBenchReport {
+        streams: streams.max(1),
+        num_envs: r.num_envs,
+        chunk_env_steps: chunk.env_steps,
+        chunk_bytes,
+        bytes_per_env_step: chunk_bytes as f64 / chunk.env_steps as f64,
+        seconds,
+        chunks_accepted: accepted,
+        chunks_stale: stale,
+        env_steps_per_second: (accepted * chunk.env_steps) as f64 / seconds,
+    })
 }

@@ -62,6 +62,26 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Measure a learner's ingest: join, collect one chunk, push it over and
+    /// over and print one JSON object (run the learner with
+    /// `--ingest-only --mode async`).
+    BenchPush {
+        /// The learner's gRPC URL.
+        #[arg(long, value_name = "URL")]
+        connect: String,
+        /// Environments in the chunk (default: the learner's).
+        #[arg(long)]
+        envs: Option<usize>,
+        /// Concurrent push calls.
+        #[arg(long, default_value_t = 2)]
+        streams: usize,
+        /// Seconds to push for.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// File holding the learner's shared bearer token.
+        #[arg(long, value_name = "FILE")]
+        token_file: Option<PathBuf>,
+    },
 }
 
 /// Bad input: exit 2.
@@ -80,6 +100,13 @@ fn main() -> ExitCode {
         .init();
     let result = match cli.command {
         Some(Command::Bench { envs, steps, seed }) => bench(envs, steps, seed),
+        Some(Command::BenchPush {
+            connect,
+            envs,
+            streams,
+            seconds,
+            token_file,
+        }) => bench_push(connect, envs, streams, seconds, token_file),
         None => connect(cli.connect),
     };
     match result {
@@ -108,6 +135,52 @@ fn bench(envs: usize, steps: u64, seed: u64) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn token(path: Option<&PathBuf>) -> anyhow::Result<Option<BearerToken>> {
+    match path {
+        Some(path) => Ok(Some(
+            BearerToken::from_file(path).map_err(|e| Usage(format!("--token-file: {e}")))?,
+        )),
+        None => Ok(None),
+    }
+}
+
+fn options(url: String, envs: Option<usize>, token: Option<BearerToken>) -> ConnectOptions {
+    ConnectOptions {
+        url,
+        envs,
+        seed: None,
+        token,
+        actor_id: std::env::var("HOSTNAME").unwrap_or_else(|_| "actor".into())
+            + &format!("-{}", std::process::id()),
+        backoff_base: Duration::from_millis(200),
+        backoff_max: Duration::from_secs(10),
+    }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+fn bench_push(
+    url: String,
+    envs: Option<usize>,
+    streams: usize,
+    seconds: f64,
+    token_file: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    if envs == Some(0) || streams == 0 || !(seconds > 0.0) {
+        return Err(Usage("--envs, --streams and --seconds must be positive".into()).into());
+    }
+    let opts = options(url, envs, token(token_file.as_ref())?);
+    let report = runtime()?.block_on(dialnav_actor::connect::bench_push(opts, streams, seconds))?;
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}
+
 fn connect(args: ConnectArgs) -> anyhow::Result<()> {
     let Some(url) = args.connect else {
         return Err(Usage("pass --connect URL (or a subcommand: see --help)".into()).into());
@@ -115,30 +188,12 @@ fn connect(args: ConnectArgs) -> anyhow::Result<()> {
     if args.envs == Some(0) {
         return Err(Usage("--envs must be at least 1".into()).into());
     }
-    let token = match &args.token_file {
-        Some(path) => {
-            Some(BearerToken::from_file(path).map_err(|e| Usage(format!("--token-file: {e}")))?)
-        }
-        None => None,
-    };
-    let actor_id = args.id.unwrap_or_else(|| {
-        let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "actor".into());
-        format!("{host}-{}", std::process::id())
-    });
-    let opts = ConnectOptions {
-        url,
-        envs: args.envs,
-        seed: args.seed,
-        token,
-        actor_id,
-        backoff_base: Duration::from_millis(200),
-        backoff_max: Duration::from_secs(10),
-    };
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?;
+    let mut opts = options(url, args.envs, token(args.token_file.as_ref())?);
+    opts.seed = args.seed;
+    if let Some(id) = args.id {
+        opts.actor_id = id;
+    }
+    let runtime = runtime()?;
     runtime.block_on(async move {
         let metrics = Arc::new(ActorMetrics::new());
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);

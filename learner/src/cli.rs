@@ -224,6 +224,10 @@ pub struct ServeArgs {
     /// Write RUN_DIR/last at least this often, in seconds (besides evaluations).
     #[arg(long, default_value_t = 60.0)]
     pub checkpoint_seconds: f64,
+    /// Benchmark: accept and count chunks without training (the learner's
+    /// ingest capacity; pair with `--mode async` and `actor bench-push`).
+    #[arg(long)]
+    pub ingest_only: bool,
 }
 
 /// `learner plot`.

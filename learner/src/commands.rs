@@ -191,6 +191,7 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
         min_actors: args.min_actors,
         queue_chunks: args.queue_chunks,
         checkpoint_seconds: args.checkpoint_seconds,
+        ingest_only: args.ingest_only,
         ..ServeOptions::default()
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()

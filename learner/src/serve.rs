@@ -76,6 +76,9 @@ pub struct ServeOptions {
     pub shutdown_grace: Duration,
     /// Largest message decoded; a bigger frame is `OUT_OF_RANGE`.
     pub max_message_bytes: usize,
+    /// Benchmark: accept and count chunks, never update (the policy stays at
+    /// version 0); measures the learner's ingest capacity.
+    pub ingest_only: bool,
 }
 
 impl Default for ServeOptions {
@@ -88,6 +91,7 @@ impl Default for ServeOptions {
             checkpoint_seconds: 60.0,
             shutdown_grace: Duration::from_secs(5),
             max_message_bytes: MAX_MESSAGE_BYTES,
+            ingest_only: false,
         }
     }
 }
@@ -498,6 +502,47 @@ impl LearnerRpc for Service {
     }
 }
 
+/// The ingest benchmark: publishes version 0 once, then takes batches and
+/// counts them until `total_steps`, without training.
+fn ingest(mut t: GrpcTransport, opts: &LocalOptions) -> Result<Summary, LearnerError> {
+    let hub = t.hub.clone();
+    let c = &hub.config;
+    let model = dialnav_common::policy::ActorCritic::new_seeded(
+        &c.policy,
+        hub.spec.obs_dim,
+        hub.spec.num_actions,
+        tch::Device::Cpu,
+        c.train.seed,
+    );
+    t.publish(PolicyVersion(0), Arc::new(model.to_flat()))
+        .map_err(LearnerError::Worker)?;
+    let start = std::time::Instant::now();
+    let mut env_steps = 0;
+    while env_steps < c.train.total_steps {
+        let Some(batch) = t.next_chunk().map_err(LearnerError::Worker)? else {
+            break;
+        };
+        hub.intake().batch_envs = 0;
+        env_steps += batch.env_steps;
+        hub.metrics.env_steps.inc_by(batch.env_steps);
+    }
+    let wall_seconds = start.elapsed().as_secs_f64();
+    let summary = Summary {
+        method: c.train.method.name().to_owned(),
+        env_steps,
+        updates: 0,
+        wall_seconds,
+        env_steps_per_second: env_steps as f64 / wall_seconds.max(1e-9),
+        best: None,
+        run_dir: opts.run_dir.display().to_string(),
+    };
+    println!(
+        "{}",
+        serde_json::to_string(&summary).expect("summaries serialize")
+    );
+    Ok(summary)
+}
+
 /// Trains `config` behind gRPC on `listeners` until `total_steps` or until
 /// `shutdown` completes (then: final checkpoint, streams ended, return within
 /// `shutdown_grace`). Writes the same run directory as local mode.
@@ -577,6 +622,17 @@ pub async fn serve(
         let hub = hub.clone();
         let runtime = tokio::runtime::Handle::current();
         std::thread::spawn(move || {
+            if hub.options.ingest_only {
+                let transport = GrpcTransport {
+                    hub: hub.clone(),
+                    queue: queue_rx,
+                    runtime,
+                    waited_for_actors: false,
+                };
+                let result = ingest(transport, &opts);
+                let _ = done_tx.send(());
+                return result;
+            }
             let transport = |_: EngineStart| GrpcTransport {
                 hub: hub.clone(),
                 queue: queue_rx,

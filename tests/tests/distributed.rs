@@ -375,3 +375,92 @@ fn a_killed_learner_resumes_and_its_actors_reconnect_by_themselves() {
     drop(second);
     let _ = a.wait(Duration::ZERO);
 }
+
+#[test]
+fn async_mode_trains_on_lagging_chunks_within_the_bound() {
+    let dir = temp_dir("async");
+    let mut learner = serve(
+        &dir,
+        &[
+            "--total-steps",
+            "100000000",
+            "--mode",
+            "async",
+            "--max-policy-lag",
+            "1",
+            "--min-actors",
+            "2",
+        ],
+        &temp_dir("async-serve.log"),
+    );
+    let m = learner.metrics.clone();
+    let _a = actor(&learner.grpc, &["--envs", "8"], &temp_dir("async-a.log"));
+    let _b = actor(&learner.grpc, &["--envs", "8"], &temp_dir("async-b.log"));
+    let s = wait_for(Duration::from_secs(90), "async updates", || {
+        let s = scrape(&m)?;
+        (s["dialnav_learner_updates_total"] >= 6.0).then_some(s)
+    });
+    let lagged = s["dialnav_learner_policy_lag_versions_count"]
+        - s["dialnav_learner_policy_lag_versions_bucket{le=\"0\"}"];
+    assert!(s["dialnav_learner_policy_lag_versions_count"] >= 6.0);
+    assert_eq!(
+        s["dialnav_learner_policy_lag_versions_bucket{le=\"1\"}"],
+        s["dialnav_learner_policy_lag_versions_count"],
+        "no accepted chunk lags more than --max-policy-lag"
+    );
+    // Two actors that never wait for new weights: some chunks lag.
+    assert!(lagged >= 1.0, "no lagging chunk was used: {s:?}");
+    learner.proc.signal("TERM");
+    assert!(
+        learner
+            .proc
+            .wait(Duration::from_secs(30))
+            .is_some_and(|s| s.success())
+    );
+}
+
+#[test]
+fn an_actor_with_the_wrong_token_exits_non_zero_without_retrying() {
+    let dir = temp_dir("token");
+    let token = temp_dir("token.txt");
+    std::fs::write(&token, "s3cret\n").unwrap();
+    let learner = serve(
+        &dir,
+        &[
+            "--total-steps",
+            "100000000",
+            "--token-file",
+            token.to_str().unwrap(),
+        ],
+        &temp_dir("token-serve.log"),
+    );
+    let wrong = temp_dir("wrong.txt");
+    std::fs::write(&wrong, "guess").unwrap();
+    let log = temp_dir("token-actor.log");
+    for file in [Some(&wrong), None] {
+        let mut args: Vec<&str> = Vec::new();
+        if let Some(f) = file {
+            args.extend(["--token-file", f.to_str().unwrap()]);
+        }
+        let mut a = actor(&learner.grpc, &args, &log);
+        let status = a.wait(Duration::from_secs(30)).expect("the actor gives up");
+        assert_eq!(status.code(), Some(1));
+        let text = std::fs::read_to_string(&log).unwrap();
+        assert!(text.contains("token"), "{text}");
+        assert!(!text.contains("s3cret"), "the token is never logged");
+    }
+    let mut ok = actor(
+        &learner.grpc,
+        &["--token-file", token.to_str().unwrap()],
+        &log,
+    );
+    wait_for(
+        Duration::from_secs(60),
+        "training with the right token",
+        || (metric(&learner.metrics, "dialnav_learner_env_steps_total")? > 0.0).then_some(()),
+    );
+    assert!(ok.child.try_wait().unwrap().is_none());
+    let serve_log = std::fs::read_to_string(temp_dir("token-serve.log")).unwrap();
+    assert!(!serve_log.contains("s3cret") && !serve_log.contains("guess"));
+    let _ = ok.wait(Duration::ZERO);
+}
