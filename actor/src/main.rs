@@ -172,7 +172,7 @@ fn bench_push(
     seconds: f64,
     token_file: Option<PathBuf>,
 ) -> anyhow::Result<()> {
-    if envs == Some(0) || streams == 0 || !(seconds > 0.0) {
+    if envs == Some(0) || streams == 0 || seconds.is_nan() || seconds <= 0.0 {
         return Err(Usage("--envs, --streams and --seconds must be positive".into()).into());
     }
     let opts = options(url, envs, token(token_file.as_ref())?);
