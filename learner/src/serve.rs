@@ -56,6 +56,9 @@ use crate::metrics::LearnerMetrics;
 /// Most environments one actor may run (one chunk's `num_envs`).
 pub const MAX_ACTOR_ENVS: usize = 4096;
 
+/// How long a stop request waits for the engine to checkpoint and return.
+const ENGINE_STOP_GRACE: Duration = Duration::from_secs(60);
+
 /// Run ids the learner remembers (the most recent joins).
 const KNOWN_RUNS: usize = 4096;
 
@@ -660,7 +663,15 @@ pub async fn serve(
         _ = &mut shutdown => {
             tracing::info!("stop requested: ending the run cooperatively");
             hub.engine_stop.send_replace(true);
-            let _ = (&mut done_rx).await;
+            // The engine stops at its next batch boundary (after at most one
+            // update or evaluation); never wait without bound.
+            if tokio::time::timeout(ENGINE_STOP_GRACE, &mut done_rx).await.is_err() {
+                hub.server_stop.send_replace(true);
+                return Err(LearnerError::Worker(TransportError(format!(
+                    "the engine did not stop within {} s of the stop request",
+                    ENGINE_STOP_GRACE.as_secs()
+                ))));
+            }
         }
         _ = &mut done_rx => {}
     }
