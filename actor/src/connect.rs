@@ -168,6 +168,22 @@ pub async fn run(
     }
 }
 
+/// Opens the weights stream; the call (up to the response headers) has the
+/// join's deadline.
+async fn open_weights(
+    client: &mut Client,
+    run_id: u64,
+) -> Result<tonic::Streaming<pb::WeightsChunk>, Status> {
+    let call = client.weights(Request::new(pb::WeightsRequest { run_id }));
+    match tokio::time::timeout(JOIN_DEADLINE, call).await {
+        Ok(response) => Ok(response?.into_inner()),
+        Err(_) => Err(Status::deadline_exceeded(format!(
+            "Weights: no response within {} s",
+            JOIN_DEADLINE.as_secs()
+        ))),
+    }
+}
+
 /// Follows the weights stream, publishing each complete version.
 async fn follow_weights(
     mut stream: tonic::Streaming<pb::WeightsChunk>,
@@ -321,11 +337,9 @@ async fn session(
     let mut worker = Some(worker);
     metrics.connected.set(1);
 
-    let stream = client
-        .weights(Request::new(pb::WeightsRequest { run_id }))
+    let stream = open_weights(&mut client, run_id)
         .await
-        .map_err(retry("Weights"))?
-        .into_inner();
+        .map_err(retry("Weights"))?;
     let (tx, mut latest) = watch::channel(Latest::Nothing);
     let follower = tokio::spawn(follow_weights(stream, r.incarnation, tx));
     let ids = ChunkIds {
@@ -465,20 +479,27 @@ pub async fn bench_push(
         mut worker,
         ..
     } = join_learner(&endpoint, &opts).await.map_err(failed)?;
-    let stream = client
-        .weights(Request::new(pb::WeightsRequest { run_id }))
+    let stream = open_weights(&mut client, run_id)
         .await
-        .map_err(|s| ActorError::Refused(s.message().to_owned()))?
-        .into_inner();
+        .map_err(|s| ActorError::Refused(s.message().to_owned()))?;
     let (tx, mut latest) = watch::channel(Latest::Nothing);
     let follower = tokio::spawn(follow_weights(stream, r.incarnation, tx));
-    let (version, weights) = loop {
-        if let Latest::Weights(v, w) = latest.borrow_and_update().clone() {
-            break (v, w);
+    let first = tokio::time::timeout(JOIN_DEADLINE, async {
+        loop {
+            if let Latest::Weights(v, w) = latest.borrow_and_update().clone() {
+                return Some((v, w));
+            }
+            if latest.changed().await.is_err() {
+                return None;
+            }
         }
-        if latest.changed().await.is_err() {
-            return Err(ActorError::Refused("no weights".into()));
-        }
+    });
+    let Ok(Some((version, weights))) = first.await else {
+        follower.abort();
+        return Err(ActorError::Refused(format!(
+            "Weights: no policy within {} s",
+            JOIN_DEADLINE.as_secs()
+        )));
     };
     follower.abort();
     let _ = follower.await;
@@ -500,10 +521,9 @@ pub async fn bench_push(
         tasks.push(tokio::spawn(async move {
             let (mut accepted, mut stale) = (0u64, 0u64);
             while Instant::now() < deadline {
-                let reply = client
-                    .push_trajectories(Request::new(tokio_stream::once(msg.clone())))
-                    .await?
-                    .into_inner();
+                let mut push = Request::new(tokio_stream::once(msg.clone()));
+                push.set_timeout(PUSH_DEADLINE);
+                let reply = client.push_trajectories(push).await?.into_inner();
                 accepted += reply.accepted;
                 stale += reply.dropped_stale;
             }

@@ -35,7 +35,7 @@ use dialnav_proto::convert::{
 };
 use dialnav_proto::pb::learner_server::{Learner as LearnerRpc, LearnerServer};
 use dialnav_proto::pb::{self};
-use dialnav_proto::trajectory::{ChunkSpec, trajectory_from_wire};
+use dialnav_proto::trajectory::{ChunkIds, ChunkSpec, trajectory_from_wire};
 use dialnav_proto::weights::encode_weights;
 use dialnav_proto::{MAX_MESSAGE_BYTES, PROTO_VERSION, Rejection};
 use futures_util::Stream;
@@ -58,6 +58,10 @@ pub const MAX_ACTOR_ENVS: usize = 4096;
 
 /// How long a stop request waits for the engine to checkpoint and return.
 const ENGINE_STOP_GRACE: Duration = Duration::from_secs(60);
+
+/// Calls one connection may have open at once (an actor needs two: its
+/// weights stream and one push).
+const CALLS_PER_CONNECTION: usize = 8;
 
 /// Run ids the learner remembers (the most recent joins).
 const KNOWN_RUNS: usize = 4096;
@@ -247,6 +251,11 @@ impl Transport for GrpcTransport {
                     hub.metrics.stale_chunks.inc();
                     continue;
                 }
+                // The lag the update sees: versions between the chunk's
+                // behaviour policy and the one being trained.
+                hub.metrics
+                    .policy_lag
+                    .observe((current.0 - chunk.policy_version.0) as f64);
                 envs += chunk.num_envs;
                 batch.push(chunk);
             }
@@ -279,8 +288,55 @@ struct WeightsState {
     _connected: Connected,
 }
 
+/// A frame the stream could not hand over: counted by reason, answered with
+/// a message that names the message type.
+fn refuse_frame(hub: &Hub, status: Status) -> Status {
+    match status.code() {
+        tonic::Code::OutOfRange => {
+            hub.metrics.rejected(Rejection::Oversized);
+            tracing::warn!(error = %status.message(), "oversized trajectory frame refused");
+            Status::out_of_range(format!(
+                "Trajectory: the frame exceeds the decoding limit of {} bytes ({})",
+                hub.options.max_message_bytes,
+                status.message()
+            ))
+        }
+        tonic::Code::Internal => {
+            hub.metrics.rejected(Rejection::Undecodable);
+            tracing::warn!(error = %status.message(), "undecodable trajectory frame refused");
+            Status::invalid_argument(format!(
+                "Trajectory: the frame does not decode ({})",
+                status.message()
+            ))
+        }
+        // The actor went away or cancelled: nothing to count.
+        _ => status,
+    }
+}
+
+/// The chunk must come from a run this incarnation of the learner gave out.
+fn check_run(hub: &Hub, ids: ChunkIds) -> Result<(), Status> {
+    if ids.incarnation != hub.incarnation {
+        return Err(Status::invalid_argument(format!(
+            "Trajectory.incarnation: {}, the learner's is {} (it restarted); join again",
+            ids.incarnation, hub.incarnation
+        )));
+    }
+    if !hub.intake().runs.contains(&ids.run_id) {
+        return Err(Status::invalid_argument(format!(
+            "Trajectory.run_id: {} is not a run of this learner; join again",
+            ids.run_id
+        )));
+    }
+    Ok(())
+}
+
+/// What the intake does with a chunk.
 enum Decision {
-    Accept { want_more: bool, lag: u64 },
+    /// Queued for the current batch.
+    Accept {
+        want_more: bool,
+    },
     Stale,
     Future(PolicyVersion),
 }
@@ -429,14 +485,13 @@ impl LearnerRpc for Service {
             let msg = match stream.message().await {
                 Ok(Some(m)) => m,
                 Ok(None) => break,
-                Err(status) => {
-                    if status.code() == tonic::Code::OutOfRange {
-                        hub.metrics.rejected(Rejection::Oversized);
-                        tracing::warn!(error = %status.message(), "oversized trajectory frame refused");
-                    }
-                    return Err(status);
-                }
+                Err(status) => return Err(refuse_frame(hub, status)),
             };
+            if *hub.engine_stop.borrow() {
+                return Err(Status::unavailable(
+                    "PushTrajectories: the learner is stopping",
+                ));
+            }
             hub.metrics.received_bytes.inc_by(msg.encoded_len() as u64);
             let collect_seconds = msg.collect_seconds;
             let (ids, chunk) = match trajectory_from_wire(msg, &hub.spec) {
@@ -447,28 +502,38 @@ impl LearnerRpc for Service {
                     return Err(e.into());
                 }
             };
+            if let Err(status) = check_run(hub, ids) {
+                hub.metrics.rejected(Rejection::UnknownRun);
+                return Err(status);
+            }
+            // A queue slot first (a slow learner slows actors here), then the
+            // decision and the send under one lock: a chunk counted into the
+            // batch is in the queue before the engine can publish a new
+            // version.
+            let mut stop = hub.engine_stop.subscribe();
+            let permit = tokio::select! {
+                p = hub.queue.reserve() => p.map_err(|_| Status::unavailable(
+                    "PushTrajectories: the learner is stopping",
+                ))?,
+                _ = stop.wait_for(|s| *s) => return Err(Status::unavailable(
+                    "PushTrajectories: the learner is stopping",
+                )),
+            };
+            let policy_version = chunk.policy_version;
             let decision = {
                 let mut intake = hub.intake();
-                if ids.incarnation != hub.incarnation || !intake.runs.contains(&ids.run_id) {
-                    drop(intake);
-                    hub.metrics.rejected(Rejection::UnknownRun);
-                    return Err(Status::invalid_argument(format!(
-                        "Trajectory.run_id: run {} of incarnation {} is not a run of this learner (incarnation {}); join again",
-                        ids.run_id, ids.incarnation, hub.incarnation
-                    )));
-                }
                 let current = intake.current;
-                if chunk.policy_version > current {
+                if policy_version > current {
                     Decision::Future(current)
-                } else if !hub.options.staleness.accepts(chunk.policy_version, current)
+                } else if !hub.options.staleness.accepts(policy_version, current)
                     || (hub.sync() && intake.batch_envs >= hub.config.ppo.num_envs)
                 {
                     Decision::Stale
                 } else {
                     intake.batch_envs += chunk.num_envs;
+                    permit.send(chunk);
                     Decision::Accept {
                         want_more: !hub.sync() || intake.batch_envs < hub.config.ppo.num_envs,
-                        lag: current.0 - chunk.policy_version.0,
                     }
                 }
             };
@@ -477,7 +542,7 @@ impl LearnerRpc for Service {
                     hub.metrics.rejected(Rejection::FutureVersion);
                     return Err(Status::invalid_argument(format!(
                         "Trajectory.policy_version: {}, the learner's is {}",
-                        chunk.policy_version.0, current.0
+                        policy_version.0, current.0
                     )));
                 }
                 Decision::Stale => {
@@ -485,16 +550,11 @@ impl LearnerRpc for Service {
                     reply.dropped_stale += 1;
                     reply.want_more = false;
                 }
-                Decision::Accept { want_more, lag } => {
-                    hub.metrics.policy_lag.observe(lag as f64);
+                Decision::Accept { want_more } => {
                     if collect_seconds.is_finite() && collect_seconds >= 0.0 {
                         hub.metrics.rollout_duration.observe(collect_seconds);
                     }
                     hub.metrics.accepted_chunks.inc();
-                    hub.queue
-                        .send(chunk)
-                        .await
-                        .map_err(|_| Status::unavailable("the learner is stopping"))?;
                     reply.accepted += 1;
                     reply.want_more = want_more;
                 }
@@ -600,7 +660,11 @@ pub async fn serve(
         require_bearer(options.token.clone()),
     );
     let grpc = tokio::spawn(
+        // Memory stays bounded: at most CALLS_PER_CONNECTION calls per
+        // connection, each holding at most one decoded frame
+        // (max_message_bytes) besides the queue's queue_chunks chunks.
         tonic::transport::Server::builder()
+            .concurrency_limit_per_connection(CALLS_PER_CONNECTION)
             .http2_keepalive_interval(Some(Duration::from_secs(10)))
             .http2_keepalive_timeout(Some(Duration::from_secs(10)))
             .add_service(health_service)

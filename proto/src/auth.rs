@@ -5,6 +5,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
+use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 use tonic::metadata::MetadataValue;
 use tonic::{Request, Status};
@@ -84,13 +85,21 @@ pub fn require_bearer(
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.strip_prefix("Bearer "));
         match given {
-            Some(g) if bool::from(g.as_bytes().ct_eq(expected.0.as_bytes())) => Ok(req),
+            Some(g) if digests_match(g, &expected.0) => Ok(req),
             Some(_) => Err(Status::unauthenticated("wrong bearer token")),
             None => Err(Status::unauthenticated(
                 "missing `authorization: Bearer` token",
             )),
         }
     }
+}
+
+/// Compares SHA-256 digests (equal length) in constant time: neither the
+/// token's bytes nor its length leak through timing.
+fn digests_match(given: &str, expected: &str) -> bool {
+    let given = Sha256::digest(given.as_bytes());
+    let expected = Sha256::digest(expected.as_bytes());
+    bool::from(given[..].ct_eq(&expected[..]))
 }
 
 /// The client side: adds the token to every call (nothing when `None`).

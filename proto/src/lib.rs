@@ -54,20 +54,23 @@ pub enum Rejection {
     OutOfRange,
     /// A run id no join gave, or a stale learner incarnation.
     UnknownRun,
-    /// A frame over the decoding limit, or one that does not decode.
+    /// A frame over the decoding limit.
     Oversized,
+    /// A frame that does not decode as the message.
+    Undecodable,
     /// A policy version the learner never published.
     FutureVersion,
 }
 
 impl Rejection {
     /// Every reason, for registering the counter's label values up front.
-    pub const ALL: [Rejection; 6] = [
+    pub const ALL: [Rejection; 7] = [
         Rejection::Shape,
         Rejection::NonFinite,
         Rejection::OutOfRange,
         Rejection::UnknownRun,
         Rejection::Oversized,
+        Rejection::Undecodable,
         Rejection::FutureVersion,
     ];
 
@@ -79,6 +82,7 @@ impl Rejection {
             Rejection::OutOfRange => "out_of_range",
             Rejection::UnknownRun => "unknown_run",
             Rejection::Oversized => "oversized",
+            Rejection::Undecodable => "undecodable",
             Rejection::FutureVersion => "future_version",
         }
     }

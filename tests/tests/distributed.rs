@@ -9,10 +9,19 @@ use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::{Receiver, channel};
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use dialnav_common::policy::FlatWeights;
 use dialnav_learner::local::load_policy;
+
+/// The process tests run one at a time: each starts a learner and actors,
+/// and on a 2-core machine two at once would starve each other's deadlines.
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn serialized() -> MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable");
@@ -218,6 +227,7 @@ fn checkpoint_steps(run_dir: &Path) -> Option<u64> {
 
 #[test]
 fn serve_with_one_actor_in_sync_mode_equals_local_mode() {
+    let _one = serialized();
     // 6 updates of 16 envs × 32 steps.
     let steps = "3072";
     let local_dir = temp_dir("parity-local");
@@ -263,6 +273,7 @@ fn serve_with_one_actor_in_sync_mode_equals_local_mode() {
 
 #[test]
 fn two_actors_train_one_killed_does_not_stop_training_and_sigterm_ends_cooperatively() {
+    let _one = serialized();
     let dir = temp_dir("two");
     let mut learner = serve(
         &dir,
@@ -323,6 +334,7 @@ fn two_actors_train_one_killed_does_not_stop_training_and_sigterm_ends_cooperati
 
 #[test]
 fn a_killed_learner_resumes_and_its_actors_reconnect_by_themselves() {
+    let _one = serialized();
     let dir = temp_dir("restart");
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
@@ -378,6 +390,7 @@ fn a_killed_learner_resumes_and_its_actors_reconnect_by_themselves() {
 
 #[test]
 fn async_mode_trains_on_lagging_chunks_within_the_bound() {
+    let _one = serialized();
     let dir = temp_dir("async");
     let mut learner = serve(
         &dir,
@@ -421,6 +434,7 @@ fn async_mode_trains_on_lagging_chunks_within_the_bound() {
 
 #[test]
 fn an_actor_with_the_wrong_token_exits_non_zero_without_retrying() {
+    let _one = serialized();
     let dir = temp_dir("token");
     let token = temp_dir("token.txt");
     std::fs::write(&token, "s3cret\n").unwrap();
