@@ -161,6 +161,37 @@ async fn push(c: &mut Client, chunks: Vec<pb::Trajectory>) -> Result<pb::PushRep
         .map(|r| r.into_inner())
 }
 
+/// Field 1 of `Trajectory` is a varint; a string there does not decode.
+#[derive(Clone, PartialEq, prost::Message)]
+struct NotATrajectory {
+    #[prost(string, tag = "1")]
+    run_id: String,
+}
+
+/// Pushes a frame that is valid protobuf but not a `Trajectory`.
+async fn push_undecodable(url: &str, token: &str) -> Result<pb::PushReply, tonic::Status> {
+    let channel = Channel::from_shared(url.to_owned())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready().await.unwrap();
+    let mut request = tonic::Request::new(tokio_stream::once(NotATrajectory {
+        run_id: "not a number".into(),
+    }));
+    request
+        .metadata_mut()
+        .insert("authorization", format!("Bearer {token}").parse().unwrap());
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static(
+        "/dialnav.v1.Learner/PushTrajectories",
+    );
+    let codec = tonic_prost::ProstCodec::<NotATrajectory, pb::PushReply>::default();
+    grpc.client_streaming(request, path, codec)
+        .await
+        .map(|r| r.into_inner())
+}
+
 async fn healthy(url: &str) -> bool {
     let channel = Channel::from_shared(url.to_owned())
         .unwrap()
@@ -255,6 +286,12 @@ async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_
         push(&mut c, vec![huge]).await,
         Code::OutOfRange,
         "too large",
+    );
+
+    expect(
+        push_undecodable(&url, "s3cret").await,
+        Code::InvalidArgument,
+        "Trajectory: the frame does not decode",
     );
 
     // A good chunk, then a bad one in the same call: the call fails, the
