@@ -374,7 +374,11 @@ pub fn run_local(
     let (policy, ppo, seed) = (config.policy.clone(), config.ppo.clone(), config.train.seed);
     let make = move |start: EngineStart| {
         LocalTransport::spawn(move || {
-            tch::set_num_threads(ppo.torch_threads);
+            // One thread: batched inference over 32 environments gains
+            // nothing from a second, and a second OpenMP team on this thread
+            // contends with the update's (measured: the update took 3.0 s
+            // instead of 1.35 s on 2 cores).
+            tch::set_num_threads(1);
             match start.worker {
                 Some(s) => RolloutWorker::restore(start.sim, &policy, s),
                 None => Ok(RolloutWorker::new(
