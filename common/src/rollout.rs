@@ -463,11 +463,20 @@ mod tests {
                 assert_eq!(c.actions[i], src.actions[j]);
                 assert_eq!(c.rewards[i], src.rewards[j]);
                 assert_eq!(c.episode_starts[i], src.episode_starts[j]);
+                assert_eq!(c.log_probs[i], src.log_probs[j]);
+                assert_eq!(c.values[i], src.values[j]);
+                assert_eq!(c.terminated[i], src.terminated[j]);
+                assert_eq!(c.truncated[i], src.truncated[j]);
+                assert_eq!(c.truncation_values[i], src.truncation_values[j]);
                 assert_eq!(c.obs[i * 79..(i + 1) * 79], src.obs[j * 79..(j + 1) * 79]);
             }
         }
+        assert_eq!(c.last_values[..2], a.last_values[..]);
         assert_eq!(c.last_values[2..], b.last_values[..]);
-        assert_eq!(c.initial_state[1][2 * 8..], b.initial_state[1][..]);
+        for k in 0..4 {
+            assert_eq!(c.initial_state[k][..2 * 8], a.initial_state[k][..], "state {k}");
+            assert_eq!(c.initial_state[k][2 * 8..], b.initial_state[k][..], "state {k}");
+        }
         assert_eq!(c.episodes.len(), a.episodes.len() + b.episodes.len());
         assert_eq!(TrajectoryChunk::concat_envs(vec![a.clone()]), a);
     }
