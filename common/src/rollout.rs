@@ -474,8 +474,16 @@ mod tests {
         assert_eq!(c.last_values[..2], a.last_values[..]);
         assert_eq!(c.last_values[2..], b.last_values[..]);
         for k in 0..4 {
-            assert_eq!(c.initial_state[k][..2 * 8], a.initial_state[k][..], "state {k}");
-            assert_eq!(c.initial_state[k][2 * 8..], b.initial_state[k][..], "state {k}");
+            assert_eq!(
+                c.initial_state[k][..2 * 8],
+                a.initial_state[k][..],
+                "state {k}"
+            );
+            assert_eq!(
+                c.initial_state[k][2 * 8..],
+                b.initial_state[k][..],
+                "state {k}"
+            );
         }
         assert_eq!(c.episodes.len(), a.episodes.len() + b.episodes.len());
         assert_eq!(TrajectoryChunk::concat_envs(vec![a.clone()]), a);
