@@ -106,6 +106,36 @@ pub struct TrajectoryChunk {
 }
 
 impl TrajectoryChunk {
+    /// An empty chunk with room for `n_steps × num_envs` steps: every
+    /// per-step array `[T, B]` (`obs` `[T, B, obs_dim]`), `last_values` `[B]`.
+    pub fn with_capacity(
+        policy_version: PolicyVersion,
+        num_envs: usize,
+        n_steps: usize,
+        obs_dim: usize,
+    ) -> TrajectoryChunk {
+        let n = n_steps * num_envs;
+        TrajectoryChunk {
+            policy_version,
+            num_envs,
+            n_steps,
+            obs_dim,
+            obs: Vec::with_capacity(n * obs_dim),
+            episode_starts: Vec::with_capacity(n),
+            actions: Vec::with_capacity(n),
+            log_probs: Vec::with_capacity(n),
+            values: Vec::with_capacity(n),
+            rewards: Vec::with_capacity(n),
+            terminated: Vec::with_capacity(n),
+            truncated: Vec::with_capacity(n),
+            truncation_values: Vec::with_capacity(n),
+            last_values: Vec::with_capacity(num_envs),
+            env_steps: 0,
+            initial_state: Default::default(),
+            episodes: Vec::new(),
+        }
+    }
+
     /// Chunks of the same `n_steps` and `obs_dim` side by side along the
     /// environment axis: each environment's sequence keeps its own initial
     /// state and bootstrap value, so one update can train on chunks from
@@ -126,30 +156,13 @@ impl TrajectoryChunk {
             "concat_envs: chunks differ in n_steps or obs_dim"
         );
         let b: usize = chunks.iter().map(|c| c.num_envs).sum();
-        let n = t_len * b;
-        let mut out = TrajectoryChunk {
-            policy_version: chunks
-                .iter()
-                .map(|c| c.policy_version)
-                .min()
-                .expect("chunks"),
-            num_envs: b,
-            n_steps: t_len,
-            obs_dim: dim,
-            obs: Vec::with_capacity(n * dim),
-            episode_starts: Vec::with_capacity(n),
-            actions: Vec::with_capacity(n),
-            log_probs: Vec::with_capacity(n),
-            values: Vec::with_capacity(n),
-            rewards: Vec::with_capacity(n),
-            terminated: Vec::with_capacity(n),
-            truncated: Vec::with_capacity(n),
-            truncation_values: Vec::with_capacity(n),
-            last_values: Vec::with_capacity(b),
-            env_steps: chunks.iter().map(|c| c.env_steps).sum(),
-            initial_state: Default::default(),
-            episodes: Vec::new(),
-        };
+        let version = chunks
+            .iter()
+            .map(|c| c.policy_version)
+            .min()
+            .expect("chunks");
+        let mut out = TrajectoryChunk::with_capacity(version, b, t_len, dim);
+        out.env_steps = chunks.iter().map(|c| c.env_steps).sum();
         for t in 0..t_len {
             for c in &chunks {
                 let rows = t * c.num_envs..(t + 1) * c.num_envs;
@@ -329,26 +342,10 @@ impl RolloutWorker {
     /// Runs `n_steps` batch steps and returns them as a chunk.
     pub fn collect(&mut self) -> TrajectoryChunk {
         let (b, t_len, dim) = (self.batch.num_envs(), self.n_steps, self.batch.layout().dim);
-        let n = b * t_len;
-        let mut chunk = TrajectoryChunk {
-            policy_version: self.version,
-            num_envs: b,
-            n_steps: t_len,
-            obs_dim: dim,
-            obs: Vec::with_capacity(n * dim),
-            episode_starts: Vec::with_capacity(n),
-            actions: Vec::with_capacity(n),
-            log_probs: Vec::with_capacity(n),
-            values: Vec::with_capacity(n),
-            rewards: Vec::with_capacity(n),
-            terminated: Vec::with_capacity(n),
-            truncated: Vec::with_capacity(n),
-            truncation_values: vec![0.0; n],
-            last_values: Vec::new(),
-            env_steps: 0,
-            initial_state: self.state.to_vecs(),
-            episodes: Vec::new(),
-        };
+        let mut chunk = TrajectoryChunk::with_capacity(self.version, b, t_len, dim);
+        // Written by environment index as episodes are cut, not pushed.
+        chunk.truncation_values = vec![0.0; b * t_len];
+        chunk.initial_state = self.state.to_vecs();
         let mut actions = vec![0u32; b];
         for t in 0..t_len {
             let obs = Tensor::from_slice(self.batch.obs()).view([b as i64, dim as i64]);

@@ -499,6 +499,18 @@ pub fn run_engine<T: Transport>(
     let wall_before = state.wall_seconds;
     let started_steps = state.env_steps;
 
+    // `RUN_DIR/last`: counters, RNG and the worker's state as of now.
+    let save_last =
+        |learner: &Learner, state: &mut RunState, transport: &mut T| -> Result<(), LearnerError> {
+            state.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
+            state.adam_steps = learner.optimizer().steps();
+            state.learner_rng = learner.rng().clone();
+            state.worker = transport.snapshot().map_err(LearnerError::Worker)?;
+            save(&last_dir, learner, state)?;
+            state.worker = None;
+            hooks.observer.checkpointed();
+            Ok(())
+        };
     let mut last_checkpoint = Instant::now();
     let mut stopped = false;
     while state.env_steps < total {
@@ -590,14 +602,8 @@ pub fn run_engine<T: Transport>(
             .checkpoint_seconds
             .is_some_and(|s| last_checkpoint.elapsed().as_secs_f64() >= s);
         if due || timely {
-            state.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
-            state.adam_steps = learner.optimizer().steps();
-            state.learner_rng = learner.rng().clone();
-            state.worker = transport.snapshot().map_err(LearnerError::Worker)?;
-            save(&last_dir, &learner, &state)?;
-            state.worker = None;
+            save_last(&learner, &mut state, &mut transport)?;
             last_checkpoint = Instant::now();
-            hooks.observer.checkpointed();
         }
     }
     if stopped {
@@ -605,13 +611,7 @@ pub fn run_engine<T: Transport>(
             env_steps = state.env_steps,
             "stop requested: final checkpoint"
         );
-        state.wall_seconds = wall_before + session_start.elapsed().as_secs_f64();
-        state.adam_steps = learner.optimizer().steps();
-        state.learner_rng = learner.rng().clone();
-        state.worker = transport.snapshot().map_err(LearnerError::Worker)?;
-        save(&last_dir, &learner, &state)?;
-        state.worker = None;
-        hooks.observer.checkpointed();
+        save_last(&learner, &mut state, &mut transport)?;
     }
     progress.finish_and_clear();
     drop(transport);
