@@ -86,14 +86,17 @@ async fn start(token: Option<&str>, max_message_bytes: usize) -> Running {
     }
 }
 
-async fn client(url: &str, token: Option<&str>) -> Client {
-    let channel = Channel::from_shared(url.to_owned())
+async fn connect(url: &str) -> Channel {
+    Channel::from_shared(url.to_owned())
         .unwrap()
         .connect()
         .await
-        .unwrap();
+        .unwrap()
+}
+
+async fn client(url: &str, token: Option<&str>) -> Client {
     LearnerClient::with_interceptor(
-        channel,
+        connect(url).await,
         attach_bearer(token.map(|t| BearerToken::new(t).unwrap())),
     )
     .max_encoding_message_size(256 * 1024 * 1024)
@@ -170,12 +173,7 @@ struct NotATrajectory {
 
 /// Pushes a frame that is valid protobuf but not a `Trajectory`.
 async fn push_undecodable(url: &str, token: &str) -> Result<pb::PushReply, tonic::Status> {
-    let channel = Channel::from_shared(url.to_owned())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut grpc = tonic::client::Grpc::new(channel);
+    let mut grpc = tonic::client::Grpc::new(connect(url).await);
     grpc.ready().await.unwrap();
     let mut request = tonic::Request::new(tokio_stream::once(NotATrajectory {
         run_id: "not a number".into(),
