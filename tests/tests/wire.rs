@@ -191,12 +191,7 @@ async fn push_undecodable(url: &str, token: &str) -> Result<pb::PushReply, tonic
 }
 
 async fn healthy(url: &str) -> bool {
-    let channel = Channel::from_shared(url.to_owned())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let r = HealthClient::new(channel)
+    let r = HealthClient::new(connect(url).await)
         .check(HealthCheckRequest {
             service: "dialnav.v1.Learner".into(),
         })
