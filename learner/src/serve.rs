@@ -314,6 +314,11 @@ fn refuse_frame(hub: &Hub, status: Status) -> Status {
     }
 }
 
+/// A push after the stop request (or once the queue has closed).
+fn stopping() -> Status {
+    Status::unavailable("PushTrajectories: the learner is stopping")
+}
+
 /// The chunk must come from a run this incarnation of the learner gave out.
 fn check_run(hub: &Hub, ids: ChunkIds) -> Result<(), Status> {
     if ids.incarnation != hub.incarnation {
@@ -488,9 +493,7 @@ impl LearnerRpc for Service {
                 Err(status) => return Err(refuse_frame(hub, status)),
             };
             if *hub.engine_stop.borrow() {
-                return Err(Status::unavailable(
-                    "PushTrajectories: the learner is stopping",
-                ));
+                return Err(stopping());
             }
             hub.metrics.received_bytes.inc_by(msg.encoded_len() as u64);
             let collect_seconds = msg.collect_seconds;
@@ -512,12 +515,8 @@ impl LearnerRpc for Service {
             // version.
             let mut stop = hub.engine_stop.subscribe();
             let permit = tokio::select! {
-                p = hub.queue.reserve() => p.map_err(|_| Status::unavailable(
-                    "PushTrajectories: the learner is stopping",
-                ))?,
-                _ = stop.wait_for(|s| *s) => return Err(Status::unavailable(
-                    "PushTrajectories: the learner is stopping",
-                )),
+                p = hub.queue.reserve() => p.map_err(|_| stopping())?,
+                _ = stop.wait_for(|s| *s) => return Err(stopping()),
             };
             let policy_version = chunk.policy_version;
             let decision = {
