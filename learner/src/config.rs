@@ -73,7 +73,7 @@ impl Preset {
     pub fn config(self) -> RunConfig {
         let mut c = RunConfig::default();
         if self == Preset::Annealed {
-            c.ppo.lr_schedule = crate::ppo::LrSchedule::Linear;
+            c.ppo.lr_schedule = crate::ppo::Schedule::Linear;
         }
         c
     }

@@ -27,7 +27,7 @@ use tch::Device;
 use crate::LearnerError;
 use crate::checkpoint::{self, Best, RunState};
 use crate::config::{Method, RunConfig};
-use crate::ppo::scheduled_learning_rate;
+use crate::ppo::scheduled_value;
 use crate::train::{Learner, UpdateStats};
 
 /// The evaluation set learned policies are evaluated on during training.
@@ -521,14 +521,18 @@ pub fn run_engine<T: Transport>(
             stopped = true;
             break;
         };
-        learner
-            .optimizer_mut()
-            .set_learning_rate(scheduled_learning_rate(
-                config.ppo.learning_rate,
-                config.ppo.lr_schedule,
-                state.env_steps,
-                total,
-            ));
+        learner.optimizer_mut().set_learning_rate(scheduled_value(
+            config.ppo.learning_rate,
+            config.ppo.lr_schedule,
+            state.env_steps,
+            total,
+        ));
+        learner.set_ent_coef(scheduled_value(
+            config.ppo.ent_coef,
+            config.ppo.ent_schedule,
+            state.env_steps,
+            total,
+        ));
         let stats = learner.update(&chunk);
         state.env_steps += chunk.env_steps;
         state.updates = learner.version().0;

@@ -26,13 +26,15 @@ pub struct PpoConfig {
     /// Adam learning rate α (the paper: 0.002).
     pub learning_rate: f64,
     /// How the learning rate moves over the run (the paper: constant).
-    pub lr_schedule: LrSchedule,
+    pub lr_schedule: Schedule,
     /// PPO clip range ε (the paper: 0.1).
     pub clip_range: f64,
     /// Weight of the value loss (sb3: 0.5).
     pub vf_coef: f64,
     /// Weight of the entropy bonus (sb3: 0.0).
     pub ent_coef: f64,
+    /// How the entropy weight moves over the run (sb3: constant).
+    pub ent_schedule: Schedule,
     /// Global gradient-norm clip (sb3: 0.5).
     pub max_grad_norm: f64,
     /// Adam ε (sb3: 1e-5).
@@ -62,10 +64,11 @@ impl Default for PpoConfig {
             gamma: 0.99,
             gae_lambda: 0.95,
             learning_rate: 0.002,
-            lr_schedule: LrSchedule::Constant,
+            lr_schedule: Schedule::Constant,
             clip_range: 0.1,
             vf_coef: 0.5,
             ent_coef: 0.0,
+            ent_schedule: Schedule::Constant,
             max_grad_norm: 0.5,
             adam_eps: 1e-5,
             normalize_advantage: true,
@@ -76,22 +79,23 @@ impl Default for PpoConfig {
     }
 }
 
-/// The learning rate over a run.
+/// How a coefficient (the learning rate, the entropy weight) moves over a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum LrSchedule {
-    /// `learning_rate` throughout (the paper, sb3's default).
+pub enum Schedule {
+    /// The configured value throughout (the paper, sb3's default).
     Constant,
-    /// From `learning_rate` at the first update down to 0 at
+    /// From the configured value at the first update down to 0 at
     /// `train.total_steps` (CleanRL's `anneal_lr`).
     Linear,
 }
 
-/// The learning rate of the update that starts at `env_steps` of `total`.
-pub fn scheduled_learning_rate(base: f64, schedule: LrSchedule, env_steps: u64, total: u64) -> f64 {
+/// The value of a coefficient configured as `base` for the update that
+/// starts at `env_steps` of `total`.
+pub fn scheduled_value(base: f64, schedule: Schedule, env_steps: u64, total: u64) -> f64 {
     match schedule {
-        LrSchedule::Constant => base,
-        LrSchedule::Linear => {
+        Schedule::Constant => base,
+        Schedule::Linear => {
             let left = 1.0 - env_steps as f64 / total.max(1) as f64;
             base * left.clamp(0.0, 1.0)
         }
@@ -307,15 +311,12 @@ mod tests {
 
     #[test]
     fn linear_schedule_anneals_to_zero_at_the_total() {
-        let lr = |steps| scheduled_learning_rate(0.002, LrSchedule::Linear, steps, 1000);
+        let lr = |steps| scheduled_value(0.002, Schedule::Linear, steps, 1000);
         assert_eq!(lr(0), 0.002);
         assert!((lr(250) - 0.0015).abs() < 1e-12);
         assert_eq!(lr(1000), 0.0);
         assert_eq!(lr(2000), 0.0, "a run extended past its total stays at 0");
-        assert_eq!(
-            scheduled_learning_rate(0.002, LrSchedule::Constant, 900, 1000),
-            0.002
-        );
+        assert_eq!(scheduled_value(0.002, Schedule::Constant, 900, 1000), 0.002);
     }
 
     fn t(xs: &[f32]) -> Tensor {

@@ -47,6 +47,8 @@ pub struct UpdateStats {
     pub update_seconds: f64,
     /// The learning rate the update used.
     pub learning_rate: f64,
+    /// The entropy weight the update used.
+    pub ent_coef: f64,
 }
 
 /// The learner's model, optimiser and counters.
@@ -55,6 +57,8 @@ pub struct Learner {
     model: ActorCritic,
     opt: Adam,
     ppo: PpoConfig,
+    /// The entropy weight of the next update (`ppo.ent_coef` until scheduled).
+    ent_coef: f64,
     version: PolicyVersion,
     rng: Xoshiro256PlusPlus,
 }
@@ -76,6 +80,7 @@ impl Learner {
             opt: Adam::new(params, ppo.learning_rate, ppo.adam_eps),
             model,
             ppo: ppo.clone(),
+            ent_coef: ppo.ent_coef,
             version: PolicyVersion(0),
             rng: Xoshiro256PlusPlus::seed_from_u64(seed ^ 0x006c_6561_726e),
         }
@@ -99,6 +104,11 @@ impl Learner {
     /// Mutable optimiser (checkpoint loading).
     pub fn optimizer_mut(&mut self) -> &mut Adam {
         &mut self.opt
+    }
+
+    /// Sets the entropy weight of the following updates (its schedule).
+    pub fn set_ent_coef(&mut self, ent_coef: f64) {
+        self.ent_coef = ent_coef;
     }
 
     /// The current policy version.
@@ -186,7 +196,7 @@ impl Learner {
                 let pg = clipped_surrogate_loss(&log_p, &old, &a, p.clip_range, &mask);
                 let vl = value_loss(&out.values, &pick(&returns), &mask);
                 let ent = entropy(&out.logits, &mask);
-                let loss = &pg + &vl * p.vf_coef - &ent * p.ent_coef;
+                let loss = &pg + &vl * p.vf_coef - &ent * self.ent_coef;
                 self.opt.zero_grad();
                 loss.backward();
                 let grad_norm = self.opt.clip_grad_norm(p.max_grad_norm);
@@ -209,6 +219,7 @@ impl Learner {
         self.version = self.version.next();
         UpdateStats {
             learning_rate: self.opt.learning_rate(),
+            ent_coef: self.ent_coef,
             policy_version: self.version.0,
             policy_loss: sums[0] / count,
             value_loss: sums[1] / count,

@@ -157,3 +157,37 @@ fn a_run_directory_is_not_overwritten_without_resume() {
     assert_eq!(err.exit_code(), 2);
     assert!(err.to_string().contains("--resume"), "{err}");
 }
+
+#[test]
+fn linear_schedules_move_the_learning_rate_and_the_entropy_weight_per_update() {
+    let (mut config, domain) = easy();
+    config.train.total_steps = 2048; // 4 updates of 512 steps
+    config.train.eval_interval = 2048;
+    config.train.eval_episodes = 10;
+    config.ppo.learning_rate = 0.002;
+    config.ppo.lr_schedule = dialnav_learner::ppo::Schedule::Linear;
+    config.ppo.ent_coef = 0.01;
+    config.ppo.ent_schedule = dialnav_learner::ppo::Schedule::Linear;
+    let dir = temp_dir("schedules");
+    train(&config, &domain, &dir, false);
+    let column = |key: &str| -> Vec<f64> {
+        std::fs::read_to_string(dir.join("updates.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()[key]
+                    .as_f64()
+                    .unwrap()
+            })
+            .collect()
+    };
+    let close = |got: Vec<f64>, want: [f64; 4]| {
+        assert_eq!(got.len(), 4, "{got:?}");
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-9, "{got:?} != {want:?}");
+        }
+    };
+    // Each update starts at 0, 512, 1024, 1536 of 2048 steps.
+    close(column("ent_coef"), [0.01, 0.0075, 0.005, 0.0025]);
+    close(column("learning_rate"), [0.002, 0.0015, 0.001, 0.0005]);
+}
