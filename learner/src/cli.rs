@@ -160,8 +160,9 @@ pub struct LocalArgs {
     /// leaves out take the paper's values.
     #[arg(long, value_name = "FILE", conflicts_with = "preset")]
     pub config: Option<PathBuf>,
-    /// A named config instead of --config: `paper` (the default) or
-    /// `annealed` (the learning rate decays linearly to 0).
+    /// A named config instead of --config: `paper` (the default),
+    /// `annealed` (the learning rate decays linearly to 0) or `tuned`
+    /// (`annealed` with γ = 0.999).
     #[arg(long, value_enum)]
     pub preset: Option<Preset>,
     /// The method to train (overrides `train.method`).

@@ -66,14 +66,21 @@ pub enum Preset {
     /// The paper's hyperparameters with the learning rate annealed linearly
     /// to 0 over `train.total_steps` (docs/RESULTS.md).
     Annealed,
+    /// `annealed` with the discount γ = 0.999 instead of 0.99: the spec's
+    /// reward and the success metric are undiscounted, and γ = 0.99 taxes a
+    /// retry round about as much as its step costs (docs/RESULTS.md).
+    Tuned,
 }
 
 impl Preset {
     /// The preset's run config.
     pub fn config(self) -> RunConfig {
         let mut c = RunConfig::default();
-        if self == Preset::Annealed {
+        if matches!(self, Preset::Annealed | Preset::Tuned) {
             c.ppo.lr_schedule = crate::ppo::Schedule::Linear;
+        }
+        if self == Preset::Tuned {
+            c.ppo.gamma = 0.999;
         }
         c
     }
@@ -162,6 +169,30 @@ impl RunConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn presets_change_only_what_they_name() {
+        use crate::ppo::Schedule;
+        let paper = Preset::Paper.config();
+        assert_eq!(paper, RunConfig::default());
+        let annealed = Preset::Annealed.config();
+        assert_eq!(annealed.ppo.lr_schedule, Schedule::Linear);
+        let tuned = Preset::Tuned.config();
+        assert_eq!(tuned.ppo.gamma, 0.999);
+        assert_eq!(
+            RunConfig {
+                ppo: crate::ppo::PpoConfig {
+                    gamma: paper.ppo.gamma,
+                    ..tuned.ppo.clone()
+                },
+                ..tuned.clone()
+            },
+            annealed
+        );
+        for preset in [Preset::Paper, Preset::Annealed, Preset::Tuned] {
+            preset.config().validate("preset").unwrap();
+        }
+    }
 
     #[test]
     fn empty_file_is_the_paper() {
