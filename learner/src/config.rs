@@ -181,7 +181,7 @@ mod tests {
         assert_eq!(tuned.ppo.gamma, 0.999);
         assert_eq!(
             RunConfig {
-                ppo: crate::ppo::PpoConfig {
+                ppo: PpoConfig {
                     gamma: paper.ppo.gamma,
                     ..tuned.ppo.clone()
                 },
