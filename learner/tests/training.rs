@@ -18,6 +18,25 @@ fn easy() -> (RunConfig, String) {
     (config, domain)
 }
 
+/// The easy variant, cut to `total_steps` with an evaluation of
+/// `eval_episodes` every `eval_interval`.
+fn easy_short(total_steps: u64, eval_interval: u64, eval_episodes: usize) -> (RunConfig, String) {
+    let (mut config, domain) = easy();
+    config.train.total_steps = total_steps;
+    config.train.eval_interval = eval_interval;
+    config.train.eval_episodes = eval_episodes;
+    (config, domain)
+}
+
+/// One key of every line of a run directory's JSONL log.
+fn column(dir: &Path, file: &str, key: &str) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join(file))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()[key].clone())
+        .collect()
+}
+
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("dialnav-training-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -66,10 +85,7 @@ fn easy_variant_is_learned_and_the_same_seed_gives_the_same_run() {
 
 #[test]
 fn stop_and_resume_equals_a_straight_run() {
-    let (mut config, domain) = easy();
-    config.train.total_steps = 4096; // 8 updates of 512 steps
-    config.train.eval_interval = 2048;
-    config.train.eval_episodes = 10;
+    let (config, domain) = easy_short(4096, 2048, 10); // 8 updates of 512 steps
     let straight = temp_dir("straight");
     train(&config, &domain, &straight, false);
 
@@ -96,14 +112,9 @@ fn stop_and_resume_equals_a_straight_run() {
         weights(&resumed.join("last"))
     );
     let steps = |d: &Path, file: &str| -> Vec<u64> {
-        std::fs::read_to_string(d.join(file))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                serde_json::from_str::<serde_json::Value>(l).unwrap()["env_steps"]
-                    .as_u64()
-                    .unwrap()
-            })
+        column(d, file, "env_steps")
+            .iter()
+            .map(|v| v.as_u64().unwrap())
             .collect()
     };
     assert_eq!(
@@ -127,10 +138,7 @@ fn stop_and_resume_equals_a_straight_run() {
 
 #[test]
 fn a_checkpoint_interrupted_mid_rotation_falls_back_to_the_previous_one() {
-    let (mut config, domain) = easy();
-    config.train.total_steps = 1024;
-    config.train.eval_interval = 512;
-    config.train.eval_episodes = 5;
+    let (mut config, domain) = easy_short(1024, 512, 5);
     let dir = temp_dir("rotation");
     train(&config, &domain, &dir, false);
     // A crash between moving `last` aside and moving the new one in.
@@ -160,25 +168,17 @@ fn a_run_directory_is_not_overwritten_without_resume() {
 
 #[test]
 fn linear_schedules_move_the_learning_rate_and_the_entropy_weight_per_update() {
-    let (mut config, domain) = easy();
-    config.train.total_steps = 2048; // 4 updates of 512 steps
-    config.train.eval_interval = 2048;
-    config.train.eval_episodes = 10;
+    let (mut config, domain) = easy_short(2048, 2048, 10); // 4 updates of 512 steps
     config.ppo.learning_rate = 0.002;
     config.ppo.lr_schedule = dialnav_learner::ppo::Schedule::Linear;
     config.ppo.ent_coef = 0.01;
     config.ppo.ent_schedule = dialnav_learner::ppo::Schedule::Linear;
     let dir = temp_dir("schedules");
     train(&config, &domain, &dir, false);
-    let column = |key: &str| -> Vec<f64> {
-        std::fs::read_to_string(dir.join("updates.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                serde_json::from_str::<serde_json::Value>(l).unwrap()[key]
-                    .as_f64()
-                    .unwrap()
-            })
+    let update_column = |key: &str| -> Vec<f64> {
+        column(&dir, "updates.jsonl", key)
+            .iter()
+            .map(|v| v.as_f64().unwrap())
             .collect()
     };
     let close = |got: Vec<f64>, want: [f64; 4]| {
@@ -188,6 +188,9 @@ fn linear_schedules_move_the_learning_rate_and_the_entropy_weight_per_update() {
         }
     };
     // Each update starts at 0, 512, 1024, 1536 of 2048 steps.
-    close(column("ent_coef"), [0.01, 0.0075, 0.005, 0.0025]);
-    close(column("learning_rate"), [0.002, 0.0015, 0.001, 0.0005]);
+    close(update_column("ent_coef"), [0.01, 0.0075, 0.005, 0.0025]);
+    close(
+        update_column("learning_rate"),
+        [0.002, 0.0015, 0.001, 0.0005],
+    );
 }
