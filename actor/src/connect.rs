@@ -11,11 +11,11 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use dialnav_common::domain::Domain;
-use dialnav_common::input::{InputKind, InputLayout};
-use dialnav_common::policy::FlatWeights;
-use dialnav_common::rollout::{PolicyVersion, RolloutWorker, StalenessPolicy, policy_actions};
-use dialnav_common::sim::Sim;
+use dialnav_common::env::domain::Domain;
+use dialnav_common::env::input::{InputKind, InputLayout};
+use dialnav_common::agent::policy::FlatWeights;
+use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, StalenessPolicy, policy_actions};
+use dialnav_common::env::sim::Sim;
 use dialnav_proto::auth::{AttachBearer, BearerToken, attach_bearer};
 use dialnav_proto::convert::{
     env_config_from_wire, method_from_wire, method_to_wire, policy_config_from_wire,

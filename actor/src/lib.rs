@@ -11,9 +11,9 @@ pub mod metrics;
 use std::sync::Arc;
 use std::time::Instant;
 
-use dialnav_common::batch::EnvBatch;
-use dialnav_common::input::InputKind;
-use dialnav_common::sim::Sim;
+use dialnav_common::env::batch::EnvBatch;
+use dialnav_common::env::input::InputKind;
+use dialnav_common::env::sim::Sim;
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;

@@ -11,7 +11,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use dialnav_actor::connect::{ConnectOptions, run};
 use dialnav_actor::metrics::ActorMetrics;
-use dialnav_common::sim::Sim;
+use dialnav_common::env::sim::Sim;
 use dialnav_proto::auth::BearerToken;
 
 /// Runs simulator batches for dialnav: with --connect, a stateless actor

@@ -8,9 +8,9 @@ use std::hint::black_box;
 use std::sync::Arc;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use dialnav_common::batch::EnvBatch;
-use dialnav_common::input::InputKind;
-use dialnav_common::sim::Sim;
+use dialnav_common::env::batch::EnvBatch;
+use dialnav_common::env::input::InputKind;
+use dialnav_common::env::sim::Sim;
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 

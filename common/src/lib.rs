@@ -1,34 +1,18 @@
 //! dialnav-common: the real-estate agent domain of "Learning Joint Policies
 //! for Human-Robot Dialog and Co-Navigation", exactly as `ENV_SPEC.md` pins it
-//! down.
+//! down, and the learned agent that acts in it.
 //!
-//! - [`domain`]: the domain file and its loader (§1);
-//! - [`config`]: `EnvConfig`, every probability and limit;
-//! - [`sim`]: episode start, one step, observations (§2–5);
-//! - [`act`]: actions and user responses, in the paper's act format (§3);
-//! - [`tracker`] and [`input`]: the dialog state tracker and policy inputs (§6);
-//! - [`baselines`]: the planner, RD+P and a random policy (§7);
-//! - [`metrics`] and [`eval`]: per-episode metrics and evaluations (§8);
-//! - [`policy`]: the recurrent actor-critic network (tch);
-//! - [`sequence`]: exact recurrent runs over sequences with episode starts;
-//! - [`rollout`]: rollout workers and trajectory chunks;
-//! - [`batch`]: B environments stepped into preallocated buffers;
-//! - [`seeds`]: disjoint evaluation and training episode seeds.
+//! - [`env`]: the environment — domain, simulator, tracker, policy inputs,
+//!   baselines, batches, evaluation and its statistics. Pure Rust, no
+//!   libtorch.
+//! - [`agent`] (default feature `agent`, which pulls tch): the recurrent
+//!   actor-critic, exact recurrent runs over sequences, rollout workers and
+//!   trajectory chunks, and a learned policy as an evaluation agent.
 //!
 //! This crate knows nothing of gRPC, Prometheus or the command line.
+//! `cargo test -p dialnav-common --no-default-features` tests the
+//! environment without linking libtorch.
 
-pub mod act;
-pub mod baselines;
-pub mod batch;
-pub mod config;
-pub mod domain;
-pub mod eval;
-pub mod ids;
-pub mod input;
-pub mod metrics;
-pub mod policy;
-pub mod rollout;
-pub mod seeds;
-pub mod sequence;
-pub mod sim;
-pub mod tracker;
+#[cfg(feature = "agent")]
+pub mod agent;
+pub mod env;

@@ -9,8 +9,8 @@ use std::fs::{self, File};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use dialnav_common::policy::ActorCritic;
-use dialnav_common::rollout::WorkerSnapshot;
+use dialnav_common::agent::policy::ActorCritic;
+use dialnav_common::agent::rollout::WorkerSnapshot;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use dialnav_common::eval::RulePolicy;
+use dialnav_common::env::eval::RulePolicy;
 
 use crate::config::{Method, Preset};
 

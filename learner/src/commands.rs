@@ -5,16 +5,17 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use dialnav_common::act::{Action, feedback_act};
-use dialnav_common::config::EnvConfig;
-use dialnav_common::domain::{Domain, DomainError, PAPER_DOMAIN_TOML};
-use dialnav_common::eval::{Agent, ModelAgent, RulePolicy, StepRecord, evaluate_rule, run_episode};
-use dialnav_common::ids::{EntityId, HouseId};
-use dialnav_common::metrics::EvalReport;
-use dialnav_common::policy::ActorCritic;
-use dialnav_common::rollout::StalenessPolicy;
-use dialnav_common::seeds::eval_episode_seed;
-use dialnav_common::sim::Sim;
+use dialnav_common::env::act::{Action, feedback_act};
+use dialnav_common::env::config::EnvConfig;
+use dialnav_common::env::domain::{Domain, DomainError, PAPER_DOMAIN_TOML};
+use dialnav_common::agent::model_agent::ModelAgent;
+use dialnav_common::env::eval::{Agent, RulePolicy, StepRecord, evaluate_rule, run_episode};
+use dialnav_common::env::ids::{EntityId, HouseId};
+use dialnav_common::env::stats::EvalReport;
+use dialnav_common::agent::policy::ActorCritic;
+use dialnav_common::agent::rollout::StalenessPolicy;
+use dialnav_common::env::seeds::eval_episode_seed;
+use dialnav_common::env::sim::Sim;
 use dialnav_proto::auth::BearerToken;
 
 use crate::LearnerError;

@@ -4,8 +4,8 @@
 
 use std::path::Path;
 
-use dialnav_common::config::{ConfigError, EnvConfig};
-use dialnav_common::policy::PolicyConfig;
+use dialnav_common::env::config::{ConfigError, EnvConfig};
+use dialnav_common::agent::policy::PolicyConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::ppo::PpoConfig;

@@ -30,8 +30,8 @@ pub mod train;
 
 use std::path::PathBuf;
 
-use dialnav_common::config::ConfigError;
-use dialnav_common::domain::DomainError;
+use dialnav_common::env::config::ConfigError;
+use dialnav_common::env::domain::DomainError;
 
 /// Why a learner command failed.
 #[derive(Debug, thiserror::Error)]

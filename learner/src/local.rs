@@ -11,15 +11,16 @@ use std::sync::mpsc::{Receiver, Sender, channel};
 use std::thread::JoinHandle;
 use std::time::Instant;
 
-use dialnav_common::domain::Domain;
-use dialnav_common::eval::{ModelAgent, evaluate};
-use dialnav_common::input::InputKind;
-use dialnav_common::metrics::EvalReport;
-use dialnav_common::policy::{ActorCritic, FlatWeights};
-use dialnav_common::rollout::{
+use dialnav_common::env::domain::Domain;
+use dialnav_common::agent::model_agent::ModelAgent;
+use dialnav_common::env::eval::evaluate;
+use dialnav_common::env::input::InputKind;
+use dialnav_common::env::stats::EvalReport;
+use dialnav_common::agent::policy::{ActorCritic, FlatWeights};
+use dialnav_common::agent::rollout::{
     PolicyVersion, RolloutWorker, TrajectoryChunk, WorkerSnapshot, policy_actions,
 };
-use dialnav_common::sim::Sim;
+use dialnav_common::env::sim::Sim;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use tch::Device;
@@ -339,7 +340,7 @@ pub fn evaluate_model(
 
 /// The width of the input `kind` on `sim`.
 pub fn input_dim(kind: InputKind, sim: &Sim) -> usize {
-    dialnav_common::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim
+    dialnav_common::env::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim
 }
 
 fn copy_model(model: &ActorCritic) -> ActorCritic {

@@ -6,8 +6,8 @@
 use std::sync::Mutex;
 use std::time::Instant;
 
-use dialnav_common::metrics::EvalReport;
-use dialnav_common::rollout::{PolicyVersion, TrajectoryChunk};
+use dialnav_common::env::stats::EvalReport;
+use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk};
 use dialnav_proto::Rejection;
 use prometheus::{
     Gauge, Histogram, HistogramOpts, IntCounter, IntCounterVec, IntGauge, Opts, Registry,

@@ -2,7 +2,7 @@
 //! clipped surrogate, the value and entropy losses, per-minibatch advantage
 //! normalisation. Every loss takes a mask so padding never counts.
 
-use dialnav_common::sequence::SequenceMethod;
+use dialnav_common::agent::sequence::SequenceMethod;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 

@@ -3,7 +3,7 @@
 use std::fmt::Write as _;
 
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
-use dialnav_common::metrics::{EvalReport, mean_and_se};
+use dialnav_common::env::stats::{EvalReport, mean_and_se};
 
 /// One table row per report: each metric as mean ± standard error.
 pub fn table(reports: &[(String, EvalReport)]) -> String {

@@ -21,14 +21,14 @@ use std::pin::Pin;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use dialnav_common::domain::Domain;
-use dialnav_common::input::InputKind;
-use dialnav_common::policy::FlatWeights;
-use dialnav_common::rollout::{
+use dialnav_common::env::domain::Domain;
+use dialnav_common::env::input::InputKind;
+use dialnav_common::agent::policy::FlatWeights;
+use dialnav_common::agent::rollout::{
     PolicyVersion, StalenessPolicy, TrajectoryChunk, WorkerSnapshot, policy_actions,
 };
-use dialnav_common::seeds::mix64;
-use dialnav_common::sim::Sim;
+use dialnav_common::env::seeds::mix64;
+use dialnav_common::env::sim::Sim;
 use dialnav_proto::auth::{BearerToken, require_bearer};
 use dialnav_proto::convert::{
     env_config_to_wire, method_to_wire, policy_config_to_wire, staleness_to_wire,
@@ -569,7 +569,7 @@ impl LearnerRpc for Service {
 fn ingest(mut t: GrpcTransport, opts: &LocalOptions) -> Result<Summary, LearnerError> {
     let hub = t.hub.clone();
     let c = &hub.config;
-    let model = dialnav_common::policy::ActorCritic::new_seeded(
+    let model = dialnav_common::agent::policy::ActorCritic::new_seeded(
         &c.policy,
         hub.spec.obs_dim,
         hub.spec.num_actions,

@@ -10,8 +10,8 @@
 
 use std::time::Instant;
 
-use dialnav_common::policy::{ActorCritic, PolicyConfig, RecurrentState};
-use dialnav_common::rollout::{PolicyVersion, TrajectoryChunk};
+use dialnav_common::agent::policy::{ActorCritic, PolicyConfig, RecurrentState};
+use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_xoshiro::Xoshiro256PlusPlus;

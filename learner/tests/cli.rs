@@ -87,7 +87,7 @@ fn eval_prints_a_table_by_default() {
 
 #[test]
 fn a_broken_domain_file_exits_2_naming_file_house_and_field() {
-    let text = dialnav_common::domain::PAPER_DOMAIN_TOML.replacen(
+    let text = dialnav_common::env::domain::PAPER_DOMAIN_TOML.replacen(
         "view = \"ordinary\"",
         "view = \"panoramic\"",
         1,

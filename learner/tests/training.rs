@@ -52,7 +52,7 @@ fn train(config: &RunConfig, domain: &str, dir: &Path, resume: bool) -> Summary 
     run_local(config, &opts, &mut std::io::sink()).unwrap()
 }
 
-fn weights(checkpoint: &Path) -> dialnav_common::policy::FlatWeights {
+fn weights(checkpoint: &Path) -> dialnav_common::agent::policy::FlatWeights {
     load_policy(checkpoint).unwrap().2.to_flat()
 }
 

@@ -3,8 +3,8 @@
 //! number and range against the run's [`ChunkSpec`] and names the first
 //! field that is wrong.
 
-use dialnav_common::rollout::{PolicyVersion, TrajectoryChunk};
-use dialnav_common::sim::EpisodeStats;
+use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk};
+use dialnav_common::env::sim::EpisodeStats;
 
 use crate::{Rejection, WireCode, WireError, pb};
 

@@ -4,8 +4,8 @@
 //! yields a model only once every piece has arrived and the checksum holds.
 
 use bytes::Bytes;
-use dialnav_common::policy::FlatWeights;
-use dialnav_common::rollout::PolicyVersion;
+use dialnav_common::agent::policy::FlatWeights;
+use dialnav_common::agent::rollout::PolicyVersion;
 use prost::Message;
 
 use crate::{Rejection, WEIGHTS_PIECE_BYTES, WireCode, WireError, pb};

@@ -4,9 +4,9 @@
 //! episodes instead of sampling. Each sampled mean must lie within 4.5 of
 //! its standard errors of the exact value.
 
-use dialnav_common::eval::{RulePolicy, evaluate_rule};
-use dialnav_common::metrics::EvalReport;
-use dialnav_common::sim::Sim;
+use dialnav_common::env::eval::{RulePolicy, evaluate_rule};
+use dialnav_common::env::stats::EvalReport;
+use dialnav_common::env::sim::Sim;
 
 /// `python3 tests/reference/exact.py --policy all`: success rate, episode
 /// length, proximity rate.

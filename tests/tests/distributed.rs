@@ -12,7 +12,7 @@ use std::sync::mpsc::{Receiver, channel};
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use dialnav_common::policy::FlatWeights;
+use dialnav_common::agent::policy::FlatWeights;
 use dialnav_learner::local::load_policy;
 
 /// The process tests run one at a time: each starts a learner and actors,

@@ -3,12 +3,12 @@
 
 use std::sync::Arc;
 
-use dialnav_common::act::{Action, ActionSpace, Feedback};
-use dialnav_common::batch::EnvBatch;
-use dialnav_common::input::{InputKind, InputLayout};
-use dialnav_common::seeds::train_episode_seed;
-use dialnav_common::sim::{EnvState, STEP_COST, Sim, Step};
-use dialnav_common::tracker::Tracker;
+use dialnav_common::env::act::{Action, ActionSpace, Feedback};
+use dialnav_common::env::batch::EnvBatch;
+use dialnav_common::env::input::{InputKind, InputLayout};
+use dialnav_common::env::seeds::train_episode_seed;
+use dialnav_common::env::sim::{EnvState, STEP_COST, Sim, Step};
+use dialnav_common::env::tracker::Tracker;
 use proptest::prelude::*;
 
 fn paper() -> &'static Sim {

@@ -5,11 +5,11 @@
 
 use std::sync::Arc;
 
-use dialnav_common::input::InputKind;
-use dialnav_common::policy::{ActorCritic, PolicyConfig, RecurrentState};
-use dialnav_common::rollout::{PolicyVersion, RolloutWorker, TrajectoryChunk};
-use dialnav_common::sequence::SequenceMethod;
-use dialnav_common::sim::Sim;
+use dialnav_common::env::input::InputKind;
+use dialnav_common::agent::policy::{ActorCritic, PolicyConfig, RecurrentState};
+use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, TrajectoryChunk};
+use dialnav_common::agent::sequence::SequenceMethod;
+use dialnav_common::env::sim::Sim;
 use tch::{Device, Kind, Tensor};
 
 fn config() -> PolicyConfig {

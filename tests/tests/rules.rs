@@ -3,11 +3,11 @@
 
 use std::sync::Arc;
 
-use dialnav_common::act::{Action, Feedback};
-use dialnav_common::config::EnvConfig;
-use dialnav_common::domain::Domain;
-use dialnav_common::ids::{EntityId, HouseId, RoomId};
-use dialnav_common::sim::{EnvState, STEP_COST, Sim};
+use dialnav_common::env::act::{Action, Feedback};
+use dialnav_common::env::config::EnvConfig;
+use dialnav_common::env::domain::Domain;
+use dialnav_common::env::ids::{EntityId, HouseId, RoomId};
+use dialnav_common::env::sim::{EnvState, STEP_COST, Sim};
 
 const L: RoomId = RoomId(0); // livingroom
 const K: RoomId = RoomId(1); // kitchen
@@ -398,8 +398,8 @@ fn stepping_a_finished_episode_panics() {
 
 #[test]
 fn dpp_decision_runs_the_planner_then_informs() {
-    use dialnav_common::batch::EnvBatch;
-    use dialnav_common::input::InputKind;
+    use dialnav_common::env::batch::EnvBatch;
+    use dialnav_common::env::input::InputKind;
     let d = Domain::paper();
     let star = d
         .houses

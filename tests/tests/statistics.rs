@@ -4,11 +4,11 @@
 
 use std::sync::Arc;
 
-use dialnav_common::act::{Action, Feedback};
-use dialnav_common::config::EnvConfig;
-use dialnav_common::domain::Domain;
-use dialnav_common::ids::{EntityId, HouseId, RoomId};
-use dialnav_common::sim::{EnvState, Sim};
+use dialnav_common::env::act::{Action, Feedback};
+use dialnav_common::env::config::EnvConfig;
+use dialnav_common::env::domain::Domain;
+use dialnav_common::env::ids::{EntityId, HouseId, RoomId};
+use dialnav_common::env::sim::{EnvState, Sim};
 
 const N: u64 = 40_000;
 const L: RoomId = RoomId(0);

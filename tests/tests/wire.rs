@@ -6,10 +6,10 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use dialnav_common::domain::Domain;
-use dialnav_common::input::InputKind;
-use dialnav_common::rollout::{PolicyVersion, RolloutWorker};
-use dialnav_common::sim::Sim;
+use dialnav_common::env::domain::Domain;
+use dialnav_common::env::input::InputKind;
+use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
+use dialnav_common::env::sim::Sim;
 use dialnav_learner::config::RunConfig;
 use dialnav_learner::local::LocalOptions;
 use dialnav_learner::serve::{Listeners, ServeOptions, serve};

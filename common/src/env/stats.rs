@@ -1,9 +1,9 @@
-//! The metrics of ENV_SPEC §8 over an evaluation: the mean and standard error
+//! The statistics of ENV_SPEC §8 over an evaluation: the mean and standard error
 //! of success, episode length and proximity rate.
 
 use serde::Serialize;
 
-use crate::sim::EpisodeStats;
+use crate::env::sim::EpisodeStats;
 
 /// Mean and standard error (sample standard deviation over √n) of `xs`;
 /// the error is 0 for fewer than two samples.

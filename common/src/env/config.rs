@@ -9,7 +9,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::domain::Domain;
+use crate::env::domain::Domain;
 
 /// The simulator's parameters. Field names and defaults are ENV_SPEC's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

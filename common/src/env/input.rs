@@ -6,9 +6,9 @@
 //! action one-hot (A, zero at t = 0) | t / max_steps (1). DP+P: the same
 //! without `user_present` and the user-room block.
 
-use crate::act::{Action, ActionSpace};
-use crate::sim::Observation;
-use crate::tracker::Tracker;
+use crate::env::act::{Action, ActionSpace};
+use crate::env::sim::Observation;
+use crate::env::tracker::Tracker;
 
 /// Which policy input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -149,8 +149,8 @@ impl InputLayout {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::act::Feedback;
-    use crate::ids::{EntityId, RoomId};
+    use crate::env::act::Feedback;
+    use crate::env::ids::{EntityId, RoomId};
 
     fn space() -> ActionSpace {
         ActionSpace {

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use indexmap::IndexMap;
 use serde::Deserialize;
 
-use crate::ids::{EntityId, HouseId, RoomId};
+use crate::env::ids::{EntityId, HouseId, RoomId};
 
 /// The one schema version this loader reads.
 pub const SCHEMA_VERSION: u32 = 1;
@@ -27,7 +27,7 @@ pub const MAX_ROOMS: usize = 32;
 pub const MAX_VALUES: usize = 255;
 
 /// The paper's real-estate domain, shipped with the crate (ENV_SPEC §1).
-pub const PAPER_DOMAIN_TOML: &str = include_str!("../data/real_estate.toml");
+pub const PAPER_DOMAIN_TOML: &str = include_str!("../../data/real_estate.toml");
 /// The name under which the embedded paper domain reports errors.
 pub const PAPER_DOMAIN_NAME: &str = "common/data/real_estate.toml";
 

@@ -1,13 +1,13 @@
 //! Running policies on episodes: one episode with a per-step hook (for
 //! transcripts), and an evaluation on the fixed evaluation seeds.
 
-use crate::act::{Action, Feedback, UserMove};
-use crate::baselines::{RandomPolicy, RdPolicy, RdVariant};
-use crate::ids::RoomId;
-use crate::metrics::EvalReport;
-use crate::seeds::{eval_episode_seed, policy_seed};
-use crate::sim::{EnvState, EpisodeStats, Observation, Sim};
-use crate::tracker::Tracker;
+use crate::env::act::{Action, Feedback, UserMove};
+use crate::env::baselines::{RandomPolicy, RdPolicy, RdVariant};
+use crate::env::ids::RoomId;
+use crate::env::stats::EvalReport;
+use crate::env::seeds::{eval_episode_seed, policy_seed};
+use crate::env::sim::{EnvState, EpisodeStats, Observation, Sim};
+use crate::env::tracker::Tracker;
 
 /// A policy that acts on what the robot sees, one episode at a time.
 pub trait Agent {
@@ -171,118 +171,4 @@ pub fn evaluate_rule(sim: &Sim, policy: RulePolicy, episodes: usize, eval_seed: 
         policy.name(),
         &evaluate(sim, &mut agent, episodes, eval_seed),
     )
-}
-
-/// A learned policy as an [`Agent`]: the model, its recurrent state and the
-/// previous action (for the input encoding). Arg-max or sampled. For the
-/// DP+P input the model takes dialog decisions (E informs and report) and an
-/// inform about another room runs the planner first (ENV_SPEC §7); the model
-/// is consulted only at decisions.
-#[derive(Debug)]
-pub struct ModelAgent {
-    model: crate::policy::ActorCritic,
-    layout: crate::input::InputLayout,
-    state: crate::policy::RecurrentState,
-    prev_action: Option<Action>,
-    start: bool,
-    greedy: bool,
-    rng: rand_xoshiro::Xoshiro256PlusPlus,
-    buf: Vec<f32>,
-    /// DP+P: the planner toward the room of the pending inform, and the inform.
-    pending: Option<(crate::baselines::Planner, Action)>,
-    entity_rooms: Vec<RoomId>,
-}
-
-impl ModelAgent {
-    /// Wraps `model` for the input `kind` of `sim`; `greedy` takes the
-    /// arg-max action (the paper's evaluation), else samples.
-    pub fn new(
-        model: crate::policy::ActorCritic,
-        sim: &Sim,
-        kind: crate::input::InputKind,
-        greedy: bool,
-    ) -> ModelAgent {
-        use rand::SeedableRng;
-        let layout = crate::input::InputLayout::new(kind, sim.actions(), sim.config().max_steps);
-        ModelAgent {
-            state: model.zero_state(1),
-            model,
-            buf: vec![0.0; layout.dim],
-            layout,
-            prev_action: None,
-            start: true,
-            greedy,
-            rng: rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0),
-            pending: None,
-            entity_rooms: sim.domain().entities.iter().map(|e| e.room).collect(),
-        }
-    }
-
-    /// The model's choice for this observation.
-    fn decide(&mut self, obs: &Observation, tracker: &Tracker) -> usize {
-        use rand::RngExt;
-        self.layout
-            .encode(obs, tracker, self.prev_action, &mut self.buf);
-        let x = tch::Tensor::from_slice(&self.buf).view([1, self.layout.dim as i64]);
-        let starts = tch::Tensor::from_slice(&[f32::from(u8::from(self.start))]);
-        let (logits, _, next) = self.model.step(&x, &starts, &self.state);
-        self.state = next;
-        self.start = false;
-        if self.greedy {
-            return logits.argmax(-1, false).int64_value(&[0]) as usize;
-        }
-        let probs: Vec<f32> =
-            Vec::try_from(logits.softmax(-1, tch::Kind::Float).flatten(0, -1)).expect("f32 logits");
-        crate::rollout::sample_categorical(&probs, self.rng.random::<f32>())
-    }
-}
-
-impl Agent for ModelAgent {
-    fn begin(&mut self, _first: &Observation, episode_seed: u64) {
-        use rand::SeedableRng;
-        self.state = self.model.zero_state(1);
-        self.prev_action = None;
-        self.start = true;
-        self.pending = None;
-        self.rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(policy_seed(episode_seed));
-    }
-
-    fn act(&mut self, obs: &Observation, tracker: &Tracker) -> Action {
-        let action = match self.layout.kind {
-            crate::input::InputKind::Joint => {
-                let index = self.decide(obs, tracker);
-                self.layout
-                    .actions()
-                    .decode(index)
-                    .expect("the model has A outputs")
-            }
-            crate::input::InputKind::DpP => {
-                if self.pending.is_none() {
-                    let d = self.decide(obs, tracker);
-                    let target = if d < self.entity_rooms.len() {
-                        Action::Inform(crate::ids::EntityId::from_index(d))
-                    } else {
-                        Action::Report
-                    };
-                    let room = match target {
-                        Action::Inform(e) => self.entity_rooms[e.index()],
-                        _ => obs.robot_room,
-                    };
-                    let n = self.layout.num_rooms();
-                    self.pending = Some((crate::baselines::Planner::new(room, n), target));
-                }
-                let (planner, target) = self.pending.as_mut().expect("set above");
-                match planner.next(obs.robot_room) {
-                    Some(a) => a,
-                    None => {
-                        let t = *target;
-                        self.pending = None;
-                        t
-                    }
-                }
-            }
-        };
-        self.prev_action = Some(action);
-        action
-    }
 }

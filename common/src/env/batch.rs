@@ -8,13 +8,12 @@
 
 use std::sync::Arc;
 
-use crate::act::Action;
-use crate::baselines::Planner;
-use crate::ids::EntityId;
-use crate::input::{InputKind, InputLayout};
-use crate::seeds::train_episode_seed;
-use crate::sim::{EnvState, EpisodeStats, Observation, Sim};
-use crate::tracker::Tracker;
+use crate::env::act::Action;
+use crate::env::dialog::DialogMacro;
+use crate::env::input::{InputKind, InputLayout};
+use crate::env::seeds::train_episode_seed;
+use crate::env::sim::{EnvState, EpisodeStats, Observation, Sim};
+use crate::env::tracker::Tracker;
 
 /// Why a batch step was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -100,7 +99,7 @@ impl EnvBatch {
                 Observation {
                     robot_room: sim.domain().entrance,
                     user_present: true,
-                    feedback: crate::act::Feedback::None,
+                    feedback: crate::env::act::Feedback::None,
                     t: 0
                 };
                 num_envs
@@ -200,30 +199,18 @@ impl EnvBatch {
         }
         self.finished.clear();
         self.env_steps = 0;
-        let n = self.sim.domain().num_rooms();
         for (i, &d) in decisions.iter().enumerate() {
-            let target = if d as usize == e {
-                Action::Report
-            } else {
-                Action::Inform(EntityId(d as u8))
-            };
-            let mut planner = match target {
-                Action::Inform(x) => Some(Planner::new(self.sim.domain().entity_room(x), n)),
-                _ => None,
-            };
+            let mut plan =
+                DialogMacro::new(self.sim.domain(), d as usize).expect("checked above");
             let mut reward = 0.0;
             loop {
-                let robot = self.states[i].robot_room();
-                let action = planner
-                    .as_mut()
-                    .and_then(|p| p.next(robot))
-                    .unwrap_or(target);
+                let (action, last) = plan.next(self.states[i].robot_room());
                 let step = self.step_one(i, action);
                 self.env_steps += 1;
                 reward += step.reward;
                 self.terminated[i] = step.terminated;
                 self.truncated[i] = step.truncated;
-                if step.done() || action == target {
+                if step.done() || last {
                     break;
                 }
             }
@@ -234,7 +221,7 @@ impl EnvBatch {
 
     /// One environment step of environment i: simulator, tracker, input;
     /// an episode that ends is recorded in `finished` and reset.
-    fn step_one(&mut self, i: usize, action: Action) -> crate::sim::Step {
+    fn step_one(&mut self, i: usize, action: Action) -> crate::env::sim::Step {
         let dim = self.layout.dim;
         let step = self.sim.step(&mut self.states[i], action);
         self.trackers[i].update(action, step.observation.feedback);

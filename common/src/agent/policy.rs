@@ -15,7 +15,7 @@
 use serde::{Deserialize, Serialize};
 use tch::nn;
 
-use crate::sequence::{LstmParams, SequenceMethod, run_lstm, starts_from_tensor};
+use crate::agent::sequence::{LstmParams, SequenceMethod, run_lstm, starts_from_tensor};
 use tch::{Device, Kind, Tensor};
 
 /// The network's shape.

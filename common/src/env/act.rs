@@ -4,8 +4,8 @@
 
 use std::fmt;
 
-use crate::domain::Domain;
-use crate::ids::{EntityId, HouseId, RoomId};
+use crate::env::domain::Domain;
+use crate::env::ids::{EntityId, HouseId, RoomId};
 
 /// One robot action (ENV_SPEC §3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]

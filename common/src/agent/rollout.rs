@@ -17,11 +17,11 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::batch::EnvBatch;
-use crate::input::InputKind;
-use crate::policy::{ActorCritic, FlatWeights, PolicyConfig, RecurrentState};
-use crate::seeds::mix64;
-use crate::sim::{EpisodeStats, Sim};
+use crate::env::batch::EnvBatch;
+use crate::env::input::InputKind;
+use crate::agent::policy::{ActorCritic, FlatWeights, PolicyConfig, RecurrentState};
+use crate::env::seeds::mix64;
+use crate::env::sim::{EpisodeStats, Sim};
 
 /// A policy version: how many updates produced the weights.
 #[derive(
@@ -227,7 +227,7 @@ pub fn sample_categorical(probs: &[f32], u: f32) -> usize {
 /// simulator and the weights (for checkpoints).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WorkerSnapshot {
-    batch: crate::batch::BatchSnapshot,
+    batch: crate::env::batch::BatchSnapshot,
     state: [Vec<f32>; 4],
     starts: Vec<bool>,
     rng: Xoshiro256PlusPlus,

@@ -1,8 +1,8 @@
 //! The dialog state tracker (ENV_SPEC §6): per entity, what the dialog so far
 //! says about it.
 
-use crate::act::{Action, Feedback};
-use crate::ids::EntityId;
+use crate::env::act::{Action, Feedback};
+use crate::env::ids::EntityId;
 
 /// What the tracker holds for one entity.
 #[derive(

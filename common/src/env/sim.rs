@@ -13,10 +13,10 @@ use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 
-use crate::act::{Action, ActionSpace, Feedback};
-use crate::config::{ConfigError, EnvConfig};
-use crate::domain::{Domain, MAX_ENTITIES};
-use crate::ids::{EntityId, HouseId, RoomId};
+use crate::env::act::{Action, ActionSpace, Feedback};
+use crate::env::config::{ConfigError, EnvConfig};
+use crate::env::domain::{Domain, MAX_ENTITIES};
+use crate::env::ids::{EntityId, HouseId, RoomId};
 
 /// The step cost of every step but a report (ENV_SPEC §4).
 pub const STEP_COST: f32 = -0.01;
@@ -112,7 +112,7 @@ pub struct EpisodeStats {
 mod serde_big_array {
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-    use crate::domain::MAX_ENTITIES;
+    use crate::env::domain::MAX_ENTITIES;
 
     pub fn serialize<S: Serializer>(a: &[u8; MAX_ENTITIES], s: S) -> Result<S::Ok, S::Error> {
         a.as_slice().serialize(s)
@@ -178,6 +178,11 @@ impl Sim {
     /// The domain.
     pub fn domain(&self) -> &Domain {
         &self.domain
+    }
+
+    /// The domain, shared.
+    pub fn domain_arc(&self) -> Arc<Domain> {
+        self.domain.clone()
     }
 
     /// The config.

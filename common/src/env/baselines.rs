@@ -7,11 +7,11 @@
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use crate::act::{Action, ActionSpace};
-use crate::domain::Domain;
-use crate::ids::{EntityId, RoomId};
-use crate::sim::Observation;
-use crate::tracker::Tracker;
+use crate::env::act::{Action, ActionSpace};
+use crate::env::domain::Domain;
+use crate::env::ids::{EntityId, RoomId};
+use crate::env::sim::Observation;
+use crate::env::tracker::Tracker;
 
 /// Brings the robot to a room: `guidance r` once, then `goto r` until the
 /// robot is there, giving up after `2N + 2` gotos. Never looks at
@@ -205,7 +205,7 @@ impl RandomPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::act::Feedback;
+    use crate::env::act::Feedback;
 
     fn obs(room: u8) -> Observation {
         Observation {

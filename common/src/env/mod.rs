@@ -1,0 +1,29 @@
+//! The environment of ENV_SPEC: everything a policy acts in and is measured
+//! by, with no libtorch.
+//!
+//! - [`domain`]: the domain file and its loader (§1);
+//! - [`config`]: `EnvConfig`, every probability and limit;
+//! - [`sim`]: episode start, one step, observations (§2–5);
+//! - [`act`]: actions and user responses, in the paper's act format (§3);
+//! - [`tracker`] and [`input`]: the dialog state tracker and policy inputs (§6);
+//! - [`baselines`]: the planner, RD+P and a random policy (§7);
+//! - [`dialog`]: DP+P's dialog decisions and the planner macro that carries
+//!   one out (§7), for training and evaluation alike;
+//! - [`stats`] and [`eval`]: per-episode statistics and evaluations (§8);
+//! - [`batch`]: B environments stepped into preallocated buffers;
+//! - [`seeds`]: disjoint evaluation and training episode seeds;
+//! - [`ids`]: newtypes for rooms, entities and houses.
+
+pub mod act;
+pub mod baselines;
+pub mod batch;
+pub mod config;
+pub mod dialog;
+pub mod domain;
+pub mod eval;
+pub mod ids;
+pub mod input;
+pub mod seeds;
+pub mod sim;
+pub mod stats;
+pub mod tracker;
