@@ -10,10 +10,10 @@
 use std::sync::Arc;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use dialnav_common::env::input::InputKind;
 use dialnav_common::agent::policy::PolicyConfig;
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
 use dialnav_common::agent::sequence::SequenceMethod;
+use dialnav_common::env::input::InputKind;
 use dialnav_common::env::sim::Sim;
 use dialnav_learner::ppo::PpoConfig;
 use dialnav_learner::train::Learner;

@@ -232,6 +232,6 @@ pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointE
     let tensors =
         Tensor::read_safetensors(&opt_path).map_err(|e| invalid(&opt_path, e.to_string()))?;
     opt.load_state(&tensors, state.adam_steps)
-        .map_err(|m| invalid(&opt_path, m))?;
+        .map_err(|e| invalid(&opt_path, e.to_string()))?;
     Ok(state)
 }

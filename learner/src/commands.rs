@@ -5,17 +5,17 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use dialnav_common::agent::model_agent::ModelAgent;
+use dialnav_common::agent::policy::ActorCritic;
+use dialnav_common::agent::rollout::StalenessPolicy;
 use dialnav_common::env::act::{Action, feedback_act};
 use dialnav_common::env::config::EnvConfig;
 use dialnav_common::env::domain::{Domain, DomainError, PAPER_DOMAIN_TOML};
-use dialnav_common::agent::model_agent::ModelAgent;
 use dialnav_common::env::eval::{Agent, RulePolicy, StepRecord, evaluate_rule, run_episode};
 use dialnav_common::env::ids::{EntityId, HouseId};
-use dialnav_common::env::stats::EvalReport;
-use dialnav_common::agent::policy::ActorCritic;
-use dialnav_common::agent::rollout::StalenessPolicy;
 use dialnav_common::env::seeds::eval_episode_seed;
 use dialnav_common::env::sim::Sim;
+use dialnav_common::env::stats::EvalReport;
 use dialnav_proto::auth::BearerToken;
 
 use crate::LearnerError;
@@ -24,8 +24,11 @@ use crate::cli::{
     TranscriptArgs,
 };
 use crate::config::{Method, RunConfig};
-use crate::local::{LocalOptions, Summary, evaluate_model, input_kind, load_policy, run_local};
+use crate::engine::RunOptions;
+use crate::learned::{evaluate_model, load_policy};
+use crate::local::run_local;
 use crate::report;
+use crate::run_dir::Summary;
 use crate::serve::{Listeners, ServeOptions};
 
 /// Runs one subcommand.
@@ -249,10 +252,7 @@ async fn stop_signal() {
 /// The run a `local` or `serve` command line describes: a resumed run's own
 /// config and domain, or the given (default: the paper's) with overrides;
 /// the run directory defaults to `runs/<mode>-<method>-seed<S>`.
-pub fn resolve_run(
-    args: &LocalArgs,
-    mode: &str,
-) -> Result<(RunConfig, LocalOptions), LearnerError> {
+pub fn resolve_run(args: &LocalArgs, mode: &str) -> Result<(RunConfig, RunOptions), LearnerError> {
     let default_dir = |method: Method, seed: u64| {
         PathBuf::from(format!("runs/{mode}-{}-seed{seed}", method.name()))
     };
@@ -321,7 +321,7 @@ pub fn resolve_run(
     config.validate("command line")?;
     Ok((
         config,
-        LocalOptions {
+        RunOptions {
             run_dir,
             resume: args.resume,
             domain_toml,
@@ -434,7 +434,7 @@ pub fn transcript(args: &TranscriptArgs, out: &mut impl Write) -> Result<(), Lea
         }
         PolicyKind::Learned(method) => {
             let (sim, model) = learned(method, args.checkpoint.as_deref(), &args.env)?;
-            let mut agent = ModelAgent::new(model, &sim, input_kind(method), true);
+            let mut agent = ModelAgent::new(model, &sim, method.input_kind(), true);
             write_transcript(&sim, &mut agent, paper_name(kind), args.seed, out)
         }
     }

@@ -4,8 +4,9 @@
 
 use std::path::Path;
 
-use dialnav_common::env::config::{ConfigError, EnvConfig};
 use dialnav_common::agent::policy::PolicyConfig;
+use dialnav_common::env::config::{ConfigError, EnvConfig};
+use dialnav_common::env::input::InputKind;
 use serde::{Deserialize, Serialize};
 
 use crate::ppo::PpoConfig;
@@ -26,6 +27,14 @@ impl Method {
         match self {
             Method::Joint => "joint",
             Method::DpP => "dp-p",
+        }
+    }
+
+    /// The policy input the method reads.
+    pub fn input_kind(self) -> InputKind {
+        match self {
+            Method::Joint => InputKind::Joint,
+            Method::DpP => InputKind::DpP,
         }
     }
 }

@@ -4,8 +4,12 @@
 //!
 //! - [`cli`]: the command-line types (clap);
 //! - [`config`]: the run config (`[env]`, `[ppo]`, `[policy]`, `[train]`);
-//! - [`local`]: local-mode training, the transport interface, run directories;
+//! - [`engine`]: the training engine both modes share, its `Transport` and
+//!   observer interfaces, `RunOptions`;
+//! - [`run_dir`]: the run directory's logs and `summary.json`;
+//! - [`local`]: local mode — the in-process transport and `run_local`;
 //! - [`serve`]: `learner serve`, the engine behind gRPC for remote actors;
+//! - [`learned`]: loading a learned policy from a checkpoint, evaluating one;
 //! - [`metrics`]: the learner's Prometheus metrics;
 //! - [`checkpoint`]: atomic checkpoints that resume exactly;
 //! - [`commands`]: `eval`, `baselines`, `transcript`, `info`;
@@ -19,12 +23,15 @@ pub mod checkpoint;
 pub mod cli;
 pub mod commands;
 pub mod config;
+pub mod engine;
+pub mod learned;
 pub mod local;
 pub mod metrics;
 pub mod optim;
 pub mod plot;
 pub mod ppo;
 pub mod report;
+pub mod run_dir;
 pub mod serve;
 pub mod train;
 
@@ -64,9 +71,18 @@ pub enum LearnerError {
     /// A checkpoint could not be written or read.
     #[error(transparent)]
     Checkpoint(#[from] checkpoint::CheckpointError),
-    /// The rollout worker failed.
+    /// The rollout transport failed.
     #[error(transparent)]
-    Worker(#[from] local::TransportError),
+    Worker(#[from] engine::TransportError),
+    /// `serve`'s engine did not stop in time after a stop request.
+    #[error("the engine did not stop within {seconds} s of the stop request")]
+    EngineStuck {
+        /// The bound waited.
+        seconds: u64,
+    },
+    /// `serve`'s engine thread panicked.
+    #[error("the engine thread panicked")]
+    EnginePanicked,
     /// libtorch failed.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
@@ -86,6 +102,8 @@ impl LearnerError {
             }
             LearnerError::Checkpoint(_)
             | LearnerError::Worker(_)
+            | LearnerError::EngineStuck { .. }
+            | LearnerError::EnginePanicked
             | LearnerError::Write { .. }
             | LearnerError::Output(_)
             | LearnerError::Torch(_) => 1,

@@ -6,14 +6,14 @@
 use std::sync::Mutex;
 use std::time::Instant;
 
-use dialnav_common::env::stats::EvalReport;
 use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk};
+use dialnav_common::env::stats::EvalReport;
 use dialnav_proto::Rejection;
 use prometheus::{
     Gauge, Histogram, HistogramOpts, IntCounter, IntCounterVec, IntGauge, Opts, Registry,
 };
 
-use crate::local::EngineObserver;
+use crate::engine::EngineObserver;
 use crate::train::UpdateStats;
 
 /// Every learner metric.

@@ -5,6 +5,27 @@
 
 use tch::{Kind, Tensor};
 
+/// Why saved optimizer state does not fit the parameters.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum OptimStateError {
+    /// A moment tensor is missing.
+    #[error("optimizer state lacks `{key}`")]
+    Missing {
+        /// Its key, `m.<param>` or `v.<param>`.
+        key: String,
+    },
+    /// A moment tensor has another shape than its parameter.
+    #[error("optimizer tensor `{key}` has shape {given:?}, expected {expected:?}")]
+    Shape {
+        /// Its key.
+        key: String,
+        /// Its shape.
+        given: Vec<i64>,
+        /// The parameter's.
+        expected: Vec<i64>,
+    },
+}
+
 /// Adam's state for a list of parameters, in a fixed order.
 #[derive(Debug)]
 pub struct Adam {
@@ -130,18 +151,24 @@ impl Adam {
     }
 
     /// Restores moments and step count; refuses missing or misshapen tensors.
-    pub fn load_state(&mut self, tensors: &[(String, Tensor)], step: i64) -> Result<(), String> {
+    pub fn load_state(
+        &mut self,
+        tensors: &[(String, Tensor)],
+        step: i64,
+    ) -> Result<(), OptimStateError> {
         let find = |key: &str| tensors.iter().find(|(n, _)| n == key).map(|(_, t)| t);
         for (i, (name, p)) in self.params.iter().enumerate() {
             for (prefix, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
                 let key = format!("{prefix}.{name}");
-                let t = find(&key).ok_or_else(|| format!("optimizer state lacks `{key}`"))?;
+                let Some(t) = find(&key) else {
+                    return Err(OptimStateError::Missing { key });
+                };
                 if t.size() != p.size() {
-                    return Err(format!(
-                        "optimizer tensor `{key}` has shape {:?}, expected {:?}",
-                        t.size(),
-                        p.size()
-                    ));
+                    return Err(OptimStateError::Shape {
+                        key,
+                        given: t.size(),
+                        expected: p.size(),
+                    });
                 }
                 *slot = t.to_kind(Kind::Float).to_device(p.device()).detach();
             }
@@ -215,6 +242,8 @@ mod tests {
         );
         let z = Tensor::ones([3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
         let mut wrong = Adam::new(vec![("x".into(), z)], 0.1, 1e-8);
-        assert!(wrong.load_state(&saved, 1).unwrap_err().contains("shape"));
+        let e = wrong.load_state(&saved, 1).unwrap_err();
+        assert!(matches!(e, OptimStateError::Shape { .. }), "{e}");
+        assert!(e.to_string().contains("shape"), "{e}");
     }
 }

@@ -4,7 +4,10 @@
 use std::path::{Path, PathBuf};
 
 use dialnav_learner::config::RunConfig;
-use dialnav_learner::local::{LocalOptions, Summary, load_policy, run_local};
+use dialnav_learner::engine::RunOptions;
+use dialnav_learner::learned::load_policy;
+use dialnav_learner::local::run_local;
+use dialnav_learner::run_dir::Summary;
 
 fn data(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -44,7 +47,7 @@ fn temp_dir(name: &str) -> PathBuf {
 }
 
 fn train(config: &RunConfig, domain: &str, dir: &Path, resume: bool) -> Summary {
-    let opts = LocalOptions {
+    let opts = RunOptions {
         run_dir: dir.to_path_buf(),
         resume,
         domain_toml: domain.to_owned(),
@@ -156,7 +159,7 @@ fn a_run_directory_is_not_overwritten_without_resume() {
     config.train.eval_episodes = 5;
     let dir = temp_dir("again");
     train(&config, &domain, &dir, false);
-    let opts = LocalOptions {
+    let opts = RunOptions {
         run_dir: dir.clone(),
         resume: false,
         domain_toml: domain,

@@ -42,12 +42,7 @@ pub struct ModelAgent {
 impl ModelAgent {
     /// Wraps `model` for the input `kind` of `sim`; `greedy` takes the
     /// arg-max action (the paper's evaluation), else samples.
-    pub fn new(
-        model: ActorCritic,
-        sim: &Sim,
-        kind: InputKind,
-        greedy: bool,
-    ) -> ModelAgent {
+    pub fn new(model: ActorCritic, sim: &Sim, kind: InputKind, greedy: bool) -> ModelAgent {
         let layout = InputLayout::new(kind, sim.actions(), sim.config().max_steps);
         ModelAgent {
             state: model.zero_state(1),

@@ -18,6 +18,35 @@ use tch::nn;
 use crate::agent::sequence::{LstmParams, SequenceMethod, run_lstm, starts_from_tensor};
 use tch::{Device, Kind, Tensor};
 
+/// Why weights do not fit a model.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum WeightsError {
+    /// Another number of tensors than the model has.
+    #[error("{given} tensors given, the model has {expected}")]
+    Count {
+        /// Tensors given.
+        given: usize,
+        /// Tensors of the model.
+        expected: usize,
+    },
+    /// A tensor name the model does not have.
+    #[error("the model has no tensor `{name}`")]
+    Unknown {
+        /// The name given.
+        name: String,
+    },
+    /// A tensor of another shape (or whose values do not fill its shape).
+    #[error("tensor `{name}`: shape {given:?}, the model's is {expected:?}")]
+    Shape {
+        /// The tensor.
+        name: String,
+        /// The shape given.
+        given: Vec<i64>,
+        /// The model's.
+        expected: Vec<i64>,
+    },
+}
+
 /// The network's shape.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -441,24 +470,24 @@ impl ActorCritic {
     }
 
     /// Overwrites every weight from `flat`; refuses a different architecture.
-    pub fn load_flat(&mut self, flat: &FlatWeights) -> Result<(), String> {
+    pub fn load_flat(&mut self, flat: &FlatWeights) -> Result<(), WeightsError> {
         let vars = self.vs.variables();
         if vars.len() != flat.tensors.len() {
-            return Err(format!(
-                "{} tensors given, the model has {}",
-                flat.tensors.len(),
-                vars.len()
-            ));
+            return Err(WeightsError::Count {
+                given: flat.tensors.len(),
+                expected: vars.len(),
+            });
         }
         for (name, shape, values) in &flat.tensors {
             let Some(var) = vars.get(name) else {
-                return Err(format!("the model has no tensor `{name}`"));
+                return Err(WeightsError::Unknown { name: name.clone() });
             };
             if &var.size() != shape || values.len() as i64 != shape.iter().product::<i64>() {
-                return Err(format!(
-                    "tensor `{name}`: shape {shape:?}, the model's is {:?}",
-                    var.size()
-                ));
+                return Err(WeightsError::Shape {
+                    name: name.clone(),
+                    given: shape.clone(),
+                    expected: var.size(),
+                });
             }
         }
         tch::no_grad(|| {
@@ -608,6 +637,8 @@ mod tests {
             20,
             Device::Cpu,
         );
-        assert!(c.load_flat(&a.to_flat()).unwrap_err().contains("shape"));
+        let e = c.load_flat(&a.to_flat()).unwrap_err();
+        assert!(matches!(e, WeightsError::Shape { .. }), "{e}");
+        assert!(e.to_string().contains("shape"), "{e}");
     }
 }

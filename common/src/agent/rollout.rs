@@ -17,11 +17,25 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::env::batch::EnvBatch;
-use crate::env::input::InputKind;
-use crate::agent::policy::{ActorCritic, FlatWeights, PolicyConfig, RecurrentState};
+use crate::agent::policy::{ActorCritic, FlatWeights, PolicyConfig, RecurrentState, WeightsError};
+use crate::env::batch::{EnvBatch, SnapshotMismatch};
+use crate::env::input::{InputKind, RunShape};
 use crate::env::seeds::mix64;
 use crate::env::sim::{EpisodeStats, Sim};
+
+/// Why a rollout worker refused weights or a snapshot.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RolloutError {
+    /// The weights do not fit the worker's model.
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
+    /// The snapshot's environments do not fit the simulator.
+    #[error(transparent)]
+    BatchSnapshot(#[from] SnapshotMismatch),
+    /// The snapshot's recurrent state does not fit the model.
+    #[error("worker snapshot's recurrent state does not fit the model")]
+    StateSnapshot,
+}
 
 /// A policy version: how many updates produced the weights.
 #[derive(
@@ -201,15 +215,6 @@ impl TrajectoryChunk {
     }
 }
 
-/// How many actions the policy of an input kind chooses among: all A
-/// environment actions for the joint policy, E informs and report for DP+P.
-pub fn policy_actions(kind: InputKind, sim: &Sim) -> usize {
-    match kind {
-        InputKind::Joint => sim.actions().len(),
-        InputKind::DpP => sim.domain().num_entities() + 1,
-    }
-}
-
 /// Samples an index from probabilities (inverse CDF); the last index
 /// absorbs rounding.
 pub fn sample_categorical(probs: &[f32], u: f32) -> usize {
@@ -262,7 +267,7 @@ impl RolloutWorker {
         let model = ActorCritic::new(
             config,
             batch.layout().dim,
-            policy_actions(batch.layout().kind, batch.sim()),
+            RunShape::new(batch.layout().kind, batch.sim()).num_actions,
             Device::Cpu,
         );
         let state = model.zero_state(num_envs);
@@ -282,7 +287,7 @@ impl RolloutWorker {
         &mut self,
         version: PolicyVersion,
         weights: &FlatWeights,
-    ) -> Result<(), String> {
+    ) -> Result<(), RolloutError> {
         self.model.load_flat(weights)?;
         self.version = version;
         Ok(())
@@ -305,13 +310,13 @@ impl RolloutWorker {
         sim: Arc<Sim>,
         config: &PolicyConfig,
         snapshot: WorkerSnapshot,
-    ) -> Result<RolloutWorker, String> {
+    ) -> Result<RolloutWorker, RolloutError> {
         let batch = EnvBatch::restore(sim, snapshot.batch)?;
         let b = batch.num_envs();
         let model = ActorCritic::new(
             config,
             batch.layout().dim,
-            policy_actions(batch.layout().kind, batch.sim()),
+            RunShape::new(batch.layout().kind, batch.sim()).num_actions,
             Device::Cpu,
         );
         let hidden = config.lstm_hidden;
@@ -321,7 +326,7 @@ impl RolloutWorker {
             .any(|v| v.len() as i64 != b as i64 * hidden)
             || snapshot.starts.len() != b
         {
-            return Err("worker snapshot's recurrent state does not fit the model".into());
+            return Err(RolloutError::StateSnapshot);
         }
         Ok(RolloutWorker {
             state: RecurrentState::from_vecs(&snapshot.state, b as i64, hidden),

@@ -38,6 +38,14 @@ pub enum BatchError {
     },
 }
 
+/// A [`BatchSnapshot`] that does not fit the simulator it is restored on.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("batch snapshot does not fit {envs} environments of this domain")]
+pub struct SnapshotMismatch {
+    /// The snapshot's environments.
+    pub envs: usize,
+}
+
 /// Everything an [`EnvBatch`] needs to continue exactly where it was,
 /// except the simulator (for checkpoints).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -200,8 +208,7 @@ impl EnvBatch {
         self.finished.clear();
         self.env_steps = 0;
         for (i, &d) in decisions.iter().enumerate() {
-            let mut plan =
-                DialogMacro::new(self.sim.domain(), d as usize).expect("checked above");
+            let mut plan = DialogMacro::new(self.sim.domain(), d as usize).expect("checked above");
             let mut reward = 0.0;
             loop {
                 let (action, last) = plan.next(self.states[i].robot_room());
@@ -272,7 +279,7 @@ impl EnvBatch {
 
     /// A batch that continues from `snapshot` on `sim`; refuses a snapshot
     /// whose shapes do not fit the simulator.
-    pub fn restore(sim: Arc<Sim>, snapshot: BatchSnapshot) -> Result<EnvBatch, String> {
+    pub fn restore(sim: Arc<Sim>, snapshot: BatchSnapshot) -> Result<EnvBatch, SnapshotMismatch> {
         let layout = InputLayout::new(snapshot.kind, sim.actions(), sim.config().max_steps);
         let b = snapshot.states.len();
         let e = sim.domain().num_entities();
@@ -285,9 +292,7 @@ impl EnvBatch {
                 snapshot.episodes_started.len(),
             ] != [b; 3]
         {
-            return Err(format!(
-                "batch snapshot does not fit {b} environments of this domain"
-            ));
+            return Err(SnapshotMismatch { envs: b });
         }
         Ok(EnvBatch {
             final_obs: vec![0.0; b * layout.dim],

@@ -4,9 +4,9 @@
 use crate::env::act::{Action, Feedback, UserMove};
 use crate::env::baselines::{RandomPolicy, RdPolicy, RdVariant};
 use crate::env::ids::RoomId;
-use crate::env::stats::EvalReport;
 use crate::env::seeds::{eval_episode_seed, policy_seed};
 use crate::env::sim::{EnvState, EpisodeStats, Observation, Sim};
+use crate::env::stats::EvalReport;
 use crate::env::tracker::Tracker;
 
 /// A policy that acts on what the robot sees, one episode at a time.

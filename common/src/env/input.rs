@@ -7,7 +7,7 @@
 //! without `user_present` and the user-room block.
 
 use crate::env::act::{Action, ActionSpace};
-use crate::env::sim::Observation;
+use crate::env::sim::{Observation, Sim};
 use crate::env::tracker::Tracker;
 
 /// Which policy input.
@@ -36,6 +36,33 @@ pub struct InputLayout {
     actions: ActionSpace,
     /// The config's `max_steps`, which scales the time feature.
     max_steps: u32,
+}
+
+/// What a policy of one input kind reads and chooses among on a simulator:
+/// the one place where method → input width → action count is derived.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunShape {
+    /// Which input.
+    pub kind: InputKind,
+    /// Width of the policy input.
+    pub input_dim: usize,
+    /// Actions the policy chooses among: all A environment actions for the
+    /// joint policy, E informs and report for DP+P.
+    pub num_actions: usize,
+}
+
+impl RunShape {
+    /// The shape of `kind`'s policy on `sim`.
+    pub fn new(kind: InputKind, sim: &Sim) -> RunShape {
+        RunShape {
+            kind,
+            input_dim: InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim,
+            num_actions: match kind {
+                InputKind::Joint => sim.actions().len(),
+                InputKind::DpP => sim.domain().num_entities() + 1,
+            },
+        }
+    }
 }
 
 impl InputLayout {

@@ -1,0 +1,455 @@
+//! The training engine both modes share: RecurrentPPO updates on the
+//! batches a [`Transport`] delivers, evaluations every `eval_interval`,
+//! best/last checkpoints, the run directory's logs and `summary.json`.
+//!
+//! The engine is an [`Engine`] whose steps are methods — [`Engine::start`]
+//! (fresh or resumed), [`Engine::collect`], [`Engine::update`],
+//! [`Engine::evaluate`], [`Engine::checkpoint`], [`Engine::finish`] — and
+//! [`run_engine`] is the loop over them. It never learns which transport it
+//! has: local mode's worker thread and serve's gRPC intake look the same.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use dialnav_common::agent::policy::{ActorCritic, FlatWeights};
+use dialnav_common::agent::rollout::RolloutError;
+use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk, WorkerSnapshot};
+use dialnav_common::env::domain::Domain;
+use dialnav_common::env::input::RunShape;
+use dialnav_common::env::sim::Sim;
+use dialnav_common::env::stats::EvalReport;
+use indicatif::{ProgressBar, ProgressStyle};
+use tch::Device;
+
+use crate::LearnerError;
+use crate::checkpoint::{self, Best, RunState};
+use crate::config::RunConfig;
+use crate::learned::{TRAINING_EVAL_SET, evaluate_model};
+use crate::ppo::scheduled_value;
+use crate::run_dir::{self, EvalRow, Log, Summary, UpdateRow};
+use crate::train::{Learner, UpdateStats};
+
+/// Why the transport failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    /// The rollout worker's thread ended.
+    #[error("rollout transport: the rollout worker stopped")]
+    WorkerStopped,
+    /// The rollout worker refused what it was given.
+    #[error("rollout transport: {0}")]
+    Worker(#[from] RolloutError),
+    /// The worker answered with something else than was asked for.
+    #[error("rollout transport: expected {expected}")]
+    OutOfTurn {
+        /// What was asked for.
+        expected: &'static str,
+    },
+    /// The queue between the service and the engine closed.
+    #[error("rollout transport: the chunk queue closed")]
+    QueueClosed,
+}
+
+/// The engine's narrow interface to its rollout workers.
+pub trait Transport {
+    /// Makes `weights` the policy the workers act with from their next chunk.
+    fn publish(
+        &mut self,
+        version: PolicyVersion,
+        weights: Arc<FlatWeights>,
+    ) -> Result<(), TransportError>;
+    /// The next rollout batch for an update, or `None` when the run should
+    /// stop now (a shutdown request: the engine checkpoints and returns).
+    fn next_chunk(&mut self) -> Result<Option<TrajectoryChunk>, TransportError>;
+    /// The workers' state, when the transport can give it (local mode), for
+    /// an exact resume.
+    fn snapshot(&mut self) -> Result<Option<WorkerSnapshot>, TransportError>;
+}
+
+/// What the engine reports as it goes (the distributed mode's Prometheus
+/// metrics); every method defaults to doing nothing.
+pub trait EngineObserver {
+    /// The run starts at `env_steps` and `version` (non-zero when resumed).
+    fn started(&self, _env_steps: u64, _version: PolicyVersion) {}
+    /// An update on `chunk` finished; the run is at `env_steps`.
+    fn updated(&self, _env_steps: u64, _chunk: &TrajectoryChunk, _stats: &UpdateStats, _sps: f64) {}
+    /// An evaluation finished.
+    fn evaluated(&self, _report: &EvalReport) {}
+    /// `RUN_DIR/last` was written.
+    fn checkpointed(&self) {}
+}
+
+/// Observes nothing (local mode).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoObserver;
+
+impl EngineObserver for NoObserver {}
+
+/// What a training run needs besides its config, in either mode.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// Continue from `RUN_DIR/last`.
+    pub resume: bool,
+    /// The domain's TOML text (recorded in checkpoints).
+    pub domain_toml: String,
+}
+
+impl RunOptions {
+    /// The run's simulator: its domain with the config's `[env]`.
+    pub fn sim(&self, config: &RunConfig) -> Result<Arc<Sim>, LearnerError> {
+        let domain = Domain::from_toml_str(&self.domain_toml, "domain")?;
+        Ok(Arc::new(Sim::new(
+            Arc::new(domain),
+            config.env.clone(),
+            "run config [env]",
+        )?))
+    }
+}
+
+/// How the engine was started, for building its transport.
+#[derive(Debug)]
+pub struct EngineStart {
+    /// The run's simulator.
+    pub sim: Arc<Sim>,
+    /// The policy's input and action sizes.
+    pub shape: RunShape,
+    /// The workers' state saved in the checkpoint (local mode only).
+    pub worker: Option<WorkerSnapshot>,
+}
+
+/// The engine's hooks besides the transport.
+pub struct EngineHooks<'a> {
+    /// Told of updates, evaluations and checkpoints.
+    pub observer: &'a dyn EngineObserver,
+    /// Also write `RUN_DIR/last` when this many seconds passed since the
+    /// last one (besides every evaluation); `None`: only at evaluations.
+    pub checkpoint_seconds: Option<f64>,
+}
+
+/// A training run in progress.
+pub struct Engine<'a, T: Transport> {
+    config: &'a RunConfig,
+    opts: &'a RunOptions,
+    hooks: &'a EngineHooks<'a>,
+    sim: Arc<Sim>,
+    learner: Learner,
+    state: RunState,
+    transport: T,
+    updates_log: Log,
+    evals_log: Log,
+    progress: ProgressBar,
+    session_start: Instant,
+    /// Wall-clock seconds of the sessions before this one.
+    wall_before: f64,
+    /// Env steps at the start of this session.
+    started_steps: u64,
+    last_checkpoint: Instant,
+}
+
+impl<'a, T: Transport> Engine<'a, T> {
+    /// Starts a run on `sim`: a fresh one (refused where `RUN_DIR/last`
+    /// already holds one) or, with `opts.resume`, the run in `RUN_DIR/last`;
+    /// writes `config.toml`, builds the transport, opens the logs. `mode`
+    /// names the mode in output.
+    pub fn start(
+        config: &'a RunConfig,
+        opts: &'a RunOptions,
+        sim: Arc<Sim>,
+        mode: &str,
+        make_transport: impl FnOnce(EngineStart) -> T,
+        hooks: &'a EngineHooks<'a>,
+        out: &mut impl std::io::Write,
+    ) -> Result<Engine<'a, T>, LearnerError> {
+        let method = config.train.method;
+        tch::set_num_threads(config.ppo.torch_threads);
+        let shape = RunShape::new(method.input_kind(), &sim);
+        let run_dir = &opts.run_dir;
+        let last_dir = run_dir.join("last");
+        let mut learner = Learner::new(
+            &config.policy,
+            &config.ppo,
+            shape.input_dim,
+            shape.num_actions,
+            config.train.seed,
+        );
+        let mut state = RunState {
+            format: checkpoint::FORMAT,
+            env_steps: 0,
+            updates: 0,
+            adam_steps: 0,
+            learner_rng: learner.rng().clone(),
+            worker: None,
+            wall_seconds: 0.0,
+            next_eval_at: config.train.eval_interval,
+            best: None,
+        };
+        if opts.resume {
+            checkpoint::load_model(&last_dir, learner.model_mut())?;
+            state = checkpoint::load_training(&last_dir, learner.optimizer_mut())?;
+            learner.restore_counters(PolicyVersion(state.updates), state.learner_rng.clone());
+        } else if last_dir.exists() {
+            return Err(LearnerError::Option {
+                option: "--run-dir",
+                message: format!(
+                    "{} already holds a run; pass --resume to continue it or choose another directory",
+                    run_dir.display()
+                ),
+            });
+        }
+        run_dir::prepare(run_dir, config)?;
+
+        let transport = make_transport(EngineStart {
+            sim: sim.clone(),
+            shape,
+            worker: state.worker.take(),
+        });
+        hooks.observer.started(state.env_steps, learner.version());
+
+        let resumed_at = opts.resume.then_some(state.env_steps);
+        let updates_log = Log::open(run_dir, "updates", resumed_at)?;
+        let evals_log = Log::open(run_dir, "evals", resumed_at)?;
+        let total = config.train.total_steps;
+        let progress = ProgressBar::new(total).with_style(
+            ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} env steps ({per_sec}) {msg}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        progress.set_position(state.env_steps.min(total));
+        writeln!(
+            out,
+            "training {} in {mode} mode; run directory {}",
+            method.name(),
+            run_dir.display()
+        )?;
+        Ok(Engine {
+            config,
+            opts,
+            hooks,
+            sim,
+            wall_before: state.wall_seconds,
+            started_steps: state.env_steps,
+            learner,
+            state,
+            transport,
+            updates_log,
+            evals_log,
+            progress,
+            session_start: Instant::now(),
+            last_checkpoint: Instant::now(),
+        })
+    }
+
+    /// The run has reached `train.total_steps`.
+    pub fn done(&self) -> bool {
+        self.state.env_steps >= self.config.train.total_steps
+    }
+
+    /// Publishes the current policy and takes the next rollout batch from
+    /// the transport; `None` when a stop was requested.
+    pub fn collect(&mut self) -> Result<Option<TrajectoryChunk>, LearnerError> {
+        let weights = Arc::new(self.learner.model().to_flat());
+        self.transport.publish(self.learner.version(), weights)?;
+        Ok(self.transport.next_chunk()?)
+    }
+
+    /// One RecurrentPPO update on `chunk` at the scheduled learning rate and
+    /// entropy weight; logs the update's row.
+    pub fn update(&mut self, chunk: &TrajectoryChunk) -> Result<(), LearnerError> {
+        let (ppo, total) = (&self.config.ppo, self.config.train.total_steps);
+        let at = self.state.env_steps;
+        self.learner
+            .optimizer_mut()
+            .set_learning_rate(scheduled_value(
+                ppo.learning_rate,
+                ppo.lr_schedule,
+                at,
+                total,
+            ));
+        self.learner
+            .set_ent_coef(scheduled_value(ppo.ent_coef, ppo.ent_schedule, at, total));
+        let stats = self.learner.update(chunk);
+        self.state.env_steps += chunk.env_steps;
+        self.state.updates = self.learner.version().0;
+        let elapsed = self.session_start.elapsed().as_secs_f64();
+        let sps = (self.state.env_steps - self.started_steps) as f64 / elapsed.max(1e-9);
+        let successes = chunk.episodes.iter().filter(|e| e.success).count();
+        self.updates_log.write(&UpdateRow {
+            env_steps: self.state.env_steps,
+            env_steps_per_second: sps,
+            episodes: chunk.episodes.len(),
+            rollout_success_rate: successes as f64 / chunk.episodes.len().max(1) as f64,
+            stats: &stats,
+        })?;
+        tracing::debug!(
+            env_steps = self.state.env_steps,
+            version = stats.policy_version,
+            loss = stats.policy_loss,
+            "update"
+        );
+        self.progress.set_position(self.state.env_steps.min(total));
+        self.hooks
+            .observer
+            .updated(self.state.env_steps, chunk, &stats, sps);
+        Ok(())
+    }
+
+    /// An evaluation is due: `eval_interval` passed, or the run is done.
+    pub fn evaluation_due(&self) -> bool {
+        self.state.env_steps >= self.state.next_eval_at || self.done()
+    }
+
+    /// `RUN_DIR/last` is due by time (`checkpoint_seconds`).
+    pub fn checkpoint_due(&self) -> bool {
+        self.hooks
+            .checkpoint_seconds
+            .is_some_and(|s| self.last_checkpoint.elapsed().as_secs_f64() >= s)
+    }
+
+    /// Evaluates the current policy (arg-max, `eval_episodes` episodes of
+    /// the training evaluation set), logs it and writes `RUN_DIR/best` when
+    /// it beats the best so far.
+    pub fn evaluate(&mut self) -> Result<(), LearnerError> {
+        let (train, state) = (&self.config.train, &mut self.state);
+        while state.next_eval_at <= state.env_steps {
+            state.next_eval_at += train.eval_interval;
+        }
+        let method = train.method;
+        let report = evaluate_model(
+            &self.sim,
+            method,
+            copy_model(self.learner.model()),
+            train.eval_episodes,
+            TRAINING_EVAL_SET,
+            method.name(),
+        );
+        self.evals_log.write(&EvalRow {
+            env_steps: self.state.env_steps,
+            policy_version: self.learner.version().0,
+            report: &report,
+        })?;
+        self.progress.set_message(format!(
+            "eval: success {:.2}, length {:.1}, proximity {:.2}",
+            report.success_rate, report.episode_length, report.proximity_rate
+        ));
+        tracing::info!(
+            env_steps = self.state.env_steps,
+            success = report.success_rate,
+            "evaluation"
+        );
+        let candidate = Best {
+            env_steps: self.state.env_steps,
+            success_rate: report.success_rate,
+            episode_length: report.episode_length,
+            proximity_rate: report.proximity_rate,
+        };
+        self.record_counters();
+        self.state.worker = None;
+        self.hooks.observer.evaluated(&report);
+        if self.state.best.is_none_or(|b| candidate.beats(&b)) {
+            self.state.best = Some(candidate);
+            self.save(&self.opts.run_dir.join("best"))?;
+        }
+        Ok(())
+    }
+
+    /// Writes `RUN_DIR/last`: weights, optimizer, counters, generators and
+    /// the workers' state as of now.
+    pub fn checkpoint(&mut self) -> Result<(), LearnerError> {
+        self.record_counters();
+        self.state.worker = self.transport.snapshot()?;
+        self.save(&self.opts.run_dir.join("last"))?;
+        self.state.worker = None;
+        self.hooks.observer.checkpointed();
+        self.last_checkpoint = Instant::now();
+        Ok(())
+    }
+
+    /// Ends the run: closes the transport, writes `summary.json` and prints
+    /// it as the output's last line.
+    pub fn finish(self, out: &mut impl std::io::Write) -> Result<Summary, LearnerError> {
+        self.progress.finish_and_clear();
+        drop(self.transport);
+        let session = self.session_start.elapsed().as_secs_f64();
+        let summary = Summary {
+            method: self.config.train.method.name().to_owned(),
+            env_steps: self.state.env_steps,
+            updates: self.state.updates,
+            wall_seconds: self.wall_before + session,
+            env_steps_per_second: (self.state.env_steps - self.started_steps) as f64
+                / session.max(1e-9),
+            best: self.state.best,
+            run_dir: self.opts.run_dir.display().to_string(),
+        };
+        let line = run_dir::write_summary(&self.opts.run_dir, &summary)?;
+        writeln!(out, "{line}")?;
+        Ok(summary)
+    }
+
+    /// The counters a checkpoint records, brought up to now.
+    fn record_counters(&mut self) {
+        self.state.wall_seconds = self.wall_before + self.session_start.elapsed().as_secs_f64();
+        self.state.adam_steps = self.learner.optimizer().steps();
+        self.state.learner_rng = self.learner.rng().clone();
+    }
+
+    fn save(&self, dir: &Path) -> Result<(), LearnerError> {
+        Ok(checkpoint::save(
+            dir,
+            self.learner.model(),
+            self.learner.optimizer(),
+            &self.state,
+            self.config,
+            &self.opts.domain_toml,
+        )?)
+    }
+}
+
+/// Trains until `config.train.total_steps` (or until the transport says
+/// stop: then a final `RUN_DIR/last`), evaluating and checkpointing as due;
+/// returns the summary.
+pub fn run_engine<T: Transport>(
+    config: &RunConfig,
+    opts: &RunOptions,
+    sim: Arc<Sim>,
+    mode: &str,
+    make_transport: impl FnOnce(EngineStart) -> T,
+    hooks: &EngineHooks<'_>,
+    out: &mut impl std::io::Write,
+) -> Result<Summary, LearnerError> {
+    let mut engine = Engine::start(config, opts, sim, mode, make_transport, hooks, out)?;
+    while !engine.done() {
+        let Some(chunk) = engine.collect()? else {
+            tracing::info!(
+                env_steps = engine.state.env_steps,
+                "stop requested: final checkpoint"
+            );
+            engine.checkpoint()?;
+            break;
+        };
+        engine.update(&chunk)?;
+        let evaluate = engine.evaluation_due();
+        if evaluate {
+            engine.evaluate()?;
+        }
+        if evaluate || engine.checkpoint_due() {
+            engine.checkpoint()?;
+        }
+    }
+    engine.finish(out)
+}
+
+/// A CPU copy of `model` for evaluation.
+fn copy_model(model: &ActorCritic) -> ActorCritic {
+    let mut copy = ActorCritic::new(
+        model.config(),
+        model.input_dim(),
+        model.num_actions(),
+        Device::Cpu,
+    );
+    copy.load_flat(&model.to_flat()).expect("same architecture");
+    copy
+}

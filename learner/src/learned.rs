@@ -1,0 +1,59 @@
+//! Learned policies outside training: loading one from a checkpoint (its own
+//! config and domain) and evaluating one with the arg-max policy on an
+//! evaluation set — the one evaluation that training, `eval` and
+//! `baselines` share.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use dialnav_common::agent::model_agent::ModelAgent;
+use dialnav_common::agent::policy::ActorCritic;
+use dialnav_common::env::domain::Domain;
+use dialnav_common::env::eval::evaluate;
+use dialnav_common::env::input::RunShape;
+use dialnav_common::env::sim::Sim;
+use dialnav_common::env::stats::EvalReport;
+use tch::Device;
+
+use crate::LearnerError;
+use crate::checkpoint;
+use crate::config::{Method, RunConfig};
+
+/// The evaluation set learned policies are evaluated on during training.
+pub const TRAINING_EVAL_SET: u64 = 0;
+
+/// Evaluates `model` with the arg-max policy on `episodes` episodes of the
+/// evaluation set `eval_set`.
+pub fn evaluate_model(
+    sim: &Sim,
+    method: Method,
+    model: ActorCritic,
+    episodes: usize,
+    eval_set: u64,
+    name: &str,
+) -> EvalReport {
+    let mut agent = ModelAgent::new(model, sim, method.input_kind(), true);
+    EvalReport::from_episodes(name, &evaluate(sim, &mut agent, episodes, eval_set))
+}
+
+/// Loads a learned policy from a checkpoint directory (its own config and
+/// domain), for `eval`, `baselines` and `transcript`.
+pub fn load_policy(dir: &Path) -> Result<(RunConfig, Sim, ActorCritic), LearnerError> {
+    let (config, domain_toml) = checkpoint::read_config(dir)?;
+    let domain =
+        Domain::from_toml_str(&domain_toml, &dir.join("domain.toml").display().to_string())?;
+    let sim = Sim::new(
+        Arc::new(domain),
+        config.env.clone(),
+        &dir.join("config.toml").display().to_string(),
+    )?;
+    let shape = RunShape::new(config.train.method.input_kind(), &sim);
+    let mut model = ActorCritic::new(
+        &config.policy,
+        shape.input_dim,
+        shape.num_actions,
+        Device::Cpu,
+    );
+    checkpoint::load_model(dir, &mut model)?;
+    Ok((config, sim, model))
+}

@@ -1,0 +1,163 @@
+//! The run directory's files besides checkpoints: `config.toml`, the
+//! per-update and per-evaluation logs (`updates.jsonl`/`.csv`,
+//! `evals.jsonl`/`.csv`) and `summary.json`.
+
+use std::io::Write as _;
+use std::path::Path;
+
+use dialnav_common::env::stats::EvalReport;
+use serde::Serialize;
+
+use crate::LearnerError;
+use crate::checkpoint::Best;
+use crate::config::RunConfig;
+use crate::train::UpdateStats;
+
+/// `RUN_DIR/summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    /// The method trained.
+    pub method: String,
+    /// Environment steps trained on.
+    pub env_steps: u64,
+    /// Updates done.
+    pub updates: u64,
+    /// Wall-clock seconds of training (all sessions of a resumed run).
+    pub wall_seconds: f64,
+    /// `env_steps / wall_seconds`.
+    pub env_steps_per_second: f64,
+    /// The best evaluation.
+    pub best: Option<Best>,
+    /// The run directory.
+    pub run_dir: String,
+}
+
+/// One evaluation row of `evals.jsonl`.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalRow<'a> {
+    /// Environment steps at the evaluation.
+    pub env_steps: u64,
+    /// The policy version evaluated.
+    pub policy_version: u64,
+    /// The evaluation.
+    #[serde(flatten)]
+    pub report: &'a EvalReport,
+}
+
+/// One update row of `updates.jsonl`.
+#[derive(Debug, Clone, Serialize)]
+pub struct UpdateRow<'a> {
+    /// Environment steps after the update.
+    pub env_steps: u64,
+    /// Training throughput of this session.
+    pub env_steps_per_second: f64,
+    /// Episodes that ended in the update's rollout.
+    pub episodes: usize,
+    /// Their success rate.
+    pub rollout_success_rate: f64,
+    /// What the update measured.
+    #[serde(flatten)]
+    pub stats: &'a UpdateStats,
+}
+
+/// A `LearnerError::Write` for `path`.
+pub fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError + use<> {
+    let path = path.to_path_buf();
+    move |source| LearnerError::Write { path, source }
+}
+
+/// Creates the run directory and writes the resolved `config.toml`.
+pub fn prepare(run_dir: &Path, config: &RunConfig) -> Result<(), LearnerError> {
+    std::fs::create_dir_all(run_dir).map_err(write_err(run_dir))?;
+    let path = run_dir.join("config.toml");
+    std::fs::write(&path, config.to_toml()).map_err(write_err(&path))
+}
+
+/// Writes `summary.json` as one line and returns that line.
+pub fn write_summary(run_dir: &Path, summary: &Summary) -> Result<String, LearnerError> {
+    let path = run_dir.join("summary.json");
+    // One line: the last line of the file is the JSON object.
+    let line = serde_json::to_string(summary).expect("summaries serialize");
+    std::fs::write(&path, format!("{line}\n")).map_err(write_err(&path))?;
+    Ok(line)
+}
+
+/// Appends JSON lines and CSV rows of one table.
+#[derive(Debug)]
+pub struct Log {
+    jsonl: std::fs::File,
+    csv: std::fs::File,
+    header: bool,
+    jsonl_path: std::path::PathBuf,
+}
+
+impl Log {
+    /// Opens `<name>.jsonl` and `<name>.csv` in `dir` for appending. A
+    /// resumed run passes the checkpoint's env steps: rows written after that
+    /// checkpoint (by the session that stopped) are dropped, so a resumed
+    /// run's logs read as a straight run's.
+    pub fn open(dir: &Path, name: &str, resumed_at: Option<u64>) -> Result<Log, LearnerError> {
+        let jsonl_path = dir.join(format!("{name}.jsonl"));
+        let csv_path = dir.join(format!("{name}.csv"));
+        let kept: Vec<serde_json::Value> = match resumed_at {
+            Some(limit) if jsonl_path.exists() => std::fs::read_to_string(&jsonl_path)
+                .map_err(write_err(&jsonl_path))?
+                .lines()
+                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                .filter(|v| v["env_steps"].as_u64().is_some_and(|n| n <= limit))
+                .collect(),
+            _ => Vec::new(),
+        };
+        let fresh = resumed_at.is_none() || !jsonl_path.exists();
+        let open = |p: &Path, truncate: bool| {
+            let mut o = std::fs::OpenOptions::new();
+            o.create(true);
+            if truncate {
+                o.write(true).truncate(true)
+            } else {
+                o.append(true)
+            };
+            o.open(p).map_err(write_err(p))
+        };
+        let truncate = !fresh;
+        let mut log = Log {
+            jsonl: open(&jsonl_path, truncate)?,
+            csv: open(&csv_path, truncate)?,
+            header: truncate
+                || std::fs::metadata(&csv_path)
+                    .map(|m| m.len() == 0)
+                    .unwrap_or(true),
+            jsonl_path,
+        };
+        for row in &kept {
+            log.write(row)?;
+        }
+        Ok(log)
+    }
+
+    /// Appends one row to both files.
+    pub fn write(&mut self, row: &impl Serialize) -> Result<(), LearnerError> {
+        self.write_row(row).map_err(write_err(&self.jsonl_path))
+    }
+
+    fn write_row(&mut self, row: &impl Serialize) -> std::io::Result<()> {
+        let value = serde_json::to_value(row).expect("rows serialize");
+        writeln!(self.jsonl, "{value}")?;
+        let serde_json::Value::Object(map) = value else {
+            return Ok(());
+        };
+        if self.header {
+            writeln!(
+                self.csv,
+                "{}",
+                map.keys().cloned().collect::<Vec<_>>().join(",")
+            )?;
+            self.header = false;
+        }
+        let cells: Vec<String> = map
+            .values()
+            .map(|v| v.to_string().trim_matches('"').to_owned())
+            .collect();
+        writeln!(self.csv, "{}", cells.join(","))
+    }
+}
