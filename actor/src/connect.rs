@@ -11,20 +11,17 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use dialnav_common::env::domain::Domain;
-use dialnav_common::env::input::{InputKind, InputLayout};
 use dialnav_common::agent::policy::FlatWeights;
-use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, StalenessPolicy, policy_actions};
+use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, StalenessPolicy};
+use dialnav_common::env::domain::Domain;
+use dialnav_common::env::input::RunShape;
 use dialnav_common::env::sim::Sim;
+use dialnav_proto::MAX_MESSAGE_BYTES;
 use dialnav_proto::auth::{AttachBearer, BearerToken, attach_bearer};
-use dialnav_proto::convert::{
-    env_config_from_wire, method_from_wire, method_to_wire, policy_config_from_wire,
-    staleness_from_wire,
-};
+use dialnav_proto::join::{JoinAsk, JoinGrant, grant_from_wire, join_request};
 use dialnav_proto::pb::{self, learner_client::LearnerClient};
-use dialnav_proto::trajectory::{ChunkIds, trajectory_to_wire};
-use dialnav_proto::weights::WeightsAssembler;
-use dialnav_proto::{MAX_MESSAGE_BYTES, PROTO_VERSION};
+use dialnav_proto::trajectory::{ChunkIds, push_reply_from_wire, trajectory_to_wire};
+use dialnav_proto::weights::{WeightsAssembler, WeightsEvent, weights_request};
 use prost::Message;
 use rand::RngExt;
 use tokio::sync::watch;
@@ -32,6 +29,7 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 use tonic::{Code, Request, Status};
 
+pub use crate::ActorError;
 use crate::metrics::ActorMetrics;
 
 /// Deadline of a `Join`.
@@ -57,20 +55,6 @@ pub struct ConnectOptions {
     pub backoff_base: Duration,
     /// Longest reconnect delay.
     pub backoff_max: Duration,
-}
-
-/// Why the actor stopped instead of retrying.
-#[derive(Debug, thiserror::Error)]
-pub enum ActorError {
-    /// The learner refused the handshake or the token.
-    #[error("the learner refused: {0}")]
-    Refused(String),
-    /// The learner's run cannot be run here.
-    #[error("cannot run the learner's configuration: {0}")]
-    Incompatible(String),
-    /// The options are unusable.
-    #[error("{0}")]
-    Options(String),
 }
 
 enum Failure {
@@ -174,7 +158,7 @@ async fn open_weights(
     client: &mut Client,
     run_id: u64,
 ) -> Result<tonic::Streaming<pb::WeightsChunk>, Status> {
-    let call = client.weights(Request::new(pb::WeightsRequest { run_id }));
+    let call = client.weights(Request::new(weights_request(run_id)));
     match tokio::time::timeout(JOIN_DEADLINE, call).await {
         Ok(response) => Ok(response?.into_inner()),
         Err(_) => Err(Status::deadline_exceeded(format!(
@@ -190,7 +174,7 @@ async fn follow_weights(
     incarnation: u64,
     tx: watch::Sender<Latest>,
 ) {
-    let mut asm = WeightsAssembler::default();
+    let mut asm = WeightsAssembler::new(incarnation);
     let end = loop {
         let piece = match stream.message().await {
             Ok(Some(p)) => p,
@@ -199,30 +183,27 @@ async fn follow_weights(
                 break Latest::Ended(format!("weights stream: {:?}: {}", s.code(), s.message()));
             }
         };
-        if piece.run_complete {
-            break Latest::Complete;
-        }
-        if piece.incarnation != incarnation {
-            break Latest::Ended("the learner restarted (new incarnation)".into());
-        }
         match asm.push(piece) {
-            Ok(Some((_, version, weights))) => {
+            Ok(WeightsEvent::Version(version, weights)) => {
                 tx.send_replace(Latest::Weights(version, Arc::new(weights)));
             }
-            Ok(None) => {}
+            Ok(WeightsEvent::Pending) => {}
+            Ok(WeightsEvent::RunComplete) => break Latest::Complete,
+            Ok(WeightsEvent::Restarted) => {
+                break Latest::Ended("the learner restarted (new incarnation)".into());
+            }
             Err(e) => break Latest::Ended(format!("weights stream: {e}")),
         }
     };
     tx.send_replace(end);
 }
 
-/// A joined session: the client, the run id, the learner's answer and a
+/// A joined session: the client, the run id, the learner's grant and a
 /// worker built from it.
 struct Joined {
     client: Client,
     run_id: u64,
-    response: pb::JoinResponse,
-    staleness: StalenessPolicy,
+    grant: JoinGrant,
     worker: RolloutWorker,
 }
 
@@ -236,19 +217,12 @@ async fn join_learner(endpoint: &Endpoint, opts: &ConnectOptions) -> Result<Join
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let run_id: u64 = rand::random();
-    let mut join = Request::new(pb::JoinRequest {
+    let mut join = Request::new(join_request(&JoinAsk {
         actor_id: opts.actor_id.clone(),
         run_id,
-        proto_version: PROTO_VERSION,
-        methods: vec![
-            method_to_wire(InputKind::Joint) as i32,
-            method_to_wire(InputKind::DpP) as i32,
-        ],
-        num_envs: opts.envs.unwrap_or(0) as u32,
+        num_envs: opts.envs,
         seed: opts.seed,
-        input_dim: 0,
-        num_actions: 0,
-    });
+    }));
     join.set_timeout(JOIN_DEADLINE);
     let r = match client.join(join).await {
         Ok(r) => r.into_inner(),
@@ -266,57 +240,38 @@ async fn join_learner(endpoint: &Endpoint, opts: &ConnectOptions) -> Result<Join
         Err(s) => return Err(retry("Join")(s)),
     };
     let incompatible = |m: String| Failure::Fatal(ActorError::Incompatible(m));
-    let kind = method_from_wire(r.method, "JoinResponse.method")
+    let grant = grant_from_wire(r).map_err(|e| incompatible(e.to_string()))?;
+    let domain = Domain::from_toml_str(&grant.domain_toml, "JoinResponse.domain_toml")
         .map_err(|e| incompatible(e.to_string()))?;
-    let env = env_config_from_wire(
-        r.env
-            .as_ref()
-            .ok_or_else(|| incompatible("JoinResponse.env: missing".into()))?,
-    );
-    let policy = policy_config_from_wire(
-        r.policy
-            .as_ref()
-            .ok_or_else(|| incompatible("JoinResponse.policy: missing".into()))?,
-    )
-    .map_err(|e| incompatible(e.to_string()))?;
-    let staleness =
-        staleness_from_wire(r.mode, r.max_policy_lag).map_err(|e| incompatible(e.to_string()))?;
-    let domain = Domain::from_toml_str(&r.domain_toml, "JoinResponse.domain_toml")
+    let sim = Sim::new(Arc::new(domain), grant.env.clone(), "JoinResponse.env")
         .map_err(|e| incompatible(e.to_string()))?;
-    let sim = Sim::new(Arc::new(domain), env, "JoinResponse.env")
-        .map_err(|e| incompatible(e.to_string()))?;
-    let dim = InputLayout::new(kind, sim.actions(), sim.config().max_steps).dim;
-    let actions = policy_actions(kind, &sim);
-    if dim != r.input_dim as usize || actions != r.num_actions as usize {
+    let ours = RunShape::new(grant.shape.kind, &sim);
+    if ours != grant.shape {
         return Err(incompatible(format!(
-            "the learner's input/action sizes are {}/{}, this actor's simulator gives {dim}/{actions}",
-            r.input_dim, r.num_actions
+            "the learner's input/action sizes are {}/{}, this actor's simulator gives {}/{}",
+            grant.shape.input_dim, grant.shape.num_actions, ours.input_dim, ours.num_actions
         )));
     }
-    if r.num_envs == 0 || r.n_steps == 0 {
-        return Err(incompatible("JoinResponse.num_envs/n_steps: zero".into()));
-    }
-    tch::set_num_threads(r.torch_threads.max(1) as i32);
+    tch::set_num_threads(i32::try_from(grant.torch_threads).unwrap_or(i32::MAX));
     let worker = RolloutWorker::new(
         Arc::new(sim),
-        kind,
-        &policy,
-        r.num_envs as usize,
-        r.n_steps as usize,
-        r.seed,
+        grant.shape.kind,
+        &grant.policy,
+        grant.num_envs,
+        grant.n_steps,
+        grant.seed,
     );
     tracing::info!(
         run_id,
-        incarnation = r.incarnation,
-        num_envs = r.num_envs,
-        seed = r.seed,
+        incarnation = grant.incarnation,
+        num_envs = grant.num_envs,
+        seed = grant.seed,
         "joined"
     );
     Ok(Joined {
         client,
         run_id,
-        response: r,
-        staleness,
+        grant,
         worker,
     })
 }
@@ -330,8 +285,7 @@ async fn session(
     let Joined {
         mut client,
         run_id,
-        response: r,
-        staleness,
+        grant,
         worker,
     } = join_learner(endpoint, opts).await?;
     let mut worker = Some(worker);
@@ -341,16 +295,16 @@ async fn session(
         .await
         .map_err(retry("Weights"))?;
     let (tx, mut latest) = watch::channel(Latest::Nothing);
-    let follower = tokio::spawn(follow_weights(stream, r.incarnation, tx));
+    let follower = tokio::spawn(follow_weights(stream, grant.incarnation, tx));
     let ids = ChunkIds {
         run_id,
-        incarnation: r.incarnation,
+        incarnation: grant.incarnation,
     };
     let result = collect_and_push(
         &mut client,
         &mut latest,
         &mut worker,
-        staleness,
+        grant.staleness,
         ids,
         metrics,
         progressed,
@@ -420,16 +374,18 @@ async fn collect_and_push(
         let bytes = msg.encoded_len() as u64;
         let mut push = Request::new(tokio_stream::once(msg));
         push.set_timeout(PUSH_DEADLINE);
-        let reply = client
-            .push_trajectories(push)
-            .await
-            .map_err(retry("PushTrajectories"))?
-            .into_inner();
+        let outcome = push_reply_from_wire(
+            client
+                .push_trajectories(push)
+                .await
+                .map_err(retry("PushTrajectories"))?
+                .into_inner(),
+        );
         metrics.sent_bytes.inc_by(bytes);
-        metrics.chunks_accepted.inc_by(reply.accepted);
-        metrics.chunks_stale.inc_by(reply.dropped_stale);
+        metrics.chunks_accepted.inc_by(outcome.chunks_accepted);
+        metrics.chunks_stale.inc_by(outcome.chunks_stale);
         *progressed = true;
-        want_more = reply.want_more;
+        want_more = outcome.wants_more;
         last_pushed = Some(chunk.policy_version);
     }
 }
@@ -475,15 +431,14 @@ pub async fn bench_push(
     let Joined {
         mut client,
         run_id,
-        response: r,
+        grant,
         mut worker,
-        ..
     } = join_learner(&endpoint, &opts).await.map_err(failed)?;
     let stream = open_weights(&mut client, run_id)
         .await
         .map_err(|s| ActorError::Refused(s.message().to_owned()))?;
     let (tx, mut latest) = watch::channel(Latest::Nothing);
-    let follower = tokio::spawn(follow_weights(stream, r.incarnation, tx));
+    let follower = tokio::spawn(follow_weights(stream, grant.incarnation, tx));
     let first = tokio::time::timeout(JOIN_DEADLINE, async {
         loop {
             if let Latest::Weights(v, w) = latest.borrow_and_update().clone() {
@@ -505,11 +460,11 @@ pub async fn bench_push(
     let _ = follower.await;
     worker
         .set_weights(version, &weights)
-        .map_err(ActorError::Incompatible)?;
+        .map_err(|e| ActorError::Incompatible(format!("weights: {e}")))?;
     let chunk = tch::no_grad(|| worker.collect());
     let ids = ChunkIds {
         run_id,
-        incarnation: r.incarnation,
+        incarnation: grant.incarnation,
     };
     let msg = trajectory_to_wire(&chunk, ids, 0.0);
     let chunk_bytes = msg.encoded_len() as u64;
@@ -523,9 +478,10 @@ pub async fn bench_push(
             while Instant::now() < deadline {
                 let mut push = Request::new(tokio_stream::once(msg.clone()));
                 push.set_timeout(PUSH_DEADLINE);
-                let reply = client.push_trajectories(push).await?.into_inner();
-                accepted += reply.accepted;
-                stale += reply.dropped_stale;
+                let outcome =
+                    push_reply_from_wire(client.push_trajectories(push).await?.into_inner());
+                accepted += outcome.chunks_accepted;
+                stale += outcome.chunks_stale;
             }
             Ok::<_, Status>((accepted, stale))
         }));
@@ -542,7 +498,7 @@ pub async fn bench_push(
     let seconds = start.elapsed().as_secs_f64();
     Ok(PushBenchReport {
         streams: streams.max(1),
-        num_envs: r.num_envs,
+        num_envs: grant.num_envs as u32,
         chunk_env_steps: chunk.env_steps,
         chunk_bytes,
         bytes_per_env_step: chunk_bytes as f64 / chunk.env_steps as f64,

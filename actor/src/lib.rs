@@ -3,7 +3,8 @@
 //! - [`connect`]: `actor --connect URL`, a stateless actor that joins a
 //!   learner, follows its weights and streams trajectory chunks to it;
 //! - [`metrics`]: the actor's Prometheus metrics;
-//! - [`bench`]: `actor bench`, simulator throughput on this core.
+//! - [`bench`]: `actor bench`, simulator throughput on this core;
+//! - [`ActorError`]: why the actor stopped, with its exit code.
 
 pub mod connect;
 pub mod metrics;
@@ -17,6 +18,39 @@ use dialnav_common::env::sim::Sim;
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;
+
+/// Why the actor stopped instead of retrying (or a subcommand failed).
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    /// The learner refused the handshake or the token.
+    #[error("the learner refused: {0}")]
+    Refused(String),
+    /// The learner's run cannot be run here.
+    #[error("cannot run the learner's configuration: {0}")]
+    Incompatible(String),
+    /// The options are unusable (bad input).
+    #[error("{0}")]
+    Options(String),
+    /// The process itself failed (the async runtime, a listener).
+    #[error("{what}: {source}")]
+    Io {
+        /// What was being done.
+        what: &'static str,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+}
+
+impl ActorError {
+    /// The process exit code: 2 for bad input (options, usage), 1 otherwise
+    /// (a learner's refusal, an incompatible run, a failure).
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            ActorError::Options(_) => 2,
+            ActorError::Refused(_) | ActorError::Incompatible(_) | ActorError::Io { .. } => 1,
+        }
+    }
+}
 
 /// What one `actor bench` run measured.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -66,6 +100,19 @@ pub fn bench(sim: Arc<Sim>, envs: usize, batch_steps: u64, seed: u64) -> BenchRe
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bad_input_exits_2_everything_else_1() {
+        assert_eq!(ActorError::Options("--envs".into()).exit_code(), 2);
+        assert_eq!(ActorError::Refused("token".into()).exit_code(), 1);
+        assert_eq!(ActorError::Incompatible("sizes".into()).exit_code(), 1);
+        let io = ActorError::Io {
+            what: "starting the async runtime",
+            source: std::io::Error::other("no threads"),
+        };
+        assert_eq!(io.exit_code(), 1);
+        assert_eq!(io.to_string(), "starting the async runtime: no threads");
+    }
 
     #[test]
     fn bench_counts_steps_and_episodes() {

@@ -7,12 +7,13 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
+use dialnav_actor::ActorError;
 use dialnav_actor::connect::{ConnectOptions, run};
 use dialnav_actor::metrics::ActorMetrics;
 use dialnav_common::env::sim::Sim;
 use dialnav_proto::auth::BearerToken;
+use dialnav_proto::shutdown::shutdown_signal;
 
 /// Runs simulator batches for dialnav: with --connect, a stateless actor
 /// streaming trajectories to `learner serve`.
@@ -85,9 +86,9 @@ enum Command {
 }
 
 /// Bad input: exit 2.
-#[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-struct Usage(String);
+fn usage(message: impl Into<String>) -> ActorError {
+    ActorError::Options(message.into())
+}
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -112,33 +113,28 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
-            let options = matches!(
-                e.downcast_ref::<dialnav_actor::connect::ActorError>(),
-                Some(dialnav_actor::connect::ActorError::Options(_))
-            );
-            if options || e.downcast_ref::<Usage>().is_some() {
-                ExitCode::from(2)
-            } else {
-                ExitCode::FAILURE
-            }
+            eprintln!("error: {e}");
+            ExitCode::from(e.exit_code())
         }
     }
 }
 
-fn bench(envs: usize, steps: u64, seed: u64) -> anyhow::Result<()> {
+fn bench(envs: usize, steps: u64, seed: u64) -> Result<(), ActorError> {
     if envs == 0 || steps == 0 {
-        return Err(Usage("--envs and --steps must be at least 1".into()).into());
+        return Err(usage("--envs and --steps must be at least 1"));
     }
     let report = dialnav_actor::bench(Arc::new(Sim::paper()), envs, steps, seed);
-    println!("{}", serde_json::to_string(&report)?);
+    println!(
+        "{}",
+        serde_json::to_string(&report).expect("reports serialize")
+    );
     Ok(())
 }
 
-fn token(path: Option<&PathBuf>) -> anyhow::Result<Option<BearerToken>> {
+fn token(path: Option<&PathBuf>) -> Result<Option<BearerToken>, ActorError> {
     match path {
         Some(path) => Ok(Some(
-            BearerToken::from_file(path).map_err(|e| Usage(format!("--token-file: {e}")))?,
+            BearerToken::from_file(path).map_err(|e| usage(format!("--token-file: {e}")))?,
         )),
         None => Ok(None),
     }
@@ -157,12 +153,15 @@ fn options(url: String, envs: Option<usize>, token: Option<BearerToken>) -> Conn
     }
 }
 
-fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+fn runtime() -> Result<tokio::runtime::Runtime, ActorError> {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
         .build()
-        .context("starting the async runtime")
+        .map_err(|source| ActorError::Io {
+            what: "starting the async runtime",
+            source,
+        })
 }
 
 fn bench_push(
@@ -171,22 +170,25 @@ fn bench_push(
     streams: usize,
     seconds: f64,
     token_file: Option<PathBuf>,
-) -> anyhow::Result<()> {
+) -> Result<(), ActorError> {
     if envs == Some(0) || streams == 0 || seconds.is_nan() || seconds <= 0.0 {
-        return Err(Usage("--envs, --streams and --seconds must be positive".into()).into());
+        return Err(usage("--envs, --streams and --seconds must be positive"));
     }
     let opts = options(url, envs, token(token_file.as_ref())?);
     let report = runtime()?.block_on(dialnav_actor::connect::bench_push(opts, streams, seconds))?;
-    println!("{}", serde_json::to_string(&report)?);
+    println!(
+        "{}",
+        serde_json::to_string(&report).expect("reports serialize")
+    );
     Ok(())
 }
 
-fn connect(args: ConnectArgs) -> anyhow::Result<()> {
+fn connect(args: ConnectArgs) -> Result<(), ActorError> {
     let Some(url) = args.connect else {
-        return Err(Usage("pass --connect URL (or a subcommand: see --help)".into()).into());
+        return Err(usage("pass --connect URL (or a subcommand: see --help)"));
     };
     if args.envs == Some(0) {
-        return Err(Usage("--envs must be at least 1".into()).into());
+        return Err(usage("--envs must be at least 1"));
     }
     let mut opts = options(url, args.envs, token(args.token_file.as_ref())?);
     opts.seed = args.seed;
@@ -201,8 +203,12 @@ fn connect(args: ConnectArgs) -> anyhow::Result<()> {
             Some(addr) => {
                 let listener = tokio::net::TcpListener::bind(addr)
                     .await
-                    .map_err(|e| Usage(format!("--metrics-listen {addr}: {e}")))?;
-                eprintln!("metrics on http://{}/metrics", listener.local_addr()?);
+                    .map_err(|e| usage(format!("--metrics-listen {addr}: {e}")))?;
+                let local = listener.local_addr().map_err(|source| ActorError::Io {
+                    what: "--metrics-listen",
+                    source,
+                })?;
+                eprintln!("metrics on http://{local}/metrics");
                 let mut rx = stop_rx.clone();
                 Some(tokio::spawn(dialnav_proto::metrics_http::serve_metrics(
                     listener,
@@ -215,23 +221,11 @@ fn connect(args: ConnectArgs) -> anyhow::Result<()> {
             }
             None => None,
         };
-        let result = run(opts, metrics, stop_signal()).await;
+        let result = run(opts, metrics, shutdown_signal()).await;
         stop_tx.send_replace(true);
         if let Some(task) = metrics_task {
             let _ = task.await;
         }
-        result.map_err(anyhow::Error::from)
+        result
     })
-}
-
-/// Completes at SIGTERM or Ctrl-C.
-async fn stop_signal() {
-    let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-        Ok(t) => t,
-        Err(_) => return std::future::pending().await,
-    };
-    tokio::select! {
-        _ = term.recv() => {}
-        _ = tokio::signal::ctrl_c() => {}
-    }
 }

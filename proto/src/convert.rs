@@ -1,9 +1,9 @@
 //! Configs, methods and modes between wire and domain types.
 
-use dialnav_common::env::config::EnvConfig;
-use dialnav_common::env::input::InputKind;
 use dialnav_common::agent::policy::PolicyConfig;
 use dialnav_common::agent::rollout::StalenessPolicy;
+use dialnav_common::env::config::EnvConfig;
+use dialnav_common::env::input::InputKind;
 
 use crate::{Rejection, WireCode, WireError, pb};
 

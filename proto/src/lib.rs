@@ -1,15 +1,20 @@
 //! dialnav's wire boundary: the `dialnav.v1` gRPC contract (compiled from
 //! `dialnav/v1/dialnav.proto` by protox and tonic-prost-build), every
-//! conversion between wire and domain types, the shared-token check, and
-//! the Prometheus `/metrics` endpoint both binaries serve.
+//! conversion between wire and domain types, the shared-token check, the
+//! Prometheus `/metrics` endpoint both binaries serve, and the stop signal
+//! both obey.
 //!
 //! Nothing outside this crate builds or reads a wire message field by
-//! field: learner and actor call [`convert`], [`weights`] and
-//! [`trajectory`], which validate everything that arrives.
+//! field: learner and actor call [`join`] (the handshake), [`weights`] (the
+//! weights stream), [`trajectory`] (chunks and push replies) and
+//! [`convert`], which validate everything that arrives
+//! (`tests/tests/wire_fields.rs` checks their sources for it).
 
 pub mod auth;
 pub mod convert;
+pub mod join;
 pub mod metrics_http;
+pub mod shutdown;
 pub mod trajectory;
 pub mod weights;
 

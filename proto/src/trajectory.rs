@@ -1,7 +1,7 @@
 //! Trajectory chunks between wire and domain: [`trajectory_to_wire`] on the
 //! actor, [`trajectory_from_wire`] on the learner, which checks every shape,
 //! number and range against the run's [`ChunkSpec`] and names the first
-//! field that is wrong.
+//! field that is wrong; and the reply to a push, a [`PushOutcome`].
 
 use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk};
 use dialnav_common::env::sim::EpisodeStats;
@@ -75,6 +75,50 @@ pub fn trajectory_to_wire(
             })
             .collect(),
         collect_seconds,
+    }
+}
+
+/// The seconds the actor says it took to collect a chunk, if they are a
+/// duration (finite, at least 0).
+pub fn collect_seconds(t: &pb::Trajectory) -> Option<f64> {
+    (t.collect_seconds.is_finite() && t.collect_seconds >= 0.0).then_some(t.collect_seconds)
+}
+
+/// What the learner made of one `PushTrajectories` call.
+///
+/// The names differ from `PushReply`'s on purpose: outside `proto`, a
+/// wire-only field name read as `.field` is how the source scan in
+/// `tests/tests/wire_fields.rs` finds wire messages read by hand.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PushOutcome {
+    /// Chunks of the call the learner accepted.
+    pub chunks_accepted: u64,
+    /// Chunks of the call dropped as stale (too old a policy version).
+    pub chunks_stale: u64,
+    /// Sync mode: the current version's batch still needs chunks, so the
+    /// actor may collect another with the same weights.
+    pub wants_more: bool,
+    /// The learner's current policy version.
+    pub policy_version: PolicyVersion,
+}
+
+/// A push's outcome on the wire.
+pub fn push_reply_to_wire(o: &PushOutcome) -> pb::PushReply {
+    pb::PushReply {
+        accepted: o.chunks_accepted,
+        dropped_stale: o.chunks_stale,
+        want_more: o.wants_more,
+        policy_version: o.policy_version.0,
+    }
+}
+
+/// A push's outcome from the wire (every value is meaningful).
+pub fn push_reply_from_wire(r: pb::PushReply) -> PushOutcome {
+    PushOutcome {
+        chunks_accepted: r.accepted,
+        chunks_stale: r.dropped_stale,
+        wants_more: r.want_more,
+        policy_version: PolicyVersion(r.policy_version),
     }
 }
 
@@ -313,6 +357,38 @@ mod tests {
         let c = chunk();
         let wire = trajectory_to_wire(&c, IDS, 0.5);
         assert_eq!(trajectory_from_wire(wire, &SPEC).unwrap(), (IDS, c));
+    }
+
+    #[test]
+    fn collect_seconds_are_a_duration_or_nothing() {
+        let mut wire = trajectory_to_wire(&chunk(), IDS, 0.5);
+        assert_eq!(collect_seconds(&wire), Some(0.5));
+        wire.collect_seconds = 0.0;
+        assert_eq!(collect_seconds(&wire), Some(0.0));
+        for bad in [-1.0, f64::NAN, f64::INFINITY] {
+            wire.collect_seconds = bad;
+            assert_eq!(collect_seconds(&wire), None, "{bad}");
+        }
+    }
+
+    #[test]
+    fn push_outcomes_round_trip() {
+        for o in [
+            PushOutcome {
+                chunks_accepted: 3,
+                chunks_stale: 1,
+                wants_more: true,
+                policy_version: PolicyVersion(12),
+            },
+            PushOutcome {
+                chunks_accepted: 0,
+                chunks_stale: 0,
+                wants_more: false,
+                policy_version: PolicyVersion(0),
+            },
+        ] {
+            assert_eq!(push_reply_from_wire(push_reply_to_wire(&o)), o);
+        }
     }
 
     fn refused(edit: impl FnOnce(&mut pb::Trajectory)) -> WireError {

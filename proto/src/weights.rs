@@ -2,6 +2,8 @@
 //! `WeightsBlob`, cut into pieces of [`WEIGHTS_PIECE_BYTES`] with a CRC-32
 //! of the whole blob, and put back together by a [`WeightsAssembler`] that
 //! yields a model only once every piece has arrived and the checksum holds.
+//! The stream ends with the [`run_complete_marker`] when the run is over;
+//! [`weights_request`] opens it.
 
 use bytes::Bytes;
 use dialnav_common::agent::policy::FlatWeights;
@@ -47,9 +49,51 @@ pub fn encode_weights(
         .collect()
 }
 
-/// Collects the pieces of one version at a time.
-#[derive(Debug, Default)]
+/// The request that opens the weights stream of a join's run.
+pub fn weights_request(run_id: u64) -> pb::WeightsRequest {
+    pb::WeightsRequest { run_id }
+}
+
+/// The run id a weights request names.
+pub fn weights_request_run_id(r: &pb::WeightsRequest) -> u64 {
+    r.run_id
+}
+
+/// The pieces that tell an incarnation's actors the run is complete (they
+/// may exit): one piece without weights.
+pub fn run_complete_marker(incarnation: u64) -> Vec<pb::WeightsChunk> {
+    vec![pb::WeightsChunk {
+        incarnation,
+        run_complete: true,
+        ..Default::default()
+    }]
+}
+
+/// Whether `pieces` carry the run-complete marker (the stream ends after
+/// them).
+pub fn is_run_complete(pieces: &[pb::WeightsChunk]) -> bool {
+    pieces.iter().any(|p| p.run_complete)
+}
+
+/// What one piece of the weights stream meant to an actor.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WeightsEvent {
+    /// Part of a version that is not complete yet.
+    Pending,
+    /// The last piece of a version: its weights, checksum verified.
+    Version(PolicyVersion, FlatWeights),
+    /// The learner's run is complete; the stream ends.
+    RunComplete,
+    /// A piece of another learner incarnation: the learner restarted, the
+    /// actor must join again.
+    Restarted,
+}
+
+/// Collects the pieces of one version at a time, for the incarnation the
+/// actor joined.
+#[derive(Debug)]
 pub struct WeightsAssembler {
+    incarnation: u64,
     current: Option<pb::WeightsChunk>,
     buf: Vec<u8>,
     next: u32,
@@ -60,13 +104,36 @@ fn bad(field: &str, message: String) -> WireError {
 }
 
 impl WeightsAssembler {
-    /// Adds a piece; gives the version's weights when it completes it. A
-    /// piece out of order starts over (a new version's piece 0 replaces an
-    /// unfinished one); a checksum or decoding failure is an error.
-    pub fn push(
-        &mut self,
-        piece: pb::WeightsChunk,
-    ) -> Result<Option<(u64, PolicyVersion, FlatWeights)>, WireError> {
+    /// An assembler for the stream of the learner incarnation `incarnation`
+    /// (the join's).
+    pub fn new(incarnation: u64) -> WeightsAssembler {
+        WeightsAssembler {
+            incarnation,
+            current: None,
+            buf: Vec::new(),
+            next: 0,
+        }
+    }
+
+    /// The learner incarnation it expects.
+    pub fn incarnation(&self) -> u64 {
+        self.incarnation
+    }
+
+    /// Adds a piece: the run-complete marker (of any incarnation) is
+    /// [`WeightsEvent::RunComplete`], a piece of another incarnation
+    /// [`WeightsEvent::Restarted`]; otherwise gives the version's weights
+    /// when the piece completes it. A piece out of order starts over (a new
+    /// version's piece 0 replaces an unfinished one); a checksum or
+    /// decoding failure is an error.
+    pub fn push(&mut self, piece: pb::WeightsChunk) -> Result<WeightsEvent, WireError> {
+        if piece.run_complete {
+            return Ok(WeightsEvent::RunComplete);
+        }
+        if piece.incarnation != self.incarnation {
+            self.current = None;
+            return Ok(WeightsEvent::Restarted);
+        }
         if piece.count == 0 || piece.index >= piece.count {
             return Err(bad(
                 "WeightsChunk.index",
@@ -112,7 +179,7 @@ impl WeightsAssembler {
         self.buf.extend_from_slice(&piece.data);
         self.next += 1;
         if self.next < head.count {
-            return Ok(None);
+            return Ok(WeightsEvent::Pending);
         }
         let head = self.current.take().expect("head");
         if self.buf.len() as u64 != head.total_bytes {
@@ -140,11 +207,10 @@ impl WeightsAssembler {
                 .map(|t| (t.name, t.shape, t.values))
                 .collect(),
         };
-        Ok(Some((
-            head.incarnation,
+        Ok(WeightsEvent::Version(
             PolicyVersion(head.policy_version),
             weights,
-        )))
+        ))
     }
 }
 
@@ -172,20 +238,20 @@ mod tests {
         let pieces = encode_weights(9, PolicyVersion(7), &w);
         assert_eq!(pieces.len(), 4);
         assert!(pieces.iter().all(|p| p.data.len() <= WEIGHTS_PIECE_BYTES));
-        let mut asm = WeightsAssembler::default();
-        let mut out = None;
+        let mut asm = WeightsAssembler::new(9);
+        let mut out = WeightsEvent::Pending;
         for p in pieces {
-            assert!(out.is_none(), "complete before the last piece");
+            assert_eq!(out, WeightsEvent::Pending, "complete before the last piece");
             out = asm.push(p).unwrap();
         }
-        assert_eq!(out, Some((9, PolicyVersion(7), w)));
+        assert_eq!(out, WeightsEvent::Version(PolicyVersion(7), w));
     }
 
     #[test]
     fn a_corrupted_or_missing_piece_never_yields_weights() {
         let w = weights(600_000);
         let mut pieces = encode_weights(1, PolicyVersion(2), &w);
-        let mut asm = WeightsAssembler::default();
+        let mut asm = WeightsAssembler::new(1);
         let mut corrupt = pieces[1].data.to_vec();
         corrupt[10] ^= 1;
         pieces[1].data = corrupt.into();
@@ -199,10 +265,38 @@ mod tests {
         let e = asm.push(pieces[2].clone()).unwrap_err();
         assert_eq!(e.field, "WeightsChunk.index");
         // A new version's first piece starts over cleanly.
-        let mut out = None;
+        let mut out = WeightsEvent::Pending;
         for p in pieces {
             out = asm.push(p).unwrap();
         }
-        assert_eq!(out.unwrap().1, PolicyVersion(3));
+        assert!(matches!(out, WeightsEvent::Version(PolicyVersion(3), _)));
+    }
+
+    #[test]
+    fn another_incarnation_or_the_marker_ends_the_stream() {
+        let w = weights(10);
+        let mut asm = WeightsAssembler::new(4);
+        assert_eq!(asm.incarnation(), 4);
+        let other = encode_weights(5, PolicyVersion(0), &w);
+        assert_eq!(asm.push(other[0].clone()).unwrap(), WeightsEvent::Restarted);
+        let marker = run_complete_marker(4);
+        assert!(is_run_complete(&marker));
+        assert!(!is_run_complete(&encode_weights(4, PolicyVersion(0), &w)));
+        assert_eq!(
+            asm.push(marker[0].clone()).unwrap(),
+            WeightsEvent::RunComplete
+        );
+        // The marker ends the stream whichever incarnation sent it (as the
+        // actor has always read it).
+        assert_eq!(
+            asm.push(run_complete_marker(8)[0].clone()).unwrap(),
+            WeightsEvent::RunComplete
+        );
+        let mine = encode_weights(4, PolicyVersion(1), &w);
+        assert_eq!(
+            asm.push(mine[0].clone()).unwrap(),
+            WeightsEvent::Version(PolicyVersion(1), w)
+        );
+        assert_eq!(weights_request_run_id(&weights_request(77)), 77);
     }
 }

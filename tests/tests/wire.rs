@@ -11,14 +11,14 @@ use dialnav_common::env::input::InputKind;
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
 use dialnav_common::env::sim::Sim;
 use dialnav_learner::config::RunConfig;
-use dialnav_learner::local::LocalOptions;
+use dialnav_learner::engine::RunOptions;
 use dialnav_learner::serve::{Listeners, ServeOptions, serve};
 use dialnav_proto::PROTO_VERSION;
 use dialnav_proto::auth::{AttachBearer, BearerToken, attach_bearer};
 use dialnav_proto::convert::{env_config_from_wire, method_to_wire, policy_config_from_wire};
 use dialnav_proto::pb::{self, learner_client::LearnerClient};
 use dialnav_proto::trajectory::{ChunkIds, trajectory_to_wire};
-use dialnav_proto::weights::WeightsAssembler;
+use dialnav_proto::weights::{WeightsAssembler, WeightsEvent};
 use tonic::Code;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
@@ -40,7 +40,7 @@ struct Running {
     url: String,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<
-        Result<dialnav_learner::local::Summary, dialnav_learner::LearnerError>,
+        Result<dialnav_learner::run_dir::Summary, dialnav_learner::LearnerError>,
     >,
 }
 
@@ -62,7 +62,7 @@ async fn start(token: Option<&str>, max_message_bytes: usize) -> Running {
         max_message_bytes,
         ..ServeOptions::default()
     };
-    let opts = LocalOptions {
+    let opts = RunOptions {
         run_dir: dir,
         resume: false,
         domain_toml: data("two_rooms.toml"),
@@ -122,10 +122,10 @@ async fn valid_chunk(c: &mut Client, r: &pb::JoinResponse, run_id: u64) -> pb::T
         .await
         .unwrap()
         .into_inner();
-    let mut asm = WeightsAssembler::default();
+    let mut asm = WeightsAssembler::new(r.incarnation);
     let (version, weights) = loop {
         let piece = stream.message().await.unwrap().expect("weights");
-        if let Some((_, v, w)) = asm.push(piece).unwrap() {
+        if let WeightsEvent::Version(v, w) = asm.push(piece).unwrap() {
             break (v, w);
         }
     };
@@ -301,11 +301,11 @@ async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_
         .await
         .unwrap()
         .into_inner();
-    let mut asm = WeightsAssembler::default();
+    let mut asm = WeightsAssembler::new(r.incarnation);
     let newest = tokio::time::timeout(Duration::from_secs(60), async {
         loop {
             let piece = stream.message().await.unwrap().expect("weights");
-            if let Some((_, v, _)) = asm.push(piece).unwrap()
+            if let WeightsEvent::Version(v, _) = asm.push(piece).unwrap()
                 && v > PolicyVersion(0)
             {
                 return v;

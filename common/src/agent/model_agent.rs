@@ -113,3 +113,65 @@ impl Agent for ModelAgent {
         action
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use tch::{Device, Tensor};
+
+    use super::*;
+    use crate::agent::policy::PolicyConfig;
+    use crate::env::batch::EnvBatch;
+    use crate::env::eval::run_episode;
+    use crate::env::input::RunShape;
+    use crate::env::seeds::train_episode_seed;
+    use crate::env::sim::EpisodeStats;
+
+    /// The episode the training batch plays for environment 0 of `run_seed`
+    /// when DP+P's decisions are the model's arg-max: its statistics, its
+    /// return and how many decisions it took.
+    fn batch_episode(model: &ActorCritic, sim: &Arc<Sim>, run_seed: u64) -> (EpisodeStats, f32, usize) {
+        let dim = RunShape::new(InputKind::DpP, sim).input_dim as i64;
+        let mut batch = EnvBatch::new(sim.clone(), InputKind::DpP, 1, run_seed);
+        let mut state = model.zero_state(1);
+        let (mut ret, mut decisions) = (0.0, 0);
+        for t in 0.. {
+            let x = Tensor::from_slice(batch.obs()).view([1, dim]);
+            let starts = Tensor::from_slice(&[if t == 0 { 1.0f32 } else { 0.0 }]);
+            let (logits, _, next) = model.step(&x, &starts, &state);
+            state = next;
+            let d = logits.argmax(-1, false).int64_value(&[0]) as u32;
+            batch.step_dialog(&[d]).expect("E + 1 decisions");
+            decisions += 1;
+            ret += batch.rewards()[0];
+            if let Some(&(_, stats)) = batch.finished().first() {
+                return (stats, ret, decisions);
+            }
+        }
+        unreachable!("episodes end by max_steps")
+    }
+
+    #[test]
+    fn dpp_evaluation_plays_the_same_episode_as_the_training_batch() {
+        let sim = Arc::new(Sim::paper());
+        let shape = RunShape::new(InputKind::DpP, &sim);
+        let config = PolicyConfig::default();
+        let mut navigated = 0;
+        for seed in 0..24u64 {
+            let model = |s| {
+                ActorCritic::new_seeded(&config, shape.input_dim, shape.num_actions, Device::Cpu, s)
+            };
+            let (stats, ret, decisions) = batch_episode(&model(seed), &sim, seed);
+            let mut agent = ModelAgent::new(model(seed), &sim, InputKind::DpP, true);
+            let mut eval_ret = 0.0;
+            let (_, eval_stats) =
+                run_episode(&sim, &mut agent, train_episode_seed(seed, 0, 0), |_, s| {
+                    eval_ret += s.reward
+                });
+            assert_eq!(stats, eval_stats, "seed {seed}");
+            assert!((ret - eval_ret).abs() < 1e-4, "seed {seed}: {ret} vs {eval_ret}");
+            navigated += usize::from(stats.length as usize > decisions);
+        }
+        // The comparison covered planner macros, not only local acts.
+        assert!(navigated > 0, "no episode used the planner");
+    }
+}

@@ -339,11 +339,6 @@ impl RolloutWorker {
         })
     }
 
-    /// The policy version acting now.
-    pub fn version(&self) -> PolicyVersion {
-        self.version
-    }
-
     /// Runs `n_steps` batch steps and returns them as a chunk.
     pub fn collect(&mut self) -> TrajectoryChunk {
         let (b, t_len, dim) = (self.batch.num_envs(), self.n_steps, self.batch.layout().dim);

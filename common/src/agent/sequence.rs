@@ -2,7 +2,7 @@
 //! anywhere inside them, exactly: the state is zeroed before every episode
 //! start and taken from the chunk's stored initial state otherwise.
 //!
-//! Three exact ways, selectable for measurement ([`SequenceMethod`]):
+//! Four exact ways, selectable for measurement ([`SequenceMethod`]):
 //! - `StepLoop`: one fused LSTM call per time step, the state multiplied by a
 //!   keep-mask before each (what the rollout does);
 //! - `Packed`: the sequences cut at episode starts into segments, sorted by
@@ -26,12 +26,12 @@ pub enum SequenceMethod {
     /// One LSTM call per step with a keep-mask.
     StepLoop,
     /// Segments cut at episode starts, packed by length.
-    #[default]
     Packed,
     /// Segments cut at episode starts, padded to the longest.
     Padded,
     /// Segments cut at episode starts, grouped by length into buckets, each
-    /// padded to its longest.
+    /// padded to its longest (the training default, `ppo.sequence`).
+    #[default]
     Bucketed,
 }
 
@@ -320,7 +320,7 @@ mod tests {
     }
 
     #[test]
-    fn the_three_methods_agree_on_outputs_state_and_gradients() {
+    fn the_four_methods_agree_on_outputs_state_and_gradients() {
         tch::manual_seed(5);
         let (t, b, input, hidden) = (12, 5, 7, 6);
         let mut starts = vec![false; t * b];

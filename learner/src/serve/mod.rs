@@ -36,6 +36,7 @@ use dialnav_proto::MAX_MESSAGE_BYTES;
 use dialnav_proto::auth::{BearerToken, require_bearer};
 use dialnav_proto::pb::{self, learner_server::LearnerServer};
 use dialnav_proto::trajectory::ChunkSpec;
+use dialnav_proto::weights::run_complete_marker;
 use tokio::sync::{mpsc, watch};
 use tonic::service::interceptor::InterceptedService;
 
@@ -276,11 +277,7 @@ pub async fn serve(
     {
         // Tell actors the run is over; give their streams a moment to drain.
         hub.weights.send_replace(Some(Arc::new(Published {
-            pieces: vec![pb::WeightsChunk {
-                incarnation: hub.incarnation,
-                run_complete: true,
-                ..Default::default()
-            }],
+            pieces: run_complete_marker(hub.incarnation),
             complete: true,
         })));
         let mut connected = hub.connected.subscribe();

@@ -6,14 +6,16 @@ use std::collections::VecDeque;
 use std::pin::Pin;
 use std::sync::Arc;
 
+use dialnav_common::agent::rollout::PolicyVersion;
 use dialnav_common::env::seeds::mix64;
-use dialnav_proto::convert::{
-    env_config_to_wire, method_to_wire, policy_config_to_wire, staleness_to_wire,
-};
+use dialnav_proto::Rejection;
+use dialnav_proto::join::{JoinGrant, JoinTerms, check_join, grant_to_wire};
 use dialnav_proto::pb::learner_server::Learner as LearnerRpc;
 use dialnav_proto::pb::{self};
-use dialnav_proto::trajectory::{ChunkIds, trajectory_from_wire};
-use dialnav_proto::{PROTO_VERSION, Rejection};
+use dialnav_proto::trajectory::{
+    ChunkIds, PushOutcome, collect_seconds, push_reply_to_wire, trajectory_from_wire,
+};
+use dialnav_proto::weights::weights_request_run_id;
 use futures_util::Stream;
 use prost::Message;
 use tokio::sync::watch;
@@ -26,10 +28,6 @@ use super::{Hub, MAX_ACTOR_ENVS, Published};
 #[derive(Clone)]
 pub(super) struct Service {
     pub(super) hub: Arc<Hub>,
-}
-
-fn precondition(field: &str, message: String) -> Status {
-    Status::failed_precondition(format!("JoinRequest.{field}: {message}"))
 }
 
 type WeightsStream = Pin<Box<dyn Stream<Item = Result<pb::WeightsChunk, Status>> + Send>>;
@@ -114,83 +112,39 @@ impl LearnerRpc for Service {
         &self,
         request: Request<pb::JoinRequest>,
     ) -> Result<Response<pb::JoinResponse>, Status> {
-        let r = request.into_inner();
         let hub = &self.hub;
-        if r.proto_version != PROTO_VERSION {
-            return Err(precondition(
-                "proto_version",
-                format!(
-                    "the actor speaks dialnav.v1 revision {}, the learner {PROTO_VERSION}",
-                    r.proto_version
-                ),
-            ));
-        }
-        let method = method_to_wire(hub.shape.kind);
-        if !r.methods.contains(&(method as i32)) {
-            return Err(precondition(
-                "methods",
-                format!(
-                    "the run trains {}; the actor offers {:?}",
-                    method.as_str_name(),
-                    r.methods
-                        .iter()
-                        .map(|m| pb::Method::try_from(*m)
-                            .map(|m| m.as_str_name())
-                            .unwrap_or("unknown"))
-                        .collect::<Vec<_>>()
-                ),
-            ));
-        }
-        for (field, given, want) in [
-            ("input_dim", r.input_dim as usize, hub.spec.obs_dim),
-            ("num_actions", r.num_actions as usize, hub.spec.num_actions),
-        ] {
-            if given != 0 && given != want {
-                return Err(precondition(
-                    field,
-                    format!("the actor expects {given}, the run has {want}"),
-                ));
-            }
-        }
-        let num_envs = match r.num_envs as usize {
-            0 => hub.config.ppo.num_envs,
-            n if n > MAX_ACTOR_ENVS => {
-                return Err(Status::out_of_range(format!(
-                    "JoinRequest.num_envs: {n}, at most {MAX_ACTOR_ENVS}"
-                )));
-            }
-            n => n,
+        let terms = JoinTerms {
+            shape: hub.shape,
+            max_envs: MAX_ACTOR_ENVS,
         };
+        let ask = check_join(request.into_inner(), &terms)?;
+        let num_envs = ask.num_envs.unwrap_or(hub.config.ppo.num_envs);
         let (index, version) = {
             let mut intake = hub.intake();
-            (intake.join(r.run_id), intake.current())
+            (intake.join(ask.run_id), intake.current())
         };
-        let seed = r.seed.unwrap_or_else(|| {
+        let seed = ask.seed.unwrap_or_else(|| {
             if index == 0 && !hub.resumed {
                 hub.config.train.seed
             } else {
                 mix64(hub.config.train.seed ^ mix64(hub.incarnation ^ index))
             }
         });
-        let actor: String = r.actor_id.chars().take(64).collect();
-        tracing::info!(%actor, run_id = r.run_id, num_envs, seed, "actor joined");
-        let (mode, max_policy_lag) = staleness_to_wire(hub.options.staleness);
-        Ok(Response::new(pb::JoinResponse {
+        let actor = &ask.actor_id;
+        tracing::info!(%actor, run_id = ask.run_id, num_envs, seed, "actor joined");
+        Ok(Response::new(grant_to_wire(&JoinGrant {
             incarnation: hub.incarnation,
-            method: method as i32,
-            env: Some(env_config_to_wire(&hub.config.env)),
+            env: hub.config.env.clone(),
             domain_toml: hub.domain_toml.clone(),
-            policy: Some(policy_config_to_wire(&hub.config.policy)),
-            num_envs: num_envs as u32,
-            n_steps: hub.config.ppo.n_steps as u32,
+            policy: hub.config.policy.clone(),
+            num_envs,
+            n_steps: hub.config.ppo.n_steps,
             seed,
-            policy_version: version.0,
-            input_dim: hub.spec.obs_dim as u32,
-            num_actions: hub.spec.num_actions as u32,
-            mode: mode as i32,
-            max_policy_lag,
+            policy_version: version,
+            shape: hub.shape,
+            staleness: hub.options.staleness,
             torch_threads: 1,
-        }))
+        })))
     }
 
     type WeightsStream = WeightsStream;
@@ -199,7 +153,7 @@ impl LearnerRpc for Service {
         &self,
         request: Request<pb::WeightsRequest>,
     ) -> Result<Response<WeightsStream>, Status> {
-        let run_id = request.into_inner().run_id;
+        let run_id = weights_request_run_id(request.get_ref());
         if !self.hub.intake().knows(run_id) {
             return Err(Status::invalid_argument(format!(
                 "WeightsRequest.run_id: {run_id} is not a run of this learner; join first"
@@ -242,9 +196,11 @@ impl LearnerRpc for Service {
     ) -> Result<Response<pb::PushReply>, Status> {
         let hub = &self.hub;
         let mut stream = request.into_inner();
-        let mut reply = pb::PushReply {
-            want_more: true,
-            ..Default::default()
+        let mut outcome = PushOutcome {
+            chunks_accepted: 0,
+            chunks_stale: 0,
+            wants_more: true,
+            policy_version: PolicyVersion(0),
         };
         loop {
             let msg = match stream.message().await {
@@ -256,7 +212,7 @@ impl LearnerRpc for Service {
                 return Err(stopping());
             }
             hub.metrics.received_bytes.inc_by(msg.encoded_len() as u64);
-            let collect_seconds = msg.collect_seconds;
+            let collect_seconds = collect_seconds(&msg);
             let (ids, chunk) = match trajectory_from_wire(msg, &hub.spec) {
                 Ok(x) => x,
                 Err(e) => {
@@ -297,20 +253,20 @@ impl LearnerRpc for Service {
                 }
                 Decision::Stale => {
                     hub.metrics.stale_chunks.inc();
-                    reply.dropped_stale += 1;
-                    reply.want_more = false;
+                    outcome.chunks_stale += 1;
+                    outcome.wants_more = false;
                 }
                 Decision::Accept { want_more } => {
-                    if collect_seconds.is_finite() && collect_seconds >= 0.0 {
-                        hub.metrics.rollout_duration.observe(collect_seconds);
+                    if let Some(seconds) = collect_seconds {
+                        hub.metrics.rollout_duration.observe(seconds);
                     }
                     hub.metrics.accepted_chunks.inc();
-                    reply.accepted += 1;
-                    reply.want_more = want_more;
+                    outcome.chunks_accepted += 1;
+                    outcome.wants_more = want_more;
                 }
             }
         }
-        reply.policy_version = hub.intake().current().0;
-        Ok(Response::new(reply))
+        outcome.policy_version = hub.intake().current();
+        Ok(Response::new(push_reply_to_wire(&outcome)))
     }
 }
