@@ -29,7 +29,7 @@ pub enum Command {
     /// Print one episode as the paper's dialog example.
     Transcript(TranscriptArgs),
     /// Train a learned policy (RecurrentPPO) in single-process local mode.
-    Local(LocalArgs),
+    Local(RunArgs),
     /// Train behind gRPC: remote `actor --connect` processes run the
     /// simulator and stream trajectories; weights are broadcast back.
     Serve(ServeArgs),
@@ -153,9 +153,9 @@ pub struct TranscriptArgs {
     pub env: EnvArgs,
 }
 
-/// `learner local`.
+/// The run options `learner local` and `learner serve` share.
 #[derive(Debug, Clone, Args)]
-pub struct LocalArgs {
+pub struct RunArgs {
     /// Run config TOML (`[env]`, `[ppo]`, `[policy]`, `[train]`); keys it
     /// leaves out take the paper's values.
     #[arg(long, value_name = "FILE", conflicts_with = "preset")]
@@ -174,7 +174,7 @@ pub struct LocalArgs {
     /// The run's seed (overrides `train.seed`).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// The run directory; default `runs/local-<method>-seed<S>`.
+    /// The run directory; default `runs/<local|serve>-<method>-seed<S>`.
     #[arg(long, value_name = "DIR")]
     pub run_dir: Option<PathBuf>,
     /// Continue the run in --run-dir from its last checkpoint.
@@ -199,7 +199,7 @@ pub enum ModeName {
 pub struct ServeArgs {
     #[command(flatten)]
     #[allow(missing_docs)]
-    pub run: LocalArgs,
+    pub run: RunArgs,
     /// gRPC address to listen on.
     #[arg(long, default_value = "0.0.0.0:50051", value_name = "ADDR")]
     pub listen: String,

@@ -20,7 +20,7 @@ use dialnav_proto::auth::BearerToken;
 
 use crate::LearnerError;
 use crate::cli::{
-    BaselinesArgs, Command, EnvArgs, EvalArgs, LocalArgs, ModeName, PolicyKind, ServeArgs,
+    BaselinesArgs, Command, EnvArgs, EvalArgs, ModeName, PolicyKind, RunArgs, ServeArgs,
     TranscriptArgs,
 };
 use crate::config::{Method, RunConfig};
@@ -159,7 +159,7 @@ pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
 }
 
 /// `learner local`: trains in local mode; prints progress and the summary.
-pub fn local(args: &LocalArgs, out: &mut impl Write) -> Result<Summary, LearnerError> {
+pub fn local(args: &RunArgs, out: &mut impl Write) -> Result<Summary, LearnerError> {
     let (config, opts) = resolve_run(args, "local")?;
     run_local(&config, &opts, out)
 }
@@ -235,7 +235,7 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
 /// The run a `local` or `serve` command line describes: a resumed run's own
 /// config and domain, or the given (default: the paper's) with overrides;
 /// the run directory defaults to `runs/<mode>-<method>-seed<S>`.
-pub fn resolve_run(args: &LocalArgs, mode: &str) -> Result<(RunConfig, RunOptions), LearnerError> {
+pub fn resolve_run(args: &RunArgs, mode: &str) -> Result<(RunConfig, RunOptions), LearnerError> {
     let default_dir = |method: Method, seed: u64| {
         PathBuf::from(format!("runs/{mode}-{}-seed{seed}", method.name()))
     };

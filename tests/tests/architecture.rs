@@ -4,14 +4,13 @@
 //! an unseeded generator), and that every source file opens with a `//!`
 //! doc.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
+use dialnav_tests::{rust_files, workspace_root};
+
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("tests/ is inside the workspace")
-        .to_path_buf()
+    workspace_root()
 }
 
 /// The crate names in `cargo tree -p dialnav-common` (normal and build
@@ -91,24 +90,6 @@ fn the_environment_builds_without_libtorch() {
     );
 }
 
-/// Every `.rs` file below `dir`.
-fn sources(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for entry in std::fs::read_dir(&d).expect("readable source dir") {
-            let path = entry.expect("dir entry").path();
-            if path.is_dir() {
-                stack.push(path);
-            } else if path.extension().is_some_and(|e| e == "rs") {
-                out.push(path);
-            }
-        }
-    }
-    out.sort();
-    out
-}
-
 #[test]
 fn common_never_prints_reads_the_clock_or_draws_unseeded() {
     let banned = [
@@ -123,7 +104,7 @@ fn common_never_prints_reads_the_clock_or_draws_unseeded() {
         "thread_rng",
     ];
     let mut hits = Vec::new();
-    for file in sources(&root().join("common/src")) {
+    for file in rust_files(&root().join("common/src")) {
         let text = std::fs::read_to_string(&file).expect("readable");
         for (n, line) in text.lines().enumerate() {
             let code = line.split("//").next().unwrap_or("");
@@ -146,7 +127,7 @@ fn every_source_file_opens_with_a_module_doc() {
             if !dir.is_dir() {
                 continue;
             }
-            for file in sources(&dir) {
+            for file in rust_files(&dir) {
                 let text = std::fs::read_to_string(&file).expect("readable");
                 if !text.trim_start().starts_with("//!") {
                     missing.push(file.display().to_string());

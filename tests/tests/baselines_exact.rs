@@ -5,8 +5,8 @@
 //! its standard errors of the exact value.
 
 use dialnav_common::env::eval::{RulePolicy, evaluate_rule};
-use dialnav_common::env::stats::EvalReport;
 use dialnav_common::env::sim::Sim;
+use dialnav_common::env::stats::EvalReport;
 
 /// `python3 tests/reference/exact.py --policy all`: success rate, episode
 /// length, proximity rate.

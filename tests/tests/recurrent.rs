@@ -5,10 +5,10 @@
 
 use std::sync::Arc;
 
-use dialnav_common::env::input::InputKind;
 use dialnav_common::agent::policy::{ActorCritic, PolicyConfig, RecurrentState};
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, TrajectoryChunk};
 use dialnav_common::agent::sequence::SequenceMethod;
+use dialnav_common::env::input::InputKind;
 use dialnav_common::env::sim::Sim;
 use tch::{Device, Kind, Tensor};
 

@@ -6,9 +6,9 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
 use dialnav_common::env::domain::Domain;
 use dialnav_common::env::input::InputKind;
-use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
 use dialnav_common::env::sim::Sim;
 use dialnav_learner::config::RunConfig;
 use dialnav_learner::engine::RunOptions;

@@ -129,7 +129,11 @@ mod tests {
     /// The episode the training batch plays for environment 0 of `run_seed`
     /// when DP+P's decisions are the model's arg-max: its statistics, its
     /// return and how many decisions it took.
-    fn batch_episode(model: &ActorCritic, sim: &Arc<Sim>, run_seed: u64) -> (EpisodeStats, f32, usize) {
+    fn batch_episode(
+        model: &ActorCritic,
+        sim: &Arc<Sim>,
+        run_seed: u64,
+    ) -> (EpisodeStats, f32, usize) {
         let dim = RunShape::new(InputKind::DpP, sim).input_dim as i64;
         let mut batch = EnvBatch::new(sim.clone(), InputKind::DpP, 1, run_seed);
         let mut state = model.zero_state(1);
@@ -157,18 +161,30 @@ mod tests {
         let config = PolicyConfig::default();
         let mut navigated = 0;
         for seed in 0..24u64 {
-            let model = |s| {
-                ActorCritic::new_seeded(&config, shape.input_dim, shape.num_actions, Device::Cpu, s)
-            };
-            let (stats, ret, decisions) = batch_episode(&model(seed), &sim, seed);
-            let mut agent = ModelAgent::new(model(seed), &sim, InputKind::DpP, true);
+            let model = ActorCritic::new_seeded(
+                &config,
+                shape.input_dim,
+                shape.num_actions,
+                Device::Cpu,
+                seed,
+            );
+            // The same weights for the evaluation (other tests may draw from
+            // torch's global generator meanwhile: copy, never re-draw).
+            let mut copy =
+                ActorCritic::new(&config, shape.input_dim, shape.num_actions, Device::Cpu);
+            copy.load_flat(&model.to_flat()).expect("same architecture");
+            let (stats, ret, decisions) = batch_episode(&model, &sim, seed);
+            let mut agent = ModelAgent::new(copy, &sim, InputKind::DpP, true);
             let mut eval_ret = 0.0;
             let (_, eval_stats) =
                 run_episode(&sim, &mut agent, train_episode_seed(seed, 0, 0), |_, s| {
                     eval_ret += s.reward
                 });
             assert_eq!(stats, eval_stats, "seed {seed}");
-            assert!((ret - eval_ret).abs() < 1e-4, "seed {seed}: {ret} vs {eval_ret}");
+            assert!(
+                (ret - eval_ret).abs() < 1e-4,
+                "seed {seed}: {ret} vs {eval_ret}"
+            );
             navigated += usize::from(stats.length as usize > decisions);
         }
         // The comparison covered planner macros, not only local acts.
