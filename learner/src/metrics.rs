@@ -180,12 +180,12 @@ impl LearnerMetrics {
             stale_chunks: counter(
                 &r,
                 "dialnav_learner_stale_chunks_dropped_total",
-                "Chunks dropped because their policy version was too old.",
+                "Chunks dropped because their policy version was too old (at push or at dequeue).",
             ),
             accepted_chunks: counter(
                 &r,
                 "dialnav_learner_accepted_chunks_total",
-                "Chunks accepted for training.",
+                "Chunks the engine took into an update batch.",
             ),
             rejected_chunks: rejected,
             received_bytes: counter(

@@ -134,6 +134,41 @@ struct Hub {
 }
 
 impl Hub {
+    /// The hub of a run of `shape`, and the receiving end of its queue.
+    fn new(
+        config: &RunConfig,
+        opts: &RunOptions,
+        options: &ServeOptions,
+        shape: RunShape,
+        metrics: Arc<LearnerMetrics>,
+    ) -> (Arc<Hub>, mpsc::Receiver<TrajectoryChunk>) {
+        let (queue, queue_rx) = mpsc::channel(options.queue_chunks.max(1));
+        let hub = Hub {
+            domain_toml: opts.domain_toml.clone(),
+            shape,
+            spec: ChunkSpec {
+                obs_dim: shape.input_dim,
+                num_actions: shape.num_actions,
+                n_steps: config.ppo.n_steps,
+                lstm_hidden: config.policy.lstm_hidden as usize,
+                max_envs: MAX_ACTOR_ENVS,
+                max_steps: config.env.max_steps,
+            },
+            incarnation: rand::random(),
+            resumed: opts.resume,
+            metrics,
+            intake: Mutex::new(Intake::new(options.staleness, config.ppo.num_envs)),
+            weights: watch::channel(None).0,
+            connected: watch::channel(0).0,
+            engine_stop: watch::channel(false).0,
+            server_stop: watch::channel(false).0,
+            queue,
+            options: options.clone(),
+            config: config.clone(),
+        };
+        (Arc::new(hub), queue_rx)
+    }
+
     fn intake(&self) -> std::sync::MutexGuard<'_, Intake> {
         self.intake.lock().unwrap_or_else(|e| e.into_inner())
     }
@@ -155,14 +190,6 @@ pub async fn serve(
 ) -> Result<Summary, LearnerError> {
     let sim = opts.sim(&config)?;
     let shape = RunShape::new(config.train.method.input_kind(), &sim);
-    let spec = ChunkSpec {
-        obs_dim: shape.input_dim,
-        num_actions: shape.num_actions,
-        n_steps: config.ppo.n_steps,
-        lstm_hidden: config.policy.lstm_hidden as usize,
-        max_envs: MAX_ACTOR_ENVS,
-        max_steps: config.env.max_steps,
-    };
     let metrics = Arc::new(LearnerMetrics::new());
     if opts.resume {
         // The counters continue from the checkpoint from the first scrape on.
@@ -172,23 +199,7 @@ pub async fn serve(
             dialnav_common::agent::rollout::PolicyVersion(state.updates),
         );
     }
-    let (queue, queue_rx) = mpsc::channel(options.queue_chunks.max(1));
-    let hub = Arc::new(Hub {
-        domain_toml: opts.domain_toml.clone(),
-        shape,
-        spec,
-        incarnation: rand::random(),
-        resumed: opts.resume,
-        metrics: metrics.clone(),
-        intake: Mutex::new(Intake::new(options.staleness, config.ppo.num_envs)),
-        weights: watch::channel(None).0,
-        connected: watch::channel(0).0,
-        engine_stop: watch::channel(false).0,
-        server_stop: watch::channel(false).0,
-        queue,
-        options: options.clone(),
-        config: config.clone(),
-    });
+    let (hub, queue_rx) = Hub::new(&config, &opts, &options, shape, metrics.clone());
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<LearnerServer<Service>>().await;

@@ -260,7 +260,8 @@ impl LearnerRpc for Service {
                     if let Some(seconds) = collect_seconds {
                         hub.metrics.rollout_duration.observe(seconds);
                     }
-                    hub.metrics.accepted_chunks.inc();
+                    // Counted as accepted (or stale) once, when the engine
+                    // takes it from the queue.
                     outcome.chunks_accepted += 1;
                     outcome.wants_more = want_more;
                 }

@@ -1,7 +1,8 @@
 //! The engine's side of `serve`: [`GrpcTransport`] publishes each policy
 //! version to the weights streams and gathers batches of `ppo.num_envs`
 //! environments from the queue the service fills, dropping chunks that aged
-//! past the staleness bound while queued.
+//! past the staleness bound while queued. A queued chunk is counted once,
+//! at dequeue: accepted (trained on) or stale.
 
 use std::sync::Arc;
 
@@ -62,11 +63,14 @@ impl Transport for GrpcTransport {
                 let Some(chunk) = chunk else {
                     return Err(TransportError::QueueClosed);
                 };
+                // Each chunk is counted once, here: trained on, or aged past
+                // the staleness bound while it was queued (async mode).
                 let lag = hub.intake().lag_at_dequeue(chunk.policy_version);
                 let Some(lag) = lag else {
                     hub.metrics.stale_chunks.inc();
                     continue;
                 };
+                hub.metrics.accepted_chunks.inc();
                 // The lag the update sees: versions between the chunk's
                 // behaviour policy and the one being trained.
                 hub.metrics.policy_lag.observe(lag as f64);
@@ -79,5 +83,75 @@ impl Transport for GrpcTransport {
 
     fn snapshot(&mut self) -> Result<Option<WorkerSnapshot>, TransportError> {
         Ok(None)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use dialnav_common::agent::rollout::{RolloutWorker, StalenessPolicy};
+    use dialnav_common::env::input::{InputKind, RunShape};
+    use dialnav_common::env::sim::Sim;
+
+    use super::*;
+    use crate::config::RunConfig;
+    use crate::engine::RunOptions;
+    use crate::metrics::LearnerMetrics;
+    use crate::serve::ServeOptions;
+
+    /// A one-environment chunk of `config`'s shape, as of `version`.
+    fn chunk(config: &RunConfig, version: u64) -> TrajectoryChunk {
+        let sim = Arc::new(Sim::paper());
+        let mut w = RolloutWorker::new(
+            sim,
+            InputKind::Joint,
+            &config.policy,
+            1,
+            config.ppo.n_steps,
+            version,
+        );
+        let mut c = w.collect();
+        c.policy_version = PolicyVersion(version);
+        c
+    }
+
+    #[test]
+    fn a_chunk_that_ages_in_the_queue_is_counted_once_as_stale() {
+        let mut config = RunConfig::default();
+        config.ppo.num_envs = 2;
+        config.ppo.n_steps = 4;
+        let options = ServeOptions {
+            staleness: StalenessPolicy::Async { max_policy_lag: 1 },
+            min_actors: 0,
+            ..ServeOptions::default()
+        };
+        let opts = RunOptions {
+            run_dir: "unused".into(),
+            resume: false,
+            domain_toml: String::new(),
+        };
+        let shape = RunShape::new(InputKind::Joint, &Sim::paper());
+        let metrics = Arc::new(LearnerMetrics::new());
+        let (hub, queue) = Hub::new(&config, &opts, &options, shape, metrics.clone());
+        // Accepted at push while versions 0 and 2 were within the lag …
+        for v in [0, 2, 2] {
+            hub.queue.try_send(chunk(&config, v)).expect("room in the queue");
+        }
+        // … and the learner moved on to version 2 while they were queued.
+        hub.intake().start_batch(PolicyVersion(2));
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let mut t = GrpcTransport {
+            hub,
+            queue,
+            runtime: runtime.handle().clone(),
+            waited_for_actors: false,
+        };
+        let batch = t.next_chunk().unwrap().expect("a batch");
+        assert_eq!(batch.num_envs, 2);
+        assert_eq!(batch.policy_version, PolicyVersion(2));
+        assert_eq!(metrics.stale_chunks.get(), 1, "the aged chunk, once");
+        assert_eq!(metrics.accepted_chunks.get(), 2, "only the trained-on ones");
     }
 }
