@@ -16,6 +16,8 @@
 //! - [`intake`]: accept / stale / refuse, as a pure decision;
 //! - [`transport`]: the engine's side (publish, gather batches);
 //! - [`ingest`]: the ingest-only benchmark's engine;
+//! - [`slots`]: sync mode's env slots (the table; not yet wired into the
+//!   service);
 //! - this module: the shared hub and the lifecycle — tasks and shutdown.
 //!
 //! Tasks: the gRPC server and the metrics server run on the runtime, the
@@ -24,6 +26,7 @@
 mod ingest;
 mod intake;
 mod service;
+pub mod slots;
 mod transport;
 
 use std::future::Future;
