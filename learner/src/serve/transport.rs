@@ -134,7 +134,9 @@ mod tests {
         let (hub, queue) = Hub::new(&config, &opts, &options, shape, metrics.clone());
         // Accepted at push while versions 0 and 2 were within the lag …
         for v in [0, 2, 2] {
-            hub.queue.try_send(chunk(&config, v)).expect("room in the queue");
+            hub.queue
+                .try_send(chunk(&config, v))
+                .expect("room in the queue");
         }
         // … and the learner moved on to version 2 while they were queued.
         hub.intake().start_batch(PolicyVersion(2));
