@@ -17,6 +17,7 @@ use dialnav_common::env::input::InputKind;
 use dialnav_common::env::sim::Sim;
 use dialnav_learner::ppo::PpoConfig;
 use dialnav_learner::train::Learner;
+use tch::Device;
 
 fn update(c: &mut Criterion) {
     let threads = std::env::var("DIALNAV_BENCH_THREADS")
@@ -27,7 +28,7 @@ fn update(c: &mut Criterion) {
     let sim = Arc::new(Sim::paper());
     let policy = PolicyConfig::default();
     let base = PpoConfig::default();
-    let probe = Learner::new(&policy, &base, 79, 20, 0);
+    let probe = Learner::new(&policy, &base, 79, 20, 0, Device::Cpu);
     let mut worker = RolloutWorker::new(
         sim,
         InputKind::Joint,
@@ -56,7 +57,7 @@ fn update(c: &mut Criterion) {
             bf16,
             ..base.clone()
         };
-        let mut learner = Learner::new(&policy, &ppo, 79, 20, 0);
+        let mut learner = Learner::new(&policy, &ppo, 79, 20, 0, Device::Cpu);
         let precision = if bf16 { "bf16" } else { "f32" };
         group.bench_function(
             format!("{method:?} {precision} ({episodes} episodes ended in the rollout)"),

@@ -4,6 +4,10 @@
 //! and the domain (`domain.toml`). Written atomically: into a temporary
 //! directory, every file fsynced, then renamed into place, the previous
 //! checkpoint kept as `<name>.prev`.
+//!
+//! Device-independent: tensors are written from CPU copies and loaded onto
+//! whatever device the model and the optimizer live on, so a run trained on
+//! a GPU resumes or evaluates on a CPU and the reverse.
 
 use std::fs::{self, File};
 use std::io::Write;
@@ -13,7 +17,7 @@ use dialnav_common::agent::policy::ActorCritic;
 use dialnav_common::agent::rollout::WorkerSnapshot;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
-use tch::Tensor;
+use tch::{Device, Tensor};
 
 use crate::config::RunConfig;
 use crate::optim::Adam;
@@ -136,16 +140,11 @@ pub fn save(
     }
     fs::create_dir_all(&tmp).map_err(io(&tmp))?;
     let model_path = tmp.join("model.safetensors");
-    model
-        .var_store()
-        .save(&model_path)
-        .map_err(|e| invalid(&model_path, e.to_string()))?;
-    sync_file(&model_path)?;
+    let mut weights: Vec<(String, Tensor)> = model.var_store().variables().into_iter().collect();
+    weights.sort_by(|a, b| a.0.cmp(&b.0));
+    write_cpu_tensors(&model_path, &weights)?;
     let opt_path = tmp.join("optimizer.safetensors");
-    let tensors = opt.state_tensors();
-    let named: Vec<(&str, &Tensor)> = tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
-    Tensor::write_safetensors(&named, &opt_path).map_err(|e| invalid(&opt_path, e.to_string()))?;
-    sync_file(&opt_path)?;
+    write_cpu_tensors(&opt_path, &opt.state_tensors())?;
     write_synced(
         &tmp.join("state.json"),
         &serde_json::to_vec(state).expect("run state serializes"),
@@ -162,6 +161,17 @@ pub fn save(
     File::open(parent)
         .and_then(|d| d.sync_all())
         .map_err(io(parent))
+}
+
+/// Writes `tensors` as safetensors from CPU copies (a no-op copy for CPU
+/// tensors), fsynced.
+fn write_cpu_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<(), CheckpointError> {
+    let cpu: Vec<(&str, Tensor)> = tensors
+        .iter()
+        .map(|(n, t)| (n.as_str(), t.to_device(Device::Cpu).contiguous()))
+        .collect();
+    Tensor::write_safetensors(&cpu, path).map_err(|e| invalid(path, e.to_string()))?;
+    sync_file(path)
 }
 
 /// The directory to read a checkpoint from: `dir`, or, when a crash
@@ -195,17 +205,40 @@ pub fn read_config(dir: &Path) -> Result<(RunConfig, String), CheckpointError> {
     Ok((config, domain))
 }
 
-/// Loads the weights into `model`.
+/// Loads the weights into `model`, on whatever device it lives on: the
+/// file's CPU tensors are copied to each variable's device.
 pub fn load_model(dir: &Path, model: &mut ActorCritic) -> Result<(), CheckpointError> {
     let dir = &resolve(dir);
     let path = dir.join("model.safetensors");
     if !path.exists() {
         return Err(invalid(&path, "missing: not a checkpoint directory"));
     }
-    model
-        .var_store_mut()
-        .load(&path)
-        .map_err(|e| invalid(&path, e.to_string()))
+    let tensors = Tensor::read_safetensors(&path).map_err(|e| invalid(&path, e.to_string()))?;
+    let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t);
+    let vars = model.var_store().variables();
+    for (name, var) in &vars {
+        let Some(t) = find(name) else {
+            return Err(invalid(&path, format!("lacks the weight `{name}`")));
+        };
+        if t.size() != var.size() {
+            return Err(invalid(
+                &path,
+                format!(
+                    "weight `{name}` has shape {:?}, the model {:?}",
+                    t.size(),
+                    var.size()
+                ),
+            ));
+        }
+    }
+    tch::no_grad(|| {
+        for (name, var) in &vars {
+            let src = find(name).expect("checked above");
+            var.shallow_clone()
+                .copy_(&src.to_kind(var.kind()).to_device(var.device()));
+        }
+    });
+    Ok(())
 }
 
 /// The run state alone (counters, generators), without the optimiser.
@@ -224,7 +257,7 @@ pub fn read_state(dir: &Path) -> Result<RunState, CheckpointError> {
     Ok(state)
 }
 
-/// Loads Adam's moments and the run state.
+/// Loads Adam's moments (onto their parameters' device) and the run state.
 pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointError> {
     let state = read_state(dir)?;
     let dir = &resolve(dir);
@@ -234,4 +267,131 @@ pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointE
     opt.load_state(&tensors, state.adam_steps)
         .map_err(|e| invalid(&opt_path, e.to_string()))?;
     Ok(state)
+}
+
+#[cfg(test)]
+mod tests {
+    use dialnav_common::env::domain::PAPER_DOMAIN_TOML;
+    use rand::SeedableRng;
+
+    use super::*;
+    use crate::train::Learner;
+
+    /// The devices this machine can test on: the CPU, and the first CUDA
+    /// device where torch sees one.
+    fn devices() -> Vec<Device> {
+        let mut d = vec![Device::Cpu];
+        if tch::Cuda::is_available() {
+            d.push(Device::Cuda(0));
+        }
+        d
+    }
+
+    fn learner(config: &RunConfig, seed: u64, device: Device) -> Learner {
+        Learner::new(&config.policy, &config.ppo, 79, 20, seed, device)
+    }
+
+    fn state() -> RunState {
+        RunState {
+            format: FORMAT,
+            env_steps: 7,
+            updates: 1,
+            adam_steps: 3,
+            learner_rng: Xoshiro256PlusPlus::seed_from_u64(1),
+            worker: None,
+            wall_seconds: 0.0,
+            next_eval_at: 10,
+            best: None,
+        }
+    }
+
+    /// A checkpoint holds CPU tensors whatever device the model was on, and
+    /// loads onto whatever device the target lives on (CPU → CPU here; CPU
+    /// ↔ CUDA too where a GPU is visible).
+    #[test]
+    fn a_checkpoint_loads_onto_any_device() {
+        let mut config = RunConfig::default();
+        config.policy.lstm_hidden = 16;
+        config.policy.mlp_hidden = 8;
+        let root = std::env::temp_dir().join(format!("dialnav-ckpt-dev-{}", std::process::id()));
+        for from in devices() {
+            let mut saved = learner(&config, 1, from);
+            assert_eq!(saved.device(), from);
+            // Non-zero moments: one Adam step on some loss.
+            saved.optimizer_mut().zero_grad();
+            let loss: Tensor = saved
+                .model()
+                .var_store()
+                .variables()
+                .values()
+                .map(|v| v.square().sum(tch::Kind::Float))
+                .fold(Tensor::zeros([], (tch::Kind::Float, from)), |a, b| a + b);
+            loss.backward();
+            saved.optimizer_mut().step();
+            let dir = root.join(format!("{from:?}"));
+            save(
+                &dir,
+                saved.model(),
+                saved.optimizer(),
+                &state(),
+                &config,
+                PAPER_DOMAIN_TOML,
+            )
+            .unwrap();
+            for (_, t) in Tensor::read_safetensors(dir.join("optimizer.safetensors")).unwrap() {
+                assert_eq!(t.device(), Device::Cpu);
+            }
+            for to in devices() {
+                let mut loaded = learner(&config, 2, to);
+                assert_ne!(loaded.model().to_flat(), saved.model().to_flat());
+                load_model(&dir, loaded.model_mut()).unwrap();
+                let run = load_training(&dir, loaded.optimizer_mut()).unwrap();
+                assert_eq!(run, state(), "{from:?} → {to:?}");
+                assert_eq!(loaded.model().to_flat(), saved.model().to_flat());
+                for (_, v) in loaded.model().var_store().variables() {
+                    assert_eq!(v.device(), to, "{from:?} → {to:?}");
+                }
+                let (a, b) = (
+                    saved.optimizer().state_tensors(),
+                    loaded.optimizer().state_tensors(),
+                );
+                assert_eq!(a.len(), b.len());
+                for ((na, ta), (nb, tb)) in a.iter().zip(&b) {
+                    assert_eq!(na, nb);
+                    assert_eq!(tb.device(), to, "{nb}: {from:?} → {to:?}");
+                    assert!(
+                        ta.to_device(Device::Cpu).equal(&tb.to_device(Device::Cpu)),
+                        "{na}: {from:?} → {to:?}"
+                    );
+                }
+            }
+        }
+        let _ = fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn a_model_file_of_another_shape_is_refused_by_name() {
+        let config = RunConfig::default();
+        let small = {
+            let mut c = config.clone();
+            c.policy.lstm_hidden = 16;
+            c
+        };
+        let dir = std::env::temp_dir().join(format!("dialnav-ckpt-shape-{}", std::process::id()));
+        let l = learner(&small, 1, Device::Cpu);
+        save(
+            &dir,
+            l.model(),
+            l.optimizer(),
+            &state(),
+            &small,
+            PAPER_DOMAIN_TOML,
+        )
+        .unwrap();
+        let mut other = learner(&config, 1, Device::Cpu);
+        let e = load_model(&dir, other.model_mut()).unwrap_err();
+        assert!(matches!(e, CheckpointError::Invalid { .. }), "{e}");
+        assert!(e.to_string().contains("has shape"), "{e}");
+        let _ = fs::remove_dir_all(&dir);
+    }
 }

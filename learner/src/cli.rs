@@ -6,6 +6,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use dialnav_common::env::eval::RulePolicy;
 
 use crate::config::{Method, Preset};
+use crate::device::DeviceChoice;
 
 /// Learns and evaluates joint dialog-and-navigation policies on the paper's
 /// real-estate agent domain.
@@ -183,6 +184,12 @@ pub struct RunArgs {
     /// Domain file; default: the paper's domain.
     #[arg(long, value_name = "FILE")]
     pub domain: Option<PathBuf>,
+    /// Where the model, the update and the optimizer live: `auto` (the
+    /// first CUDA device when torch sees one, else the CPU), `cpu`, `cuda`
+    /// or `cuda:N`. Not part of the run config: checkpoints load on any
+    /// device. Evaluation, rollout workers and actors run on the CPU.
+    #[arg(long, value_name = "DEVICE", default_value_t = DeviceChoice::Auto)]
+    pub device: DeviceChoice,
 }
 
 /// How updates treat chunks of older policy versions.
@@ -243,4 +250,46 @@ pub struct PlotArgs {
     /// The chart's title.
     #[arg(long, default_value = "Evaluation success rate")]
     pub title: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    fn device_of(args: &[&str]) -> Result<DeviceChoice, clap::Error> {
+        let cli = Cli::try_parse_from(std::iter::once("learner").chain(args.iter().copied()))?;
+        match cli.command {
+            Command::Local(run) => Ok(run.device),
+            Command::Serve(serve) => Ok(serve.run.device),
+            other => panic!("not a run: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn device_parses_on_local_and_serve() {
+        for sub in ["local", "serve"] {
+            assert_eq!(device_of(&[sub]).unwrap(), DeviceChoice::Auto, "{sub}");
+            for (value, choice) in [
+                ("auto", DeviceChoice::Auto),
+                ("cpu", DeviceChoice::Cpu),
+                ("cuda", DeviceChoice::Cuda(None)),
+                ("cuda:0", DeviceChoice::Cuda(Some(0))),
+                ("cuda:3", DeviceChoice::Cuda(Some(3))),
+            ] {
+                assert_eq!(device_of(&[sub, "--device", value]).unwrap(), choice);
+            }
+        }
+    }
+
+    #[test]
+    fn a_bad_device_is_a_usage_error_naming_the_value() {
+        for value in ["gpu", "cuda:", "cuda:-1", "Cuda"] {
+            let e = device_of(&["local", "--device", value]).unwrap_err();
+            assert_eq!(e.exit_code(), 2, "{value}");
+            let text = e.to_string();
+            assert!(text.contains(value) && text.contains("--device"), "{text}");
+        }
+    }
 }

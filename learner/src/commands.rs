@@ -24,6 +24,7 @@ use crate::cli::{
     TranscriptArgs,
 };
 use crate::config::{Method, RunConfig};
+use crate::device::{DeviceChoice, cuda_device_count, cuda_library_loaded, device_name};
 use crate::engine::RunOptions;
 use crate::learned::{evaluate_model, load_policy};
 use crate::local::run_local;
@@ -302,12 +303,14 @@ pub fn resolve_run(args: &RunArgs, mode: &str) -> Result<(RunConfig, RunOptions)
         config.train.total_steps = n;
     }
     config.validate("command line")?;
+    let device = args.device.resolve()?;
     Ok((
         config,
         RunOptions {
             run_dir,
             resume: args.resume,
             domain_toml,
+            device,
         },
     ))
 }
@@ -496,8 +499,9 @@ fn step_lines(sim: &Sim, house: HouseId, s: &StepRecord) -> String {
     )
 }
 
-/// `learner info`: the libtorch this binary loaded, and a tensor computed
-/// with it.
+/// `learner info`: the libtorch this binary loaded, a tensor computed with
+/// it, whether the CUDA library is loaded and the devices it sees, and the
+/// device `--device auto` trains on here.
 pub fn info(out: &mut impl Write) -> Result<(), LearnerError> {
     let t = tch::Tensor::from_slice(&[1.0f32, 2.0, 3.0]);
     let sum = t.f_sum(tch::Kind::Float)?.f_double_value(&[])?;
@@ -511,11 +515,22 @@ pub fn info(out: &mut impl Write) -> Result<(), LearnerError> {
     )?;
     writeln!(
         out,
-        "cuda: {} ({} device(s)), mkl: {}, openmp: {}",
-        tch::Cuda::is_available(),
-        tch::Cuda::device_count(),
+        "mkl: {}, openmp: {}",
         tch::utils::has_mkl(),
         tch::utils::has_openmp()
     )?;
+    let library = match cuda_library_loaded() {
+        Some(true) => "libtorch_cuda.so loaded",
+        Some(false) => "libtorch_cuda.so not loaded",
+        None => "libtorch_cuda.so unknown (no /proc/self/maps)",
+    };
+    let count = cuda_device_count();
+    writeln!(
+        out,
+        "cuda: {library}, {count} device(s) visible, cudnn: {}",
+        count > 0 && tch::Cuda::cudnn_is_available()
+    )?;
+    let auto = DeviceChoice::Auto.resolve()?;
+    writeln!(out, "device: --device auto trains on {}", device_name(auto))?;
     Ok(())
 }

@@ -25,6 +25,7 @@ use tch::Device;
 use crate::LearnerError;
 use crate::checkpoint::{self, Best, RunState};
 use crate::config::RunConfig;
+use crate::device::device_name;
 use crate::learned::{TRAINING_EVAL_SET, evaluate_model};
 use crate::ppo::scheduled_value;
 use crate::run_dir::{self, EvalRow, Log, Summary, UpdateRow};
@@ -94,6 +95,10 @@ pub struct RunOptions {
     pub resume: bool,
     /// The domain's TOML text (recorded in checkpoints).
     pub domain_toml: String,
+    /// Where the model, its update and Adam's moments live (`--device`,
+    /// resolved). Weights still leave the engine as CPU `FlatWeights`,
+    /// checkpoints hold CPU tensors, evaluation runs on a CPU copy.
+    pub device: Device,
 }
 
 impl RunOptions {
@@ -173,6 +178,7 @@ impl<'a, T: Transport> Engine<'a, T> {
             shape.input_dim,
             shape.num_actions,
             config.train.seed,
+            opts.device,
         );
         let mut state = RunState {
             format: checkpoint::FORMAT,
@@ -219,9 +225,11 @@ impl<'a, T: Transport> Engine<'a, T> {
             .progress_chars("=> "),
         );
         progress.set_position(state.env_steps.min(total));
+        let device = device_name(opts.device);
+        tracing::info!(method = method.name(), mode, device = %device, "training");
         writeln!(
             out,
-            "training {} in {mode} mode; run directory {}",
+            "training {} in {mode} mode on {device}; run directory {}",
             method.name(),
             run_dir.display()
         )?;
@@ -442,7 +450,10 @@ pub fn run_engine<T: Transport>(
     engine.finish(out)
 }
 
-/// A CPU copy of `model` for evaluation.
+/// A CPU copy of `model` for evaluation, whatever device `model` lives on:
+/// evaluation stays on the CPU (`ModelAgent` steps one environment at a
+/// time, where a GPU's launch latency would dominate), built from the
+/// model's CPU `FlatWeights`.
 fn copy_model(model: &ActorCritic) -> ActorCritic {
     let mut copy = ActorCritic::new(
         model.config(),

@@ -4,6 +4,7 @@
 //!
 //! - [`cli`]: the command-line types (clap);
 //! - [`config`]: the run config (`[env]`, `[ppo]`, `[policy]`, `[train]`);
+//! - [`device`]: `--device`, resolved to the device the update runs on;
 //! - [`engine`]: the training engine both modes share, its `Transport` and
 //!   observer interfaces, `RunOptions`;
 //! - [`run_dir`]: the run directory's logs and `summary.json`;
@@ -23,6 +24,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod commands;
 pub mod config;
+pub mod device;
 pub mod engine;
 pub mod learned;
 pub mod local;
@@ -49,6 +51,9 @@ pub enum LearnerError {
     /// A config file was refused.
     #[error(transparent)]
     Config(#[from] ConfigError),
+    /// `--device` names a device this machine does not have.
+    #[error("option --device: {0}")]
+    Device(#[from] device::DeviceError),
     /// An option's value is out of range.
     #[error("option {option}: {message}")]
     Option {
@@ -93,7 +98,10 @@ impl LearnerError {
     /// for anything else.
     pub fn exit_code(&self) -> u8 {
         match self {
-            LearnerError::Domain(_) | LearnerError::Config(_) | LearnerError::Option { .. } => 2,
+            LearnerError::Domain(_)
+            | LearnerError::Config(_)
+            | LearnerError::Device(_)
+            | LearnerError::Option { .. } => 2,
             LearnerError::Checkpoint(checkpoint::CheckpointError::Invalid { .. }) => 2,
             LearnerError::Checkpoint(checkpoint::CheckpointError::Io { source, .. })
                 if source.kind() == std::io::ErrorKind::NotFound =>

@@ -240,6 +240,24 @@ mod tests {
                 .1
                 .allclose(&saved[0].1, 0.0, 0.0, false)
         );
+        // Moments load onto their parameter's device, whatever the file's
+        // (CPU tensors in a checkpoint).
+        let mut devices = vec![Device::Cpu];
+        if tch::Cuda::is_available() {
+            devices.push(Device::Cuda(0));
+        }
+        for device in devices {
+            let p = Tensor::ones([2, 2], (Kind::Float, device)).set_requires_grad(true);
+            let mut there = Adam::new(vec![("x".into(), p)], 0.1, 1e-8);
+            let cpu: Vec<(String, Tensor)> = saved
+                .iter()
+                .map(|(n, t)| (n.clone(), t.to_device(Device::Cpu)))
+                .collect();
+            there.load_state(&cpu, 1).unwrap();
+            for (name, t) in there.state_tensors() {
+                assert_eq!(t.device(), device, "{name}");
+            }
+        }
         let z = Tensor::ones([3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
         let mut wrong = Adam::new(vec![("x".into(), z)], 0.1, 1e-8);
         let e = wrong.load_state(&saved, 1).unwrap_err();

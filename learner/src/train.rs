@@ -7,6 +7,10 @@
 //! the same masked recurrent forward the rollout used. Minibatches are whole
 //! environment sequences (`minibatch_size / n_steps` of them), reshuffled
 //! every epoch by the learner's own generator.
+//!
+//! The model, Adam's moments and every tensor of the update live on the
+//! learner's device (`--device`); a chunk's data moves there once per
+//! update. On the CPU this is what it always was, bit for bit.
 
 use std::time::Instant;
 
@@ -64,16 +68,22 @@ pub struct Learner {
 }
 
 impl Learner {
-    /// A fresh learner; the weights are drawn from torch's generator seeded
-    /// with `seed`.
+    /// A fresh learner on `device`; the weights are drawn from torch's CPU
+    /// generator seeded with `seed` (so the same seed starts from the same
+    /// weights on every device), then moved to `device`, where Adam's
+    /// moments are created.
     pub fn new(
         policy: &PolicyConfig,
         ppo: &PpoConfig,
         input_dim: usize,
         num_actions: usize,
         seed: u64,
+        device: Device,
     ) -> Learner {
         let mut model = ActorCritic::new_seeded(policy, input_dim, num_actions, Device::Cpu, seed);
+        if device != Device::Cpu {
+            model.var_store_mut().set_device(device);
+        }
         model.set_bf16(ppo.bf16);
         let params = model.var_store().variables().into_iter().collect();
         Learner {
@@ -84,6 +94,11 @@ impl Learner {
             version: PolicyVersion(0),
             rng: Xoshiro256PlusPlus::seed_from_u64(seed ^ 0x006c_6561_726e),
         }
+    }
+
+    /// The device the model, the optimizer and the update live on.
+    pub fn device(&self) -> Device {
+        self.model.var_store().device()
     }
 
     /// The model being trained.
@@ -146,8 +161,13 @@ impl Learner {
             p.gae_lambda as f32,
         );
         let ev = explained_variance(&chunk.values, &returns);
-        let tb = |v: &[f32]| Tensor::from_slice(v).view([t_len, b]);
-        let obs = Tensor::from_slice(&chunk.obs).view([t_len, b, dim]);
+        // The chunk's data moves to the device once; every minibatch picks
+        // from these (a no-op on the CPU).
+        let device = self.device();
+        let tb = |v: &[f32]| Tensor::from_slice(v).view([t_len, b]).to_device(device);
+        let obs = Tensor::from_slice(&chunk.obs)
+            .view([t_len, b, dim])
+            .to_device(device);
         let actions = Tensor::from_slice(
             &chunk
                 .actions
@@ -155,12 +175,20 @@ impl Learner {
                 .map(|&a| i64::from(a))
                 .collect::<Vec<_>>(),
         )
-        .view([t_len, b]);
+        .view([t_len, b])
+        .to_device(device);
         let old_log_probs = tb(&chunk.log_probs);
         let adv = tb(&adv);
         let returns = tb(&returns);
         let hidden = (chunk.initial_state[0].len() as i64) / b;
         let init = RecurrentState::from_vecs(&chunk.initial_state, b, hidden);
+        let on_device = |s: &tch::nn::LSTMState| {
+            tch::nn::LSTMState((s.0.0.to_device(device), s.0.1.to_device(device)))
+        };
+        let init = RecurrentState {
+            actor: on_device(&init.actor),
+            critic: on_device(&init.critic),
+        };
         let envs_per_mb = (p.minibatch_size / chunk.n_steps).clamp(1, chunk.num_envs);
 
         let mut sums = [0.0f64; 6];
@@ -169,7 +197,7 @@ impl Learner {
         for _ in 0..p.n_epochs {
             order.shuffle(&mut self.rng);
             for mb in order.chunks(envs_per_mb) {
-                let idx = Tensor::from_slice(mb);
+                let idx = Tensor::from_slice(mb).to_device(device);
                 let pick = |t: &Tensor| t.index_select(1, &idx);
                 let state = RecurrentState {
                     actor: tch::nn::LSTMState((pick(&init.actor.0.0), pick(&init.actor.0.1))),
@@ -182,7 +210,7 @@ impl Learner {
                 let (out, _) = self
                     .model
                     .forward_with(&pick(&obs), &mb_starts, &state, p.sequence);
-                let mask = Tensor::ones([t_len, mb.len() as i64], (Kind::Float, Device::Cpu));
+                let mask = Tensor::ones([t_len, mb.len() as i64], (Kind::Float, device));
                 let log_p = out
                     .logits
                     .log_softmax(-1, Kind::Float)
@@ -229,6 +257,76 @@ impl Learner {
             explained_variance: ev,
             grad_norm: sums[5] / count,
             update_seconds: start.elapsed().as_secs_f64(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use dialnav_common::agent::rollout::RolloutWorker;
+    use dialnav_common::env::input::{InputKind, RunShape};
+    use dialnav_common::env::sim::Sim;
+
+    use super::*;
+
+    /// One update of a small learner on `device`, from the same seed and
+    /// rollout: the weights after it, and the learner.
+    fn one_update(device: Device) -> (Learner, Vec<f32>) {
+        let sim = Arc::new(Sim::paper());
+        let shape = RunShape::new(InputKind::Joint, &sim);
+        let policy = PolicyConfig {
+            lstm_hidden: 16,
+            mlp_hidden: 8,
+            ..PolicyConfig::default()
+        };
+        let ppo = PpoConfig {
+            num_envs: 4,
+            n_steps: 16,
+            minibatch_size: 32,
+            n_epochs: 2,
+            ..PpoConfig::default()
+        };
+        let mut learner =
+            Learner::new(&policy, &ppo, shape.input_dim, shape.num_actions, 3, device);
+        let mut worker = RolloutWorker::new(sim, InputKind::Joint, &policy, 4, 16, 3);
+        worker
+            .set_weights(learner.version(), &learner.model().to_flat())
+            .unwrap();
+        let stats = learner.update(&worker.collect());
+        assert!(
+            stats.policy_loss.is_finite() && stats.grad_norm > 0.0,
+            "{stats:?}"
+        );
+        let flat = learner.model().to_flat();
+        let weights = flat.tensors.into_iter().flat_map(|(_, _, v)| v).collect();
+        (learner, weights)
+    }
+
+    #[test]
+    fn the_model_its_moments_and_the_update_live_on_the_learners_device() {
+        let (cpu, cpu_weights) = one_update(Device::Cpu);
+        let mut devices = vec![(cpu, cpu_weights.clone())];
+        if tch::Cuda::is_available() {
+            devices.push(one_update(Device::Cuda(0)));
+        }
+        for (learner, weights) in devices {
+            let device = learner.device();
+            for (name, v) in learner.model().var_store().variables() {
+                assert_eq!(v.device(), device, "{name}");
+            }
+            for (name, m) in learner.optimizer().state_tensors() {
+                assert_eq!(m.device(), device, "{name}");
+            }
+            // The same seed starts from the same (CPU-drawn) weights on every
+            // device, so one update lands close to the CPU's.
+            let worst = weights
+                .iter()
+                .zip(&cpu_weights)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-4, "{device:?}: max |Δw| = {worst}");
         }
     }
 }

@@ -1,6 +1,6 @@
 //! The `learner` command-line contract: JSON keys, exit codes, messages.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn learner(args: &[&str]) -> Output {
@@ -230,4 +230,163 @@ fn info_finds_libtorch_without_ld_library_path() {
     let o = learner(&["info"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stdout(&o).contains("1 + 2 + 3 = 6"), "{}", stdout(&o));
+}
+
+#[test]
+fn info_says_whether_cuda_is_loaded_and_which_device_auto_picks() {
+    let o = learner(&["info"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    let cuda = out
+        .lines()
+        .find(|l| l.starts_with("cuda: "))
+        .unwrap_or_else(|| panic!("no cuda line: {out}"));
+    assert!(
+        cuda.contains("libtorch_cuda.so") && cuda.contains("device(s) visible"),
+        "{cuda}"
+    );
+    let device = out
+        .lines()
+        .find(|l| l.starts_with("device: --device auto trains on "))
+        .unwrap_or_else(|| panic!("no device line: {out}"));
+    if cuda.contains(" 0 device(s) visible") {
+        assert!(device.ends_with(" cpu"), "{device}");
+    }
+}
+
+/// The CUDA devices `learner info` says torch sees.
+fn visible_cuda_devices() -> usize {
+    let out = stdout(&learner(&["info"]));
+    let line = out.lines().find(|l| l.starts_with("cuda: ")).unwrap();
+    let before = line.split(" device(s) visible").next().unwrap();
+    before.rsplit(' ').next().unwrap().parse().unwrap()
+}
+
+#[test]
+fn a_bad_device_value_exits_2_naming_it() {
+    for sub in ["local", "serve"] {
+        for value in ["gpu", "cuda:x", "cuda:"] {
+            let o = learner(&[sub, "--device", value, "--total-steps", "1"]);
+            assert_eq!(o.status.code(), Some(2), "{sub} {value}: {}", stderr(&o));
+            let err = stderr(&o);
+            assert!(
+                err.contains(&format!("'{value}'")) && err.contains("--device"),
+                "{err}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_cuda_device_this_machine_lacks_exits_2_naming_it() {
+    let visible = visible_cuda_devices();
+    let dir = std::env::temp_dir().join(format!("dialnav-cli-device-{}", std::process::id()));
+    let dir = dir.to_str().unwrap();
+    let missing = format!("cuda:{visible}");
+    let mut cases = vec![(
+        vec!["local", "--total-steps", "4096", "--run-dir", dir],
+        missing.clone(),
+    )];
+    if visible == 0 {
+        cases.push((
+            vec!["local", "--total-steps", "4096", "--run-dir", dir],
+            "cuda".into(),
+        ));
+        cases.push((
+            vec!["serve", "--listen", "127.0.0.1:0", "--run-dir", dir],
+            "cuda".into(),
+        ));
+    }
+    for (args, device) in cases {
+        let o = learner(&[args.as_slice(), &["--device", &device]].concat());
+        assert_eq!(o.status.code(), Some(2), "{device}: {}", stderr(&o));
+        let err = stderr(&o);
+        let expected = if visible == 0 {
+            format!(
+                "error: option --device: {device} requested but no CUDA device is visible (torch sees 0)"
+            )
+        } else {
+            format!("error: option --device: {device} requested but torch sees only {visible}")
+        };
+        assert!(err.starts_with(&expected), "{err}");
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(
+            stdout(&o).is_empty(),
+            "nothing starts before the device is resolved: {}",
+            stdout(&o)
+        );
+    }
+    assert!(
+        !Path::new(dir).exists(),
+        "no run directory for a refused device"
+    );
+}
+
+/// The easy training variant (learner/tests/data) with few evaluation episodes.
+fn easy_config() -> (PathBuf, PathBuf) {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+    let text = std::fs::read_to_string(data.join("easy.toml"))
+        .unwrap()
+        .replace("eval_episodes = 100", "eval_episodes = 5");
+    (
+        temp_file("easy_short.toml", &text),
+        data.join("two_rooms.toml"),
+    )
+}
+
+fn train_on(device: &str, name: &str) -> PathBuf {
+    let (config, domain) = easy_config();
+    let dir = std::env::temp_dir().join(format!("dialnav-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let o = learner(&[
+        "local",
+        "--config",
+        config.to_str().unwrap(),
+        "--domain",
+        domain.to_str().unwrap(),
+        "--total-steps",
+        "1024",
+        "--device",
+        device,
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "--device {device}: {}", stderr(&o));
+    let out = stdout(&o);
+    let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["env_steps"], 1024, "{out}");
+    dir
+}
+
+#[test]
+fn device_cpu_trains_and_auto_without_a_gpu_trains_the_same_run() {
+    let cpu = train_on("cpu", "device-cpu");
+    for file in ["model.safetensors", "optimizer.safetensors"] {
+        assert!(cpu.join("last").join(file).exists(), "{file}");
+    }
+    if visible_cuda_devices() > 0 {
+        let _ = std::fs::remove_dir_all(&cpu);
+        return; // auto picks the GPU there: not the same arithmetic
+    }
+    let auto = train_on("auto", "device-auto");
+    for file in ["model.safetensors", "optimizer.safetensors", "state.json"] {
+        let read = |dir: &Path| std::fs::read(dir.join("last").join(file)).unwrap();
+        // state.json holds wall-clock seconds: compare everything else.
+        if file == "state.json" {
+            let strip = |dir: &Path| {
+                let mut v: serde_json::Value = serde_json::from_slice(&read(dir)).unwrap();
+                v["wall_seconds"] = serde_json::Value::Null;
+                v
+            };
+            assert_eq!(strip(&cpu), strip(&auto), "{file}");
+        } else {
+            assert!(
+                read(&cpu) == read(&auto),
+                "{file} differs between cpu and auto"
+            );
+        }
+    }
+    for dir in [cpu, auto] {
+        let _ = std::fs::remove_dir_all(dir);
+    }
 }

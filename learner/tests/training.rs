@@ -8,6 +8,7 @@ use dialnav_learner::engine::RunOptions;
 use dialnav_learner::learned::load_policy;
 use dialnav_learner::local::run_local;
 use dialnav_learner::run_dir::Summary;
+use tch::Device;
 
 fn data(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -51,6 +52,7 @@ fn train(config: &RunConfig, domain: &str, dir: &Path, resume: bool) -> Summary 
         run_dir: dir.to_path_buf(),
         resume,
         domain_toml: domain.to_owned(),
+        device: Device::Cpu,
     };
     run_local(config, &opts, &mut std::io::sink()).unwrap()
 }
@@ -163,6 +165,7 @@ fn a_run_directory_is_not_overwritten_without_resume() {
         run_dir: dir.clone(),
         resume: false,
         domain_toml: domain,
+        device: Device::Cpu,
     };
     let err = run_local(&config, &opts, &mut std::io::sink()).unwrap_err();
     assert_eq!(err.exit_code(), 2);

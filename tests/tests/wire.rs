@@ -66,6 +66,7 @@ async fn start(token: Option<&str>, max_message_bytes: usize) -> Running {
         run_dir: dir,
         resume: false,
         domain_toml: data("two_rooms.toml"),
+        device: tch::Device::Cpu,
     };
     let task = tokio::spawn(serve(
         Listeners {

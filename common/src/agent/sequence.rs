@@ -120,13 +120,13 @@ fn state_per_segment(plan: &SegmentPlan, h0: &Tensor, c0: &Tensor) -> (Tensor, T
         .iter()
         .map(|&(env, _, _, cont)| if cont { env as i64 } else { b })
         .collect();
-    let idx = Tensor::from_slice(&idx);
+    let idx = Tensor::from_slice(&idx).to_device(h0.device());
     (h_ext.index_select(1, &idx), c_ext.index_select(1, &idx))
 }
 
 fn final_state(plan: &SegmentPlan, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
     let idx: Vec<i64> = plan.last_segment.iter().map(|&k| k as i64).collect();
-    let idx = Tensor::from_slice(&idx);
+    let idx = Tensor::from_slice(&idx).to_device(h.device());
     (h.index_select(1, &idx), c.index_select(1, &idx))
 }
 

@@ -128,6 +128,7 @@ mod tests {
             run_dir: "unused".into(),
             resume: false,
             domain_toml: String::new(),
+            device: tch::Device::Cpu,
         };
         let shape = RunShape::new(InputKind::Joint, &Sim::paper());
         let metrics = Arc::new(LearnerMetrics::new());
