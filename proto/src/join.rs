@@ -428,10 +428,13 @@ mod tests {
             );
         }
         // The messages actors and tests read.
-        let (_, s) = refused(|r| r.proto_version = 2);
+        let (_, s) = refused(|r| r.proto_version = PROTO_VERSION + 1);
         assert_eq!(
             s.message(),
-            "JoinRequest.proto_version: the actor speaks dialnav.v1 revision 2, the learner 1"
+            format!(
+                "JoinRequest.proto_version: the actor speaks dialnav.v1 revision {}, the learner {PROTO_VERSION}",
+                PROTO_VERSION + 1
+            )
         );
         let (_, s) = refused(|r| r.methods = vec![pb::Method::DpP as i32, 7]);
         assert_eq!(

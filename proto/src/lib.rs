@@ -24,12 +24,16 @@ pub mod pb {
     tonic::include_proto!("dialnav.v1");
 }
 
-/// The wire contract's version; a join from another version is refused.
-pub const PROTO_VERSION: u32 = 1;
+/// The wire contract's version; a join from another version is refused
+/// (`FAILED_PRECONDITION`). 2: a `Trajectory`'s observations and truncation
+/// values are `SparseFloats` and its flags bitsets (1: plain arrays).
+pub const PROTO_VERSION: u32 = 2;
 
-/// Largest message either side decodes: a trajectory chunk of the paper's
-/// size is about 2 MiB, so 64 MiB leaves room for bigger batches while an
-/// oversized frame is still refused (`OUT_OF_RANGE`).
+/// Largest message either side decodes, and the most a decoded trajectory
+/// chunk may hold: a chunk of the paper's size is about 250 KB on the wire
+/// and 1.4 MB decoded, so 64 MiB leaves room for bigger batches while an
+/// oversized frame, or a small one that would decode past the limit, is
+/// still refused (`OUT_OF_RANGE`).
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 
 /// Size of one weights piece on the wire (weights never travel as one

@@ -2,11 +2,18 @@
 //! actor, [`trajectory_from_wire`] on the learner, which checks every shape,
 //! number and range against the run's [`ChunkSpec`] and names the first
 //! field that is wrong; and the reply to a push, a [`PushOutcome`].
+//!
+//! Observations (one-hot and 0/1 blocks, and `t / max_steps`) and
+//! truncation values (0 but where truncated) travel as `SparseFloats`: a
+//! bitset of the 1.0s and the few other values with their positions, every
+//! f32 bit pattern kept (only the bits of +0.0 are left out: -0.0 is one of
+//! the others); flags travel as bitsets. The learner receives exactly the
+//! chunk the actor collected.
 
 use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk};
 use dialnav_common::env::sim::EpisodeStats;
 
-use crate::{Rejection, WireCode, WireError, pb};
+use crate::{MAX_MESSAGE_BYTES, Rejection, WireCode, WireError, pb};
 
 /// What the learner's run expects of every chunk.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -48,15 +55,15 @@ pub fn trajectory_to_wire(
         num_envs: chunk.num_envs as u32,
         n_steps: chunk.n_steps as u32,
         obs_dim: chunk.obs_dim as u32,
-        obs: chunk.obs.clone(),
-        episode_starts: chunk.episode_starts.clone(),
+        obs: Some(sparse_to_wire(&chunk.obs)),
+        episode_starts: bits_to_wire(&chunk.episode_starts),
         actions: chunk.actions.clone(),
         log_probs: chunk.log_probs.clone(),
         values: chunk.values.clone(),
         rewards: chunk.rewards.clone(),
-        terminated: chunk.terminated.clone(),
-        truncated: chunk.truncated.clone(),
-        truncation_values: chunk.truncation_values.clone(),
+        terminated: bits_to_wire(&chunk.terminated),
+        truncated: bits_to_wire(&chunk.truncated),
+        truncation_values: Some(sparse_to_wire(&chunk.truncation_values)),
         last_values: chunk.last_values.clone(),
         env_steps: chunk.env_steps,
         initial_state: Some(pb::RecurrentState {
@@ -162,6 +169,137 @@ fn check_finite(field: &str, v: &[f32]) -> Result<(), WireError> {
     }
 }
 
+const ONE: u32 = 0x3f80_0000;
+
+/// Flags as a bitset: value i is bit i % 8 of byte i / 8.
+fn bits_to_wire(flags: &[bool]) -> Vec<u8> {
+    flags
+        .chunks(8)
+        .map(|byte| {
+            byte.iter()
+                .enumerate()
+                .fold(0u8, |acc, (i, &f)| acc | (u8::from(f) << i))
+        })
+        .collect()
+}
+
+/// A bitset's length and unused bits against the `n` values it must hold.
+fn check_bits(field: &str, bits: &[u8], n: usize) -> Result<(), WireError> {
+    if bits.len() != n.div_ceil(8) {
+        return Err(shape(
+            field,
+            format!(
+                "{} bytes, a bitset of {n} values needs {}",
+                bits.len(),
+                n.div_ceil(8)
+            ),
+        ));
+    }
+    if !n.is_multiple_of(8) && bits[n / 8] >> (n % 8) != 0 {
+        return Err(shape(
+            field,
+            format!("bits set past the {n} values of the shape"),
+        ));
+    }
+    Ok(())
+}
+
+/// The `n` flags of a bitset.
+fn bits_from_wire(field: &str, bits: &[u8], n: usize) -> Result<Vec<bool>, WireError> {
+    check_bits(field, bits, n)?;
+    Ok((0..n).map(|i| bits[i / 8] >> (i % 8) & 1 == 1).collect())
+}
+
+/// Of up to 8 values, the bits of the 1.0s and of the others (neither 1.0
+/// nor +0.0), branch-free.
+#[inline(always)]
+fn classify(block: &[f32]) -> (u8, u8) {
+    debug_assert!(block.len() <= 8);
+    let (mut one, mut other) = (0u8, 0u8);
+    for (k, v) in block.iter().enumerate() {
+        let b = v.to_bits();
+        one |= u8::from(b == ONE) << k;
+        other |= u8::from(b != 0 && b != ONE) << k;
+    }
+    (one, other)
+}
+
+/// A float array as `SparseFloats`: the 1.0s as a bitset, the values that
+/// are neither 1.0 nor +0.0 by position.
+fn sparse_to_wire(values: &[f32]) -> pb::SparseFloats {
+    let mut ones = Vec::with_capacity(values.len().div_ceil(8));
+    let (mut gaps, mut others) = (Vec::new(), Vec::new());
+    // The index after the previous other value.
+    let mut next = 0usize;
+    for (byte, block) in values.chunks(8).enumerate() {
+        let (one, mut other) = match <&[f32; 8]>::try_from(block) {
+            Ok(full) => classify(full),
+            Err(_) => classify(block),
+        };
+        ones.push(one);
+        // The rare others one by one.
+        while other != 0 {
+            let i = byte * 8 + other.trailing_zeros() as usize;
+            // Below 2^32: a chunk of 2^32 floats could not go on the wire.
+            gaps.push((i - next) as u32);
+            others.push(values[i]);
+            next = i + 1;
+            other &= other - 1;
+        }
+    }
+    pb::SparseFloats { ones, gaps, others }
+}
+
+/// The `n` values `SparseFloats` carries, once its bitset, counts and
+/// positions fit (`field` names the array).
+fn sparse_from_wire(field: &str, s: &pb::SparseFloats, n: usize) -> Result<Vec<f32>, WireError> {
+    check_bits(&format!("{field}.ones"), &s.ones, n)?;
+    if s.others.len() != s.gaps.len() {
+        return Err(shape(
+            &format!("{field}.others"),
+            format!("{} values for {} gaps", s.others.len(), s.gaps.len()),
+        ));
+    }
+    let mut out = vec![0.0f32; n];
+    for (byte, &bits) in s.ones.iter().enumerate() {
+        let mut bits = bits;
+        while bits != 0 {
+            out[byte * 8 + bits.trailing_zeros() as usize] = 1.0;
+            bits &= bits - 1;
+        }
+    }
+    let mut next = 0u64;
+    for (j, (&gap, &v)) in s.gaps.iter().zip(&s.others).enumerate() {
+        let i = next + u64::from(gap);
+        if i >= n as u64 {
+            return Err(shape(
+                &format!("{field}.gaps[{j}]"),
+                format!("position {i}, the shape has {n} values"),
+            ));
+        }
+        let i = i as usize;
+        if out[i].to_bits() == ONE {
+            return Err(shape(
+                &format!("{field}.gaps[{j}]"),
+                format!("position {i} is also a one"),
+            ));
+        }
+        out[i] = v;
+        next = i as u64 + 1;
+    }
+    Ok(out)
+}
+
+/// Bytes a decoded chunk of `b` environments × `steps` steps of `dim`
+/// inputs holds: observations, log-probabilities, values, rewards and
+/// truncation values as f32, actions as u32, three flags, and the initial
+/// recurrent state (4 × b × `hidden` f32).
+pub fn decoded_chunk_bytes(b: usize, steps: usize, dim: usize, hidden: usize) -> usize {
+    b.saturating_mul(steps)
+        .saturating_mul((dim + 5) * 4 + 3)
+        .saturating_add(b.saturating_mul(hidden).saturating_mul(16))
+}
+
 /// The ids of a wire chunk and the engine's chunk, once every field fits
 /// `spec`.
 pub fn trajectory_from_wire(
@@ -187,26 +325,43 @@ pub fn trajectory_from_wire(
             format!("{dim}, the run's input width is {}", spec.obs_dim),
         ));
     }
+    // A compact frame decodes to up to 32 times its size: the decoded chunk
+    // is bounded as the frame limit bounds the wire, before anything is
+    // decoded, so one call's memory stays bounded.
+    let decoded = decoded_chunk_bytes(b, steps, dim, spec.lstm_hidden);
+    if decoded > MAX_MESSAGE_BYTES {
+        return Err(WireError::new(
+            WireCode::OutOfRange,
+            Rejection::Oversized,
+            "Trajectory.num_envs",
+            format!(
+                "{b} environments of {steps} steps decode to {decoded} bytes, more than the limit of {MAX_MESSAGE_BYTES}"
+            ),
+        ));
+    }
     let n = b * steps;
-    check_len("obs", &t.obs, n * dim)?;
+    let missing = |field: &str| shape(field, "missing".into());
+    let obs_wire = t.obs.ok_or_else(|| missing("obs"))?;
+    let obs = sparse_from_wire("obs", &obs_wire, n * dim)?;
+    let episode_starts = bits_from_wire("episode_starts", &t.episode_starts, n)?;
+    let terminated = bits_from_wire("terminated", &t.terminated, n)?;
+    let truncated = bits_from_wire("truncated", &t.truncated, n)?;
+    let truncation_wire = t
+        .truncation_values
+        .ok_or_else(|| missing("truncation_values"))?;
+    let truncation_values = sparse_from_wire("truncation_values", &truncation_wire, n)?;
     for (field, len) in [
-        ("episode_starts", t.episode_starts.len()),
         ("actions", t.actions.len()),
         ("log_probs", t.log_probs.len()),
         ("values", t.values.len()),
         ("rewards", t.rewards.len()),
-        ("terminated", t.terminated.len()),
-        ("truncated", t.truncated.len()),
-        ("truncation_values", t.truncation_values.len()),
     ] {
         if len != n {
             return Err(shape(field, format!("{len} values, the shape needs {n}")));
         }
     }
     check_len("last_values", &t.last_values, b)?;
-    let state = t
-        .initial_state
-        .ok_or_else(|| shape("initial_state", "missing".into()))?;
+    let state = t.initial_state.ok_or_else(|| missing("initial_state"))?;
     let hb = b * spec.lstm_hidden;
     for (field, v) in [
         ("initial_state.actor_h", &state.actor_h),
@@ -218,11 +373,11 @@ pub fn trajectory_from_wire(
         check_finite(field, v)?;
     }
     for (field, v) in [
-        ("obs", &t.obs),
+        ("obs.others", &obs_wire.others),
         ("log_probs", &t.log_probs),
         ("values", &t.values),
         ("rewards", &t.rewards),
-        ("truncation_values", &t.truncation_values),
+        ("truncation_values.others", &truncation_wire.others),
         ("last_values", &t.last_values),
     ] {
         check_finite(field, v)?;
@@ -282,15 +437,15 @@ pub fn trajectory_from_wire(
         num_envs: b,
         n_steps: steps,
         obs_dim: dim,
-        obs: t.obs,
-        episode_starts: t.episode_starts,
+        obs,
+        episode_starts,
         actions: t.actions,
         log_probs: t.log_probs,
         values: t.values,
         rewards: t.rewards,
-        terminated: t.terminated,
-        truncated: t.truncated,
-        truncation_values: t.truncation_values,
+        terminated,
+        truncated,
+        truncation_values,
         last_values: t.last_values,
         env_steps: t.env_steps,
         initial_state: [state.actor_h, state.actor_c, state.critic_h, state.critic_c],
@@ -327,15 +482,22 @@ mod tests {
             num_envs: 2,
             n_steps: 2,
             obs_dim: 3,
-            obs: (0..n * 3).map(|x| x as f32).collect(),
+            // Zeros, ones, -0.0 and other values.
+            obs: (0..n * 3)
+                .map(|x| match x {
+                    5 => -0.0,
+                    9 => 1.0,
+                    x => x as f32,
+                })
+                .collect(),
             episode_starts: vec![true, true, false, true],
             actions: vec![0, 3, 2, 1],
             log_probs: vec![-0.1, -1.0, -2.0, -0.5],
             values: vec![0.5, 0.25, 0.0, 1.0],
             rewards: vec![0.0, 1.0, 0.0, -0.5],
             terminated: vec![false, true, false, false],
-            truncated: vec![false, false, false, false],
-            truncation_values: vec![0.0; n],
+            truncated: vec![false, false, true, true],
+            truncation_values: vec![0.0, 0.0, -0.0, 0.75],
             last_values: vec![0.1, 0.2],
             env_steps: 4,
             initial_state: [vec![0.0; 4], vec![0.5; 4], vec![0.0; 4], vec![-0.5; 4]],
@@ -353,10 +515,82 @@ mod tests {
     };
 
     #[test]
+    fn a_chunk_that_would_decode_past_the_limit_is_refused_before_decoding() {
+        let big = ChunkSpec {
+            obs_dim: 79,
+            n_steps: 128,
+            lstm_hidden: 256,
+            max_envs: 4096,
+            ..SPEC
+        };
+        // The paper's chunk is far below the limit …
+        assert!(decoded_chunk_bytes(32, 128, 79, 256) < MAX_MESSAGE_BYTES / 20);
+        // … 4096 environments are not, whatever the frame's own size.
+        let t = pb::Trajectory {
+            num_envs: 4096,
+            n_steps: 128,
+            obs_dim: 79,
+            ..Default::default()
+        };
+        let e = trajectory_from_wire(t, &big).unwrap_err();
+        assert_eq!((e.code, e.reason), (WireCode::OutOfRange, Rejection::Oversized));
+        assert_eq!(e.field, "Trajectory.num_envs");
+    }
+
+    #[test]
     fn chunks_round_trip() {
         let c = chunk();
         let wire = trajectory_to_wire(&c, IDS, 0.5);
         assert_eq!(trajectory_from_wire(wire, &SPEC).unwrap(), (IDS, c));
+    }
+
+    /// Bits, not values: `-0.0 == 0.0` and NaN != NaN would hide a change.
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    #[test]
+    fn sparse_floats_keep_every_bit_pattern() {
+        let mut values = vec![
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            f32::MIN_POSITIVE / 2.0,
+            f32::NAN,
+            -f32::NAN,
+            f32::from_bits(0x7fc0_1234),
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MAX,
+            1.0 + f32::EPSILON,
+            0.5,
+        ];
+        // Every 2^32 / 65536-th bit pattern, and a long run of zeros and ones.
+        values.extend((0..65536u32).map(|i| f32::from_bits(i.wrapping_mul(65537) ^ 0x5a5a)));
+        values.extend((0..1000).map(|i| if i % 7 == 0 { 1.0 } else { 0.0 }));
+        for len in [0, 1, 7, 8, 9, 13, values.len()] {
+            let v = &values[..len];
+            let wire = sparse_to_wire(v);
+            assert_eq!(wire.ones.len(), len.div_ceil(8));
+            let back = sparse_from_wire("x", &wire, len).unwrap();
+            assert_eq!(bits(&back), bits(v), "{len} values");
+        }
+        let wire = sparse_to_wire(&[0.0, -0.0, 1.0]);
+        assert_eq!(
+            (wire.ones, wire.gaps, bits(&wire.others)),
+            (vec![4], vec![1], vec![0x8000_0000])
+        );
+    }
+
+    #[test]
+    fn bitsets_round_trip() {
+        for n in [0usize, 1, 7, 8, 9, 64, 100] {
+            let flags: Vec<bool> = (0..n).map(|i| i % 3 == 0 || i % 5 == 1).collect();
+            let wire = bits_to_wire(&flags);
+            assert_eq!(wire.len(), n.div_ceil(8));
+            assert_eq!(bits_from_wire("x", &wire, n).unwrap(), flags);
+        }
     }
 
     #[test]
@@ -399,12 +633,49 @@ mod tests {
 
     #[test]
     fn every_malformed_field_is_named() {
-        let e = refused(|t| t.obs.pop().map(drop).unwrap_or(()));
+        let e = refused(|t| t.obs.as_mut().unwrap().ones.pop().map(drop).unwrap_or(()));
         assert_eq!(
             (e.field.as_str(), e.reason),
-            ("Trajectory.obs", Rejection::Shape)
+            ("Trajectory.obs.ones", Rejection::Shape)
         );
         assert_eq!(e.code, WireCode::InvalidArgument);
+        let e = refused(|t| t.obs = None);
+        assert_eq!(e.field, "Trajectory.obs");
+        // 12 values: the last byte's top 4 bits are not values.
+        let e = refused(|t| t.obs.as_mut().unwrap().ones[1] |= 0x10);
+        assert_eq!(
+            (e.field.as_str(), e.reason),
+            ("Trajectory.obs.ones", Rejection::Shape)
+        );
+        let e = refused(|t| t.obs.as_mut().unwrap().others.pop().map(drop).unwrap_or(()));
+        assert_eq!(
+            (e.field.as_str(), e.reason),
+            ("Trajectory.obs.others", Rejection::Shape)
+        );
+        let e = refused(|t| t.obs.as_mut().unwrap().gaps[0] = 12);
+        assert_eq!(e.field, "Trajectory.obs.gaps[0]");
+        let e = refused(|t| *t.obs.as_mut().unwrap().gaps.last_mut().unwrap() = u32::MAX);
+        assert_eq!(e.field, "Trajectory.obs.gaps[8]");
+        // obs[1] is 1.0: a position there is ambiguous.
+        let e = refused(|t| t.obs.as_mut().unwrap().gaps[0] = 1);
+        assert_eq!(e.field, "Trajectory.obs.gaps[0]");
+        assert!(e.message.contains("also a one"), "{e}");
+        let e = refused(|t| t.obs.as_mut().unwrap().others[3] = f32::INFINITY);
+        assert_eq!(
+            (e.field.as_str(), e.reason),
+            ("Trajectory.obs.others[3]", Rejection::NonFinite)
+        );
+        let e = refused(|t| t.truncation_values.as_mut().unwrap().gaps.push(0));
+        assert_eq!(e.field, "Trajectory.truncation_values.others");
+        let e = refused(|t| t.truncation_values = None);
+        assert_eq!(e.field, "Trajectory.truncation_values");
+        let e = refused(|t| t.episode_starts.clear());
+        assert_eq!(
+            (e.field.as_str(), e.reason),
+            ("Trajectory.episode_starts", Rejection::Shape)
+        );
+        let e = refused(|t| t.truncated[0] = 0x10);
+        assert_eq!(e.field, "Trajectory.truncated");
         let e = refused(|t| t.rewards[2] = f32::NAN);
         assert_eq!(e.field, "Trajectory.rewards[2]");
         assert_eq!(e.reason, Rejection::NonFinite);
@@ -429,7 +700,7 @@ mod tests {
         assert_eq!(e.field, "Trajectory.episodes[0].length");
         let e = refused(|t| t.last_values.clear());
         assert_eq!(e.field, "Trajectory.last_values");
-        let status: tonic::Status = refused(|t| t.terminated.push(true)).into();
+        let status: tonic::Status = refused(|t| t.terminated.push(0)).into();
         assert_eq!(status.code(), tonic::Code::InvalidArgument);
         assert!(
             status.message().starts_with("Trajectory.terminated:"),

@@ -1,7 +1,9 @@
 //! The learner's gRPC service in-process, on port 0: handshake mismatches,
 //! missing and wrong tokens, malformed, unknown and oversized chunks each
 //! get their status and a message naming the field; what was accepted
-//! before a refused chunk still trains, and the learner stays healthy.
+//! before a refused chunk still trains, and the learner stays healthy; a
+//! compressed frame (a small zstd frame that inflates far past the decoding
+//! limit) is refused without being inflated.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -26,6 +28,10 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
 type Client = LearnerClient<InterceptedService<Channel, AttachBearer>>;
+
+/// One test at a time: the compression test reads the process's resident
+/// memory, which a learner training beside it would move.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 fn data(name: &str) -> String {
     std::fs::read_to_string(
@@ -214,6 +220,7 @@ fn expect(result: Result<impl std::fmt::Debug, tonic::Status>, code: Code, needl
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_is_lost() {
+    let _serial = ONE_AT_A_TIME.lock().await;
     let mut running = start(Some("s3cret"), 4 * 1024 * 1024).await;
     let url = running.url.clone();
 
@@ -247,11 +254,40 @@ async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_
     let good = valid_chunk(&mut c, &r, run_id).await;
 
     let mut wrong = good.clone();
-    wrong.obs.pop();
+    wrong.obs.as_mut().unwrap().ones.pop();
     expect(
         push(&mut c, vec![wrong]).await,
         Code::InvalidArgument,
-        "Trajectory.obs",
+        "Trajectory.obs.ones",
+    );
+    let mut wrong = good.clone();
+    wrong.episode_starts.pop();
+    expect(
+        push(&mut c, vec![wrong]).await,
+        Code::InvalidArgument,
+        "Trajectory.episode_starts",
+    );
+    let mut wrong = good.clone();
+    wrong.obs.as_mut().unwrap().gaps.push(0);
+    expect(
+        push(&mut c, vec![wrong]).await,
+        Code::InvalidArgument,
+        "Trajectory.obs.others",
+    );
+    let mut wrong = good.clone();
+    let past = wrong.obs.as_ref().unwrap().ones.len() as u32 * 8;
+    wrong.obs.as_mut().unwrap().gaps[0] = past;
+    expect(
+        push(&mut c, vec![wrong]).await,
+        Code::InvalidArgument,
+        "Trajectory.obs.gaps[0]",
+    );
+    let mut nan = good.clone();
+    nan.obs.as_mut().unwrap().others[0] = f32::NAN;
+    expect(
+        push(&mut c, vec![nan]).await,
+        Code::InvalidArgument,
+        "Trajectory.obs.others[0]",
     );
     let mut nan = good.clone();
     nan.values[5] = f32::NAN;
@@ -275,7 +311,7 @@ async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_
         "run_id",
     );
     let mut huge = good.clone();
-    huge.obs = vec![0.0; 2 * 1024 * 1024];
+    huge.obs.as_mut().unwrap().others = vec![0.5; 2 * 1024 * 1024];
     expect(
         push(&mut c, vec![huge]).await,
         Code::OutOfRange,
@@ -328,4 +364,155 @@ async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_
         .unwrap()
         .unwrap();
     assert_eq!(summary.updates, 1);
+}
+
+/// One message's bytes as they are: a frame no `Trajectory` encoder would
+/// write.
+#[derive(Debug, Clone, Copy, Default)]
+struct RawFrame;
+
+impl tonic::codec::Codec for RawFrame {
+    type Encode = Vec<u8>;
+    type Decode = pb::PushReply;
+    type Encoder = RawFrame;
+    type Decoder = RawFrame;
+
+    fn encoder(&mut self) -> RawFrame {
+        RawFrame
+    }
+
+    fn decoder(&mut self) -> RawFrame {
+        RawFrame
+    }
+}
+
+impl tonic::codec::Encoder for RawFrame {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+
+    fn encode(
+        &mut self,
+        item: Vec<u8>,
+        dst: &mut tonic::codec::EncodeBuf<'_>,
+    ) -> Result<(), tonic::Status> {
+        prost::bytes::BufMut::put_slice(dst, &item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Decoder for RawFrame {
+    type Item = pb::PushReply;
+    type Error = tonic::Status;
+
+    fn decode(
+        &mut self,
+        src: &mut tonic::codec::DecodeBuf<'_>,
+    ) -> Result<Option<pb::PushReply>, tonic::Status> {
+        prost::Message::decode(src)
+            .map(Some)
+            .map_err(|e| tonic::Status::internal(e.to_string()))
+    }
+}
+
+/// A zstd frame (RFC 8878) of `blocks` RLE blocks of 128 KiB zero bytes
+/// each: 4 bytes a block, inflating 32768-fold.
+fn zstd_bomb(blocks: usize) -> Vec<u8> {
+    // Magic; no content size, checksum or dictionary; a 128 KiB window.
+    let mut frame = vec![0x28, 0xb5, 0x2f, 0xfd, 0x00, 0x38];
+    for i in 0..blocks {
+        let last = u32::from(i + 1 == blocks);
+        // Block header: last-block bit, type 1 (RLE), regenerated size.
+        let header = (128 * 1024) << 3 | 1 << 1 | last;
+        frame.extend_from_slice(&header.to_le_bytes()[..3]);
+        frame.push(0);
+    }
+    frame
+}
+
+/// The process's resident memory, from `/proc/self/status`.
+fn rss_bytes() -> usize {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let line = status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .expect("VmRSS");
+    let kib: usize = line
+        .split_whitespace()
+        .nth(1)
+        .and_then(|k| k.parse().ok())
+        .expect("VmRSS in kB");
+    kib * 1024
+}
+
+/// Pushes `frame` as one message of a call that says its messages are
+/// compressed with `encoding`.
+async fn push_compressed(
+    url: &str,
+    token: &str,
+    encoding: &'static str,
+    frame: Vec<u8>,
+) -> Result<pb::PushReply, tonic::Status> {
+    let mut grpc = tonic::client::Grpc::new(connect(url).await);
+    grpc.ready().await.unwrap();
+    let mut request = tonic::Request::new(tokio_stream::once(frame));
+    let metadata = request.metadata_mut();
+    metadata.insert("authorization", format!("Bearer {token}").parse().unwrap());
+    metadata.insert("grpc-encoding", encoding.parse().unwrap());
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static(
+        "/dialnav.v1.Learner/PushTrajectories",
+    );
+    grpc.client_streaming(request, path, RawFrame)
+        .await
+        .map(|r| r.into_inner())
+}
+
+/// The learner does not negotiate compression (dialnav.v1 revision 2's
+/// compact chunks are about 61 bytes per environment step without it; see
+/// docs/results/wire/bench.txt), so a compressed call is UNIMPLEMENTED
+/// before its frame is read: a 2 KiB zstd frame that would inflate to
+/// 64 MiB, 64 times the decoding limit, costs the learner nothing, and it
+/// keeps serving.
+///
+/// tonic's client sets a message's compressed flag only when it compresses
+/// the message itself (its `zstd` / `gzip` features, which this workspace
+/// leaves out), so the frame goes with the flag clear behind a
+/// `grpc-encoding: zstd` header: the header is what the server refuses.
+/// A learner that accepts compression must refuse the inflated frame
+/// instead (tonic answers RESOURCE_EXHAUSTED; the service should map it
+/// to OUT_OF_RANGE like an oversized frame), and this test must then send
+/// a truly compressed frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_compressed_frame_is_refused_uninflated_and_the_learner_keeps_serving() {
+    let _serial = ONE_AT_A_TIME.lock().await;
+    const LIMIT: usize = 1024 * 1024;
+    let mut running = start(Some("s3cret"), LIMIT).await;
+    let url = running.url.clone();
+    let mut c = client(&url, Some("s3cret")).await;
+    let run_id = 5;
+    let r = c.join(join_request(run_id)).await.unwrap().into_inner();
+    let good = valid_chunk(&mut c, &r, run_id).await;
+
+    let bomb = zstd_bomb(512);
+    assert!(bomb.len() < 4096, "{} bytes", bomb.len());
+    let before = rss_bytes();
+    for encoding in ["zstd", "gzip"] {
+        let refused = push_compressed(&url, "s3cret", encoding, bomb.clone()).await;
+        expect(refused, Code::Unimplemented, encoding);
+    }
+    let grown = rss_bytes().saturating_sub(before);
+    assert!(
+        grown <= 2 * LIMIT,
+        "resident memory grew by {grown} bytes past a compressed frame"
+    );
+
+    assert!(healthy(&url).await, "the learner keeps serving");
+    let reply = push(&mut c, vec![good]).await.unwrap();
+    assert_eq!(reply.accepted, 1);
+
+    running.stop.take().unwrap().send(()).unwrap();
+    tokio::time::timeout(Duration::from_secs(30), running.task)
+        .await
+        .expect("stops in bounded time")
+        .unwrap()
+        .unwrap();
 }

@@ -38,7 +38,7 @@ use dialnav_common::env::input::RunShape;
 use dialnav_proto::MAX_MESSAGE_BYTES;
 use dialnav_proto::auth::{BearerToken, require_bearer};
 use dialnav_proto::pb::{self, learner_server::LearnerServer};
-use dialnav_proto::trajectory::ChunkSpec;
+use dialnav_proto::trajectory::{ChunkSpec, decoded_chunk_bytes};
 use dialnav_proto::weights::run_complete_marker;
 use tokio::sync::{mpsc, watch};
 use tonic::service::interceptor::InterceptedService;
@@ -54,6 +54,22 @@ use transport::GrpcTransport;
 
 /// Most environments one actor may run (one chunk's `num_envs`).
 pub const MAX_ACTOR_ENVS: usize = 4096;
+
+/// The most environments one actor of this run may run: [`MAX_ACTOR_ENVS`],
+/// or fewer where a chunk that wide would decode past the message limit
+/// (the join refuses more, so no chunk of a joined actor is ever refused for
+/// its size).
+fn max_actor_envs(config: &RunConfig, shape: RunShape) -> usize {
+    let fits = |b: usize| {
+        decoded_chunk_bytes(
+            b,
+            config.ppo.n_steps,
+            shape.input_dim,
+            config.policy.lstm_hidden as usize,
+        ) <= MAX_MESSAGE_BYTES
+    };
+    (1..=MAX_ACTOR_ENVS).rev().find(|&b| fits(b)).unwrap_or(1)
+}
 
 /// How long a stop request waits for the engine to checkpoint and return.
 const ENGINE_STOP_GRACE: Duration = Duration::from_secs(60);
@@ -154,7 +170,7 @@ impl Hub {
                 num_actions: shape.num_actions,
                 n_steps: config.ppo.n_steps,
                 lstm_hidden: config.policy.lstm_hidden as usize,
-                max_envs: MAX_ACTOR_ENVS,
+                max_envs: max_actor_envs(config, shape),
                 max_steps: config.env.max_steps,
             },
             incarnation: rand::random(),

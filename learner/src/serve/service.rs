@@ -22,7 +22,7 @@ use tokio::sync::watch;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::intake::Decision;
-use super::{Hub, MAX_ACTOR_ENVS, Published};
+use super::{Hub, Published};
 
 /// The gRPC service.
 #[derive(Clone)]
@@ -115,7 +115,7 @@ impl LearnerRpc for Service {
         let hub = &self.hub;
         let terms = JoinTerms {
             shape: hub.shape,
-            max_envs: MAX_ACTOR_ENVS,
+            max_envs: hub.spec.max_envs,
         };
         let ask = check_join(request.into_inner(), &terms)?;
         let num_envs = ask.num_envs.unwrap_or(hub.config.ppo.num_envs);
