@@ -25,7 +25,7 @@ pub struct LearnerMetrics {
     pub env_steps: IntCounter,
     /// Episodes finished in trained-on chunks.
     pub episodes: IntCounter,
-    /// PPO updates.
+    /// PPO updates (continues from the checkpoint on resume).
     pub updates: IntCounter,
     /// The current policy version.
     pub policy_version: IntGauge,
@@ -249,9 +249,12 @@ impl LearnerMetrics {
 impl EngineObserver for LearnerMetrics {
     fn started(&self, env_steps: u64, version: PolicyVersion) {
         // Idempotent: `serve` reports a resumed run's counters before it
-        // opens its ports, the engine again when it starts.
+        // opens its ports, the engine again when it starts. A run has made
+        // one update per policy version, so updates continue from it too.
         let now = self.env_steps.get();
         self.env_steps.inc_by(env_steps.saturating_sub(now));
+        let now = self.updates.get();
+        self.updates.inc_by(version.0.saturating_sub(now));
         self.policy_version.set(version.0 as i64);
     }
 
@@ -285,6 +288,36 @@ impl EngineObserver for LearnerMetrics {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_resumed_run_continues_its_update_count() {
+        let m = LearnerMetrics::new();
+        // `serve` reports a resumed run's counters, then the engine again.
+        m.started(8192, PolicyVersion(2));
+        m.started(8192, PolicyVersion(2));
+        assert_eq!(m.updates.get(), 2);
+        assert_eq!(m.env_steps.get(), 8192);
+        assert_eq!(m.policy_version.get(), 2);
+        let mut chunk = TrajectoryChunk::with_capacity(PolicyVersion(2), 1, 1, 1);
+        chunk.env_steps = 4096;
+        let stats = UpdateStats {
+            policy_version: 3,
+            policy_loss: 0.0,
+            value_loss: 0.0,
+            entropy: 0.0,
+            approx_kl: 0.0,
+            clip_fraction: 0.0,
+            explained_variance: 0.0,
+            grad_norm: 0.0,
+            update_seconds: 0.0,
+            learning_rate: 0.0,
+            ent_coef: 0.0,
+        };
+        m.updated(8192 + 4096, &chunk, &stats, 0.0);
+        assert_eq!(m.updates.get(), 3);
+        assert_eq!(m.env_steps.get(), 8192 + 4096);
+        assert_eq!(m.policy_version.get(), 3);
+    }
 
     #[test]
     fn names_follow_the_conventions_and_the_readme_documents_each() {

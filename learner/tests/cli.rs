@@ -119,6 +119,48 @@ fn a_broken_domain_file_exits_2_naming_file_house_and_field() {
 }
 
 #[test]
+fn a_domain_over_the_room_limit_exits_2_without_panicking() {
+    // 300 rooms in a chain, one slot each: only the room count is wrong.
+    let rooms: Vec<String> = (0..300).map(|r| format!("\"r{r}\"")).collect();
+    let mut text = format!(
+        "schema_version = 1\nentrance = \"r0\"\nrooms = [{}]\n",
+        rooms.join(", ")
+    );
+    for r in 0..300 {
+        text += &format!("[slots.r{r}]\ns = [\"x\", \"y\"]\n");
+    }
+    let edges: Vec<String> = (1..300)
+        .map(|r| format!("[\"r{}\", \"r{r}\"]", r - 1))
+        .collect();
+    let values: Vec<String> = (0..300)
+        .map(|r| format!("r{r} = {{ s = \"x\" }}"))
+        .collect();
+    text += &format!(
+        "[[houses]]\nname = \"big\"\nedges = [{}]\nvalues = {{ {} }}\n",
+        edges.join(", "),
+        values.join(", ")
+    );
+    let path = temp_file("rooms_300.toml", &text);
+    let o = learner(&[
+        "eval",
+        "--policy",
+        "rd-el",
+        "--episodes",
+        "10",
+        "--domain",
+        path.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("rooms_300.toml"), "{err}");
+    assert!(err.contains("300 rooms, at most 32 are supported"), "{err}");
+    assert!(
+        !err.contains("panicked") && !err.contains("backtrace"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_domain_file_missing_keys_or_missing_altogether_exits_2() {
     let path = temp_file("short.toml", "schema_version = 1\nrooms = [\"a\"]\n");
     let o = learner(&[

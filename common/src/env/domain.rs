@@ -25,6 +25,15 @@ pub const MAX_ENTITIES: usize = 64;
 pub const MAX_ROOMS: usize = 32;
 /// Most values one slot may have.
 pub const MAX_VALUES: usize = 255;
+/// Most houses a domain may have (a [`HouseId`] is a `u16`).
+pub const MAX_HOUSES: usize = 1 << 16;
+
+// Every index under a limit fits its id (rooms also leave `u8::MAX` free as
+// the "unreachable" hop count).
+const _: () = assert!(MAX_ROOMS < u8::MAX as usize);
+const _: () = assert!(MAX_ENTITIES <= u8::MAX as usize + 1);
+const _: () = assert!(MAX_VALUES <= u8::MAX as usize + 1);
+const _: () = assert!(MAX_HOUSES <= u16::MAX as usize + 1);
 
 /// The paper's real-estate domain, shipped with the crate (ENV_SPEC §1).
 pub const PAPER_DOMAIN_TOML: &str = include_str!("../../data/real_estate.toml");
@@ -279,15 +288,13 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
     if raw.rooms.is_empty() {
         report.add(None, "rooms", "must list at least one room");
     }
-    if raw.rooms.len() > MAX_ROOMS {
-        report.add(
-            None,
-            "rooms",
-            format!(
-                "{} rooms, at most {MAX_ROOMS} are supported",
-                raw.rooms.len()
-            ),
-        );
+    // Past a count limit the ids do not fit their integer types (and the
+    // per-house tables grow as N²): stop here, with what was found so far.
+    if !within_limits(&mut report, &raw) {
+        return Err(DomainError::Invalid {
+            file: PathBuf::from(source),
+            violations: report.0,
+        });
     }
     let mut room_index: HashMap<&str, RoomId> = HashMap::new();
     for (i, name) in raw.rooms.iter().enumerate() {
@@ -348,16 +355,6 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
                             ),
                         );
                     }
-                    if values.len() > MAX_VALUES {
-                        report.add(
-                            None,
-                            &field,
-                            format!(
-                                "has {} values, at most {MAX_VALUES} are supported",
-                                values.len()
-                            ),
-                        );
-                    }
                     let mut seen = HashSet::new();
                     for (k, v) in values.iter().enumerate() {
                         check_name(&mut report, None, &format!("{field}[{k}]"), v);
@@ -378,16 +375,6 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
             }
         }
         room_entities.push(start..entities.len());
-    }
-    if entities.len() > MAX_ENTITIES {
-        report.add(
-            None,
-            "slots",
-            format!(
-                "{} entities, at most {MAX_ENTITIES} are supported",
-                entities.len()
-            ),
-        );
     }
 
     // Houses.
@@ -537,6 +524,61 @@ fn validate(raw: RawDomain, source: &str) -> Result<Domain, DomainError> {
             violations: report.0,
         }),
     }
+}
+
+/// The count limits: rooms, values per slot, entities, houses. Reports each
+/// one exceeded; `true` when none is.
+fn within_limits(report: &mut Report, raw: &RawDomain) -> bool {
+    let before = report.0.len();
+    if raw.rooms.len() > MAX_ROOMS {
+        report.add(
+            None,
+            "rooms",
+            format!(
+                "{} rooms, at most {MAX_ROOMS} are supported",
+                raw.rooms.len()
+            ),
+        );
+    }
+    for (room, slots) in &raw.slots {
+        for (slot, values) in slots {
+            if values.len() > MAX_VALUES {
+                report.add(
+                    None,
+                    format!("slots.{room}.{slot}"),
+                    format!(
+                        "has {} values, at most {MAX_VALUES} are supported",
+                        values.len()
+                    ),
+                );
+            }
+        }
+    }
+    // Entities are the slots of listed rooms, as `validate` builds them.
+    let entities: usize = raw
+        .rooms
+        .iter()
+        .filter_map(|room| raw.slots.get(room))
+        .map(IndexMap::len)
+        .sum();
+    if entities > MAX_ENTITIES {
+        report.add(
+            None,
+            "slots",
+            format!("{entities} entities, at most {MAX_ENTITIES} are supported"),
+        );
+    }
+    if raw.houses.len() > MAX_HOUSES {
+        report.add(
+            None,
+            "houses",
+            format!(
+                "{} houses, at most {MAX_HOUSES} are supported",
+                raw.houses.len()
+            ),
+        );
+    }
+    report.0.len() == before
 }
 
 /// Breadth-first hop counts between all pairs; `u8::MAX` where unreachable.
@@ -827,6 +869,132 @@ size = "small"
                 && e.contains("house \"h1\"")
                 && e.contains("houses[0].values.hall.view"),
             "{e}"
+        );
+    }
+
+    /// A domain of `rooms` rooms in a chain, `slots` slots per room with
+    /// `values` values each, and `houses` houses: valid unless a count is
+    /// over its limit.
+    fn generated(rooms: usize, slots: usize, values: usize, houses: usize) -> String {
+        let join = |items: Vec<String>| items.join(", ");
+        let mut t = format!(
+            "schema_version = 1\nentrance = \"r0\"\nrooms = [{}]\n",
+            join((0..rooms).map(|r| format!("\"r{r}\"")).collect())
+        );
+        let listed = join((0..values).map(|v| format!("\"v{v}\"")).collect());
+        for r in 0..rooms {
+            t += &format!("[slots.r{r}]\n");
+            for s in 0..slots {
+                t += &format!("s{s} = [{listed}]\n");
+            }
+        }
+        let edges = join(
+            (1..rooms)
+                .map(|r| format!("[\"r{}\", \"r{r}\"]", r - 1))
+                .collect(),
+        );
+        let room_values = join((0..slots).map(|s| format!("s{s} = \"v0\"")).collect());
+        let assigned = join(
+            (0..rooms)
+                .map(|r| format!("r{r} = {{ {room_values} }}"))
+                .collect(),
+        );
+        for h in 0..houses {
+            t += &format!(
+                "[[houses]]\nname = \"h{h}\"\nedges = [{edges}]\nvalues = {{ {assigned} }}\n"
+            );
+        }
+        t
+    }
+
+    #[test]
+    fn generated_domains_within_the_limits_load() {
+        let d = Domain::from_toml_str(&generated(MAX_ROOMS, 2, 3, 2), "gen.toml").unwrap();
+        assert_eq!(d.num_rooms(), MAX_ROOMS);
+        assert_eq!(d.num_entities(), MAX_ENTITIES);
+        let d = Domain::from_toml_str(&generated(2, 1, MAX_VALUES, 1), "gen.toml").unwrap();
+        assert_eq!(d.entities[0].values.len(), MAX_VALUES);
+    }
+
+    #[test]
+    fn too_many_rooms_is_a_violation_not_a_panic() {
+        // 300 rooms do not fit a `RoomId` (u8): the loader must stop before
+        // building ids, and still report what it found before.
+        let text = generated(300, 1, 2, 1).replace("schema_version = 1", "schema_version = 2");
+        let vs = violations(&text);
+        assert!(
+            has(&vs, None, "rooms", "300 rooms, at most 32 are supported"),
+            "{vs:?}"
+        );
+        assert!(has(&vs, None, "schema_version", "reads 1"), "{vs:?}");
+        let e = Domain::from_toml_str(&text, "big.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("big.toml") && e.contains("at most 32"), "{e}");
+        // Just over the limit, and far over it.
+        assert!(has(
+            &violations(&generated(MAX_ROOMS + 1, 1, 2, 1)),
+            None,
+            "rooms",
+            "at most 32"
+        ));
+        assert!(has(
+            &violations(&generated(1000, 1, 2, 1)),
+            None,
+            "rooms",
+            "1000 rooms"
+        ));
+    }
+
+    #[test]
+    fn too_many_entities_is_a_violation_not_a_panic() {
+        let vs = violations(&generated(2, 33, 2, 1));
+        assert!(
+            has(&vs, None, "slots", "66 entities, at most 64 are supported"),
+            "{vs:?}"
+        );
+        // More entities than an `EntityId` (u8) holds.
+        let vs = violations(&generated(4, 70, 2, 1));
+        assert!(has(&vs, None, "slots", "280 entities"), "{vs:?}");
+    }
+
+    #[test]
+    fn too_many_values_is_a_violation_not_a_panic() {
+        let vs = violations(&generated(2, 1, 300, 1));
+        assert!(
+            has(
+                &vs,
+                None,
+                "slots.r0.s0",
+                "has 300 values, at most 255 are supported"
+            ),
+            "{vs:?}"
+        );
+        assert!(has(
+            &violations(&generated(1, 1, MAX_VALUES + 1, 1)),
+            None,
+            "slots.r0.s0",
+            "at most 255"
+        ));
+    }
+
+    #[test]
+    fn too_many_houses_is_a_violation() {
+        // More houses than a `HouseId` (u16) holds would panic in `Sim::new`.
+        // (Not `violations`: its message on failure would print every house.)
+        let Err(DomainError::Invalid { violations: vs, .. }) =
+            Domain::from_toml_str(&generated(1, 1, 2, MAX_HOUSES + 1), "many.toml")
+        else {
+            panic!("65537 houses were not refused");
+        };
+        assert!(
+            has(
+                &vs,
+                None,
+                "houses",
+                "65537 houses, at most 65536 are supported"
+            ),
+            "{vs:?}"
         );
     }
 
