@@ -41,8 +41,14 @@ spec:
               common="--listen 0.0.0.0:50051 --metrics-listen 0.0.0.0:9100 --run-dir /runs/serve --token-file /etc/dialnav/token --min-actors 1"
               if [ -e /runs/serve/last ]; then
                 exec /usr/local/bin/learner serve --resume $common
-              else
+              elif [ -e /runs/serve/last.prev ]; then
+                # A save interrupted between its renames: never start over
+                # a run that still has a checkpoint (the learner refuses).
                 exec /usr/local/bin/learner serve --config /etc/dialnav/run.toml $common
+              else
+                # Nothing to resume: logs of a run killed before its first
+                # checkpoint are started over.
+                exec /usr/local/bin/learner serve --config /etc/dialnav/run.toml --overwrite $common
               fi
           env:
             - {name: RUST_LOG, value: info}

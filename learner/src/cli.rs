@@ -181,6 +181,11 @@ pub struct RunArgs {
     /// Continue the run in --run-dir from its last checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Start a fresh run in a non-empty --run-dir: its old checkpoints
+    /// (`best/`, `last/`, `*.prev/`) and `summary.json` are removed and the
+    /// logs start empty (without it such a directory is refused).
+    #[arg(long, conflicts_with = "resume")]
+    pub overwrite: bool,
     /// Domain file; default: the paper's domain.
     #[arg(long, value_name = "FILE")]
     pub domain: Option<PathBuf>,
@@ -280,6 +285,22 @@ mod tests {
             ] {
                 assert_eq!(device_of(&[sub, "--device", value]).unwrap(), choice);
             }
+        }
+    }
+
+    #[test]
+    fn overwrite_parses_on_local_and_serve_and_conflicts_with_resume() {
+        for sub in ["local", "serve"] {
+            let cli = Cli::try_parse_from(["learner", sub, "--overwrite"]).unwrap();
+            let run = match cli.command {
+                Command::Local(run) => run,
+                Command::Serve(serve) => serve.run,
+                other => panic!("not a run: {other:?}"),
+            };
+            assert!(run.overwrite && !run.resume, "{sub}");
+            let e = Cli::try_parse_from(["learner", sub, "--overwrite", "--resume"]).unwrap_err();
+            assert_eq!(e.kind(), clap::error::ErrorKind::ArgumentConflict, "{sub}");
+            assert_eq!(e.exit_code(), 2, "{sub}");
         }
     }
 

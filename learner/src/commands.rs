@@ -309,6 +309,7 @@ pub fn resolve_run(args: &RunArgs, mode: &str) -> Result<(RunConfig, RunOptions)
         RunOptions {
             run_dir,
             resume: args.resume,
+            overwrite: args.overwrite,
             domain_toml,
             device,
         },

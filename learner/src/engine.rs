@@ -93,6 +93,10 @@ pub struct RunOptions {
     pub run_dir: PathBuf,
     /// Continue from `RUN_DIR/last`.
     pub resume: bool,
+    /// A fresh run into a non-empty run directory: start over there (the
+    /// old checkpoints and `summary.json` are removed, the logs truncated)
+    /// instead of refusing it. Conflicts with `resume`.
+    pub overwrite: bool,
     /// The domain's TOML text (recorded in checkpoints).
     pub domain_toml: String,
     /// Where the model, its update and Adam's moments live (`--device`,
@@ -154,8 +158,10 @@ pub struct Engine<'a, T: Transport> {
 }
 
 impl<'a, T: Transport> Engine<'a, T> {
-    /// Starts a run on `sim`: a fresh one (refused where `RUN_DIR/last`
-    /// already holds one) or, with `opts.resume`, the run in `RUN_DIR/last`;
+    /// Starts a run on `sim`: a fresh one (refused where the run directory
+    /// exists and is not empty, unless `opts.overwrite`: then the old run's
+    /// checkpoints and summary are removed and the logs start empty) or,
+    /// with `opts.resume`, the run in `RUN_DIR/last`;
     /// writes `config.toml`, builds the transport, opens the logs. `mode`
     /// names the mode in output.
     pub fn start(
@@ -191,15 +197,23 @@ impl<'a, T: Transport> Engine<'a, T> {
             next_eval_at: config.train.eval_interval,
             best: None,
         };
+        if opts.resume && opts.overwrite {
+            return Err(LearnerError::Option {
+                option: "--overwrite",
+                message: "cannot be used with --resume".into(),
+            });
+        }
         if opts.resume {
             checkpoint::load_model(&last_dir, learner.model_mut())?;
             state = checkpoint::load_training(&last_dir, learner.optimizer_mut())?;
             learner.restore_counters(PolicyVersion(state.updates), state.learner_rng.clone());
-        } else if last_dir.exists() {
+        } else if opts.overwrite {
+            run_dir::clear_run(run_dir)?;
+        } else if run_dir::is_non_empty(run_dir)? {
             return Err(LearnerError::Option {
                 option: "--run-dir",
                 message: format!(
-                    "{} already holds a run; pass --resume to continue it or choose another directory",
+                    "{} is not empty; pass --resume to continue it, --overwrite to start over, or choose another directory",
                     run_dir.display()
                 ),
             });

@@ -73,6 +73,48 @@ pub fn prepare(run_dir: &Path, config: &RunConfig) -> Result<(), LearnerError> {
     std::fs::write(&path, config.to_toml()).map_err(write_err(&path))
 }
 
+/// `run_dir` exists and holds at least one entry (a fresh run refuses it).
+pub fn is_non_empty(run_dir: &Path) -> Result<bool, LearnerError> {
+    match std::fs::read_dir(run_dir) {
+        Ok(mut entries) => Ok(entries.next().is_some()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
+        Err(source) => Err(LearnerError::Write {
+            path: run_dir.to_path_buf(),
+            source,
+        }),
+    }
+}
+
+/// What `--overwrite` removes of an old run before a fresh one starts in its
+/// directory: the checkpoints (with their previous and half-written copies)
+/// and the summary, so nothing of the old run is taken for the new one's.
+/// The logs are truncated when opened; `config.toml` is rewritten; other
+/// files (the user's) are left alone.
+pub const OLD_RUN_ENTRIES: [&str; 7] = [
+    "best",
+    "last",
+    "best.prev",
+    "last.prev",
+    ".best.tmp",
+    ".last.tmp",
+    "summary.json",
+];
+
+/// Removes [`OLD_RUN_ENTRIES`] from `run_dir` (`--overwrite`).
+pub fn clear_run(run_dir: &Path) -> Result<(), LearnerError> {
+    for name in OLD_RUN_ENTRIES {
+        let path = run_dir.join(name);
+        let removed = match std::fs::symlink_metadata(&path) {
+            Ok(m) if m.is_dir() => std::fs::remove_dir_all(&path),
+            Ok(_) => std::fs::remove_file(&path),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            Err(e) => Err(e),
+        };
+        removed.map_err(write_err(&path))?;
+    }
+    Ok(())
+}
+
 /// Writes `summary.json` as one line and returns that line.
 pub fn write_summary(run_dir: &Path, summary: &Summary) -> Result<String, LearnerError> {
     let path = run_dir.join("summary.json");
@@ -92,10 +134,11 @@ pub struct Log {
 }
 
 impl Log {
-    /// Opens `<name>.jsonl` and `<name>.csv` in `dir` for appending. A
-    /// resumed run passes the checkpoint's env steps: rows written after that
-    /// checkpoint (by the session that stopped) are dropped, so a resumed
-    /// run's logs read as a straight run's.
+    /// Opens `<name>.jsonl` and `<name>.csv` in `dir`, truncated: a fresh
+    /// run's logs start empty. A resumed run passes the checkpoint's env
+    /// steps: the rows up to that checkpoint are written back, those after
+    /// it (by the session that stopped) are dropped, so a resumed run's logs
+    /// read as a straight run's.
     pub fn open(dir: &Path, name: &str, resumed_at: Option<u64>) -> Result<Log, LearnerError> {
         let jsonl_path = dir.join(format!("{name}.jsonl"));
         let csv_path = dir.join(format!("{name}.csv"));
@@ -108,25 +151,18 @@ impl Log {
                 .collect(),
             _ => Vec::new(),
         };
-        let fresh = resumed_at.is_none() || !jsonl_path.exists();
-        let open = |p: &Path, truncate: bool| {
-            let mut o = std::fs::OpenOptions::new();
-            o.create(true);
-            if truncate {
-                o.write(true).truncate(true)
-            } else {
-                o.append(true)
-            };
-            o.open(p).map_err(write_err(p))
+        let open = |p: &Path| {
+            std::fs::OpenOptions::new()
+                .create(true)
+                .write(true)
+                .truncate(true)
+                .open(p)
+                .map_err(write_err(p))
         };
-        let truncate = !fresh;
         let mut log = Log {
-            jsonl: open(&jsonl_path, truncate)?,
-            csv: open(&csv_path, truncate)?,
-            header: truncate
-                || std::fs::metadata(&csv_path)
-                    .map(|m| m.len() == 0)
-                    .unwrap_or(true),
+            jsonl: open(&jsonl_path)?,
+            csv: open(&csv_path)?,
+            header: true,
             jsonl_path,
         };
         for row in &kept {

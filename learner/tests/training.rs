@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+use dialnav_learner::LearnerError;
 use dialnav_learner::config::RunConfig;
 use dialnav_learner::engine::RunOptions;
 use dialnav_learner::learned::load_policy;
@@ -48,13 +49,24 @@ fn temp_dir(name: &str) -> PathBuf {
 }
 
 fn train(config: &RunConfig, domain: &str, dir: &Path, resume: bool) -> Summary {
+    try_train(config, domain, dir, resume, false).unwrap()
+}
+
+fn try_train(
+    config: &RunConfig,
+    domain: &str,
+    dir: &Path,
+    resume: bool,
+    overwrite: bool,
+) -> Result<Summary, LearnerError> {
     let opts = RunOptions {
         run_dir: dir.to_path_buf(),
         resume,
+        overwrite,
         domain_toml: domain.to_owned(),
         device: Device::Cpu,
     };
-    run_local(config, &opts, &mut std::io::sink()).unwrap()
+    run_local(config, &opts, &mut std::io::sink())
 }
 
 fn weights(checkpoint: &Path) -> dialnav_common::agent::policy::FlatWeights {
@@ -161,15 +173,53 @@ fn a_run_directory_is_not_overwritten_without_resume() {
     config.train.eval_episodes = 5;
     let dir = temp_dir("again");
     train(&config, &domain, &dir, false);
-    let opts = RunOptions {
-        run_dir: dir.clone(),
-        resume: false,
-        domain_toml: domain,
-        device: Device::Cpu,
-    };
-    let err = run_local(&config, &opts, &mut std::io::sink()).unwrap_err();
+    let err = try_train(&config, &domain, &dir, false, false).unwrap_err();
     assert_eq!(err.exit_code(), 2);
     assert!(err.to_string().contains("--resume"), "{err}");
+}
+
+#[test]
+fn a_fresh_run_refuses_a_non_empty_run_directory_unless_told_to_overwrite() {
+    // A run killed before its first checkpoint: logs, no `last`.
+    let (config, domain) = easy_short(1024, 512, 5);
+    let dir = temp_dir("leftover");
+    std::fs::create_dir_all(&dir).unwrap();
+    let old = "{\"env_steps\":999999}\n";
+    std::fs::write(dir.join("updates.jsonl"), old).unwrap();
+
+    let err = try_train(&config, &domain, &dir, false, false).unwrap_err();
+    assert_eq!(err.exit_code(), 2);
+    let text = err.to_string();
+    for part in [
+        "--run-dir",
+        &dir.display().to_string(),
+        "--resume",
+        "--overwrite",
+    ] {
+        assert!(text.contains(part), "no `{part}` in: {text}");
+    }
+    assert_eq!(
+        std::fs::read_to_string(dir.join("updates.jsonl")).unwrap(),
+        old
+    );
+    assert!(
+        !dir.join("config.toml").exists(),
+        "a refused run writes nothing"
+    );
+
+    // An old checkpoint copy must not survive into the new run either.
+    std::fs::create_dir_all(dir.join("last.prev")).unwrap();
+    std::fs::write(dir.join("last.prev/old-run"), "").unwrap();
+    let summary = try_train(&config, &domain, &dir, false, true).unwrap();
+    assert_eq!(summary.env_steps, 1024);
+    let steps: Vec<u64> = column(&dir, "updates.jsonl", "env_steps")
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, vec![512, 1024], "only the new run's rows");
+    let csv = std::fs::read_to_string(dir.join("updates.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + steps.len(), "{csv}");
+    assert!(!dir.join("last.prev/old-run").exists());
 }
 
 #[test]

@@ -71,6 +71,7 @@ async fn start(token: Option<&str>, max_message_bytes: usize) -> Running {
     let opts = RunOptions {
         run_dir: dir,
         resume: false,
+        overwrite: false,
         domain_toml: data("two_rooms.toml"),
         device: tch::Device::Cpu,
     };

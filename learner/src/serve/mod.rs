@@ -71,9 +71,6 @@ fn max_actor_envs(config: &RunConfig, shape: RunShape) -> usize {
     (1..=MAX_ACTOR_ENVS).rev().find(|&b| fits(b)).unwrap_or(1)
 }
 
-/// How long a stop request waits for the engine to checkpoint and return.
-const ENGINE_STOP_GRACE: Duration = Duration::from_secs(60);
-
 /// Calls one connection may have open at once (an actor needs two: its
 /// weights stream and one push).
 const CALLS_PER_CONNECTION: usize = 8;
@@ -93,6 +90,10 @@ pub struct ServeOptions {
     pub checkpoint_seconds: f64,
     /// How long open streams get to end after a stop.
     pub shutdown_grace: Duration,
+    /// How long a stop request waits for the engine to checkpoint and
+    /// return; past it `serve` ends the servers and fails with
+    /// `EngineStuck`.
+    pub engine_stop_grace: Duration,
     /// Largest message decoded; a bigger frame is `OUT_OF_RANGE`.
     pub max_message_bytes: usize,
     /// Benchmark: accept and count chunks, never update (the policy stays at
@@ -109,6 +110,7 @@ impl Default for ServeOptions {
             queue_chunks: 8,
             checkpoint_seconds: 60.0,
             shutdown_grace: Duration::from_secs(5),
+            engine_stop_grace: Duration::from_secs(60),
             max_message_bytes: MAX_MESSAGE_BYTES,
             ingest_only: false,
         }
@@ -286,20 +288,29 @@ pub async fn serve(
         })
     };
     tokio::pin!(shutdown);
-    tokio::select! {
+    let stuck = tokio::select! {
         _ = &mut shutdown => {
             tracing::info!("stop requested: ending the run cooperatively");
             hub.engine_stop.send_replace(true);
             // The engine stops at its next batch boundary (after at most one
             // update or evaluation); never wait without bound.
-            if tokio::time::timeout(ENGINE_STOP_GRACE, &mut done_rx).await.is_err() {
-                hub.server_stop.send_replace(true);
-                return Err(LearnerError::EngineStuck {
-                    seconds: ENGINE_STOP_GRACE.as_secs(),
-                });
-            }
+            tokio::time::timeout(options.engine_stop_grace, &mut done_rx)
+                .await
+                .is_err()
         }
-        _ = &mut done_rx => {}
+        _ = &mut done_rx => false,
+    };
+    if stuck {
+        tracing::error!("the engine did not stop within the grace; ending the servers");
+        // A stuck engine thread cannot be joined. Its handle is dropped,
+        // detaching it: `main` returns this error and the thread dies with
+        // the process (it holds nothing the run directory needs: the last
+        // checkpoint was written atomically).
+        drop(engine);
+        end_servers(&health, &hub, &options, grpc, metrics_task).await;
+        return Err(LearnerError::EngineStuck {
+            seconds: options.engine_stop_grace.as_secs(),
+        });
     }
     let result = engine.join().unwrap_or(Err(LearnerError::EnginePanicked));
     if let Ok(summary) = &result
@@ -317,9 +328,22 @@ pub async fn serve(
         )
         .await;
     }
+    end_servers(&health, &hub, &options, grpc, metrics_task).await;
+    result
+}
+
+/// Marks health NOT_SERVING, tells the servers to stop and awaits them,
+/// each for at most `shutdown_grace` (then aborts it): on every way out of
+/// [`serve`].
+async fn end_servers<M>(
+    health: &tonic_health::server::HealthReporter,
+    hub: &Hub,
+    options: &ServeOptions,
+    mut grpc: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+    metrics_task: Option<tokio::task::JoinHandle<M>>,
+) {
     health.set_not_serving::<LearnerServer<Service>>().await;
     hub.server_stop.send_replace(true);
-    let mut grpc = grpc;
     match tokio::time::timeout(options.shutdown_grace, &mut grpc).await {
         Ok(Ok(Err(e))) => tracing::warn!(error = %e, "gRPC server"),
         Ok(_) => {}
@@ -337,5 +361,125 @@ pub async fn serve(
         task.abort();
         let _ = task.await;
     }
-    result
+}
+
+#[cfg(test)]
+mod tests {
+    use std::io::Read as _;
+    use std::time::Instant;
+
+    use dialnav_common::env::domain::PAPER_DOMAIN_TOML;
+    use tonic::server::NamedService;
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+
+    use super::*;
+
+    /// An engine that overruns the stop grace (blocked in I/O, as on a hung
+    /// disk: its `config.toml` is a FIFO nobody reads) still gets health
+    /// NOT_SERVING and both servers ended, within the graces.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn an_engine_past_the_stop_grace_still_ends_health_and_the_servers() {
+        let dir = std::env::temp_dir().join(format!("dialnav-serve-stuck-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let fifo = dir.join("config.toml");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        assert!(made.unwrap().success(), "mkfifo");
+
+        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let metrics = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let (grpc_addr, metrics_addr) = (grpc.local_addr().unwrap(), metrics.local_addr().unwrap());
+        let opts = RunOptions {
+            run_dir: dir.clone(),
+            resume: false,
+            overwrite: true,
+            domain_toml: PAPER_DOMAIN_TOML.to_owned(),
+            device: tch::Device::Cpu,
+        };
+        let options = ServeOptions {
+            engine_stop_grace: Duration::from_millis(300),
+            shutdown_grace: Duration::from_secs(1),
+            ..ServeOptions::default()
+        };
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(serve(
+            Listeners {
+                grpc,
+                metrics: Some(metrics),
+            },
+            RunConfig::default(),
+            opts,
+            options,
+            async {
+                let _ = stopped.await;
+            },
+        ));
+
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{grpc_addr}"))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let request = HealthCheckRequest {
+            service: <LearnerServer<Service> as NamedService>::NAME.to_owned(),
+        };
+        let mut statuses = HealthClient::new(channel)
+            .watch(request)
+            .await
+            .unwrap()
+            .into_inner();
+        let first = statuses.message().await.unwrap().unwrap();
+        assert_eq!(first.status(), ServingStatus::Serving);
+        let watcher = tokio::spawn(async move {
+            let mut seen = Vec::new();
+            while let Ok(Some(m)) = statuses.message().await {
+                seen.push(m.status());
+                if m.status() == ServingStatus::NotServing {
+                    break;
+                }
+            }
+            seen
+        });
+
+        let asked = Instant::now();
+        stop.send(()).unwrap();
+        let result = tokio::time::timeout(Duration::from_secs(5), task)
+            .await
+            .expect("serve returns within the graces")
+            .unwrap();
+        assert!(
+            matches!(result, Err(LearnerError::EngineStuck { .. })),
+            "{result:?}"
+        );
+        assert!(asked.elapsed() >= Duration::from_millis(300));
+        let seen = tokio::time::timeout(Duration::from_secs(2), watcher)
+            .await
+            .expect("health says NOT_SERVING")
+            .unwrap();
+        assert_eq!(seen, vec![ServingStatus::NotServing]);
+        for addr in [grpc_addr, metrics_addr] {
+            assert!(
+                tokio::net::TcpStream::connect(addr).await.is_err(),
+                "{addr} still accepts connections"
+            );
+        }
+
+        // Unblocked, the detached engine sees the stop and ends on its own.
+        tokio::task::spawn_blocking(move || {
+            let mut text = String::new();
+            std::fs::File::open(&fifo)
+                .unwrap()
+                .read_to_string(&mut text)
+                .unwrap();
+        })
+        .await
+        .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while !dir.join("summary.json").exists() && Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        assert!(dir.join("summary.json").exists(), "the engine ended");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -127,6 +127,7 @@ mod tests {
         let opts = RunOptions {
             run_dir: "unused".into(),
             resume: false,
+            overwrite: false,
             domain_toml: String::new(),
             device: tch::Device::Cpu,
         };
