@@ -533,7 +533,10 @@ mod tests {
             ..Default::default()
         };
         let e = trajectory_from_wire(t, &big).unwrap_err();
-        assert_eq!((e.code, e.reason), (WireCode::OutOfRange, Rejection::Oversized));
+        assert_eq!(
+            (e.code, e.reason),
+            (WireCode::OutOfRange, Rejection::Oversized)
+        );
         assert_eq!(e.field, "Trajectory.num_envs");
     }
 
