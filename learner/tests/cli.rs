@@ -92,25 +92,10 @@ fn a_broken_domain_file_exits_2_naming_file_house_and_field() {
         "view = \"panoramic\"",
         1,
     );
-    let path = temp_file("broken_domain.toml", &text);
-    let o = learner(&[
-        "eval",
-        "--policy",
-        "rd-el",
-        "--episodes",
-        "10",
-        "--domain",
-        path.to_str().unwrap(),
-    ]);
-    assert_eq!(o.status.code(), Some(2));
-    let err = stderr(&o);
+    let err = refused_domain("broken_domain.toml", &text);
     assert!(err.contains("broken_domain.toml"), "{err}");
     assert!(err.contains("house \"maple-01\""), "{err}");
     assert!(err.contains("houses[0].values.livingroom.view"), "{err}");
-    assert!(
-        !err.contains("panicked") && !err.contains("backtrace"),
-        "{err}"
-    );
     assert_eq!(
         err.lines().filter(|l| l.starts_with("error")).count(),
         1,
@@ -140,7 +125,15 @@ fn a_domain_over_the_room_limit_exits_2_without_panicking() {
         edges.join(", "),
         values.join(", ")
     );
-    let path = temp_file("rooms_300.toml", &text);
+    let err = refused_domain("rooms_300.toml", &text);
+    assert!(err.contains("rooms_300.toml"), "{err}");
+    assert!(err.contains("300 rooms, at most 32 are supported"), "{err}");
+}
+
+/// `learner eval --domain` on a domain file `name` holding `text`: it must
+/// exit 2 without a panic; returns its stderr.
+fn refused_domain(name: &str, text: &str) -> String {
+    let path = temp_file(name, text);
     let o = learner(&[
         "eval",
         "--policy",
@@ -152,12 +145,11 @@ fn a_domain_over_the_room_limit_exits_2_without_panicking() {
     ]);
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("rooms_300.toml"), "{err}");
-    assert!(err.contains("300 rooms, at most 32 are supported"), "{err}");
     assert!(
         !err.contains("panicked") && !err.contains("backtrace"),
         "{err}"
     );
+    err
 }
 
 #[test]
