@@ -171,8 +171,11 @@ fn bench_push(
     seconds: f64,
     token_file: Option<PathBuf>,
 ) -> Result<(), ActorError> {
-    if envs == Some(0) || streams == 0 || seconds.is_nan() || seconds <= 0.0 {
-        return Err(usage("--envs, --streams and --seconds must be positive"));
+    // At most a day: a duration must be finite (infinity would panic).
+    if envs == Some(0) || streams == 0 || !(seconds > 0.0 && seconds <= 86_400.0) {
+        return Err(usage(
+            "--envs and --streams must be positive, --seconds in (0, 86400]",
+        ));
     }
     let opts = options(url, envs, token(token_file.as_ref())?);
     let report = runtime()?.block_on(dialnav_actor::connect::bench_push(opts, streams, seconds))?;

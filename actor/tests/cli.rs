@@ -41,3 +41,14 @@ fn bench_prints_one_json_object() {
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(v["env_steps"], 400);
 }
+
+#[test]
+fn bench_push_refuses_a_duration_that_is_not_a_positive_finite_number() {
+    for seconds in ["inf", "NaN", "0", "-1", "1e9"] {
+        let flag = format!("--seconds={seconds}");
+        let (code, _, err) = actor(&["bench-push", "--connect", "http://127.0.0.1:1", &flag]);
+        assert_eq!(code, Some(2), "--seconds {seconds}: {err}");
+        assert!(err.contains("--seconds"), "{err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}

@@ -39,12 +39,10 @@ spec:
           args:
             - |
               common="--listen 0.0.0.0:50051 --metrics-listen 0.0.0.0:9100 --run-dir /runs/serve --token-file /etc/dialnav/token --min-actors 1"
-              if [ -e /runs/serve/last ]; then
+              # --resume reads last/, or last.prev/ where a save stopped
+              # between its renames.
+              if [ -e /runs/serve/last ] || [ -e /runs/serve/last.prev ]; then
                 exec /usr/local/bin/learner serve --resume $common
-              elif [ -e /runs/serve/last.prev ]; then
-                # A save interrupted between its renames: never start over
-                # a run that still has a checkpoint (the learner refuses).
-                exec /usr/local/bin/learner serve --config /etc/dialnav/run.toml $common
               else
                 # Nothing to resume: logs of a run killed before its first
                 # checkpoint are started over.

@@ -39,7 +39,7 @@ use dialnav_proto::MAX_MESSAGE_BYTES;
 use dialnav_proto::auth::{BearerToken, require_bearer};
 use dialnav_proto::pb::{self, learner_server::LearnerServer};
 use dialnav_proto::trajectory::{ChunkSpec, decoded_chunk_bytes};
-use dialnav_proto::weights::run_complete_marker;
+use dialnav_proto::weights::{is_run_complete, run_complete_marker};
 use tokio::sync::{mpsc, watch};
 use tonic::service::interceptor::InterceptedService;
 
@@ -132,6 +132,14 @@ struct Published {
     pieces: Vec<pb::WeightsChunk>,
     /// The pieces say the run is complete (streams end after them).
     complete: bool,
+}
+
+impl Published {
+    /// `pieces`, published once for every stream.
+    fn new(pieces: Vec<pb::WeightsChunk>) -> Arc<Published> {
+        let complete = is_run_complete(&pieces);
+        Arc::new(Published { pieces, complete })
+    }
 }
 
 /// State shared by the service handlers and the engine's transport.
@@ -317,10 +325,8 @@ pub async fn serve(
         && summary.env_steps >= config.train.total_steps
     {
         // Tell actors the run is over; give their streams a moment to drain.
-        hub.weights.send_replace(Some(Arc::new(Published {
-            pieces: run_complete_marker(hub.incarnation),
-            complete: true,
-        })));
+        hub.weights
+            .send_replace(Some(Published::new(run_complete_marker(hub.incarnation))));
         let mut connected = hub.connected.subscribe();
         let _ = tokio::time::timeout(
             options.shutdown_grace.min(Duration::from_secs(2)),

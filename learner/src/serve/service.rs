@@ -118,7 +118,11 @@ impl LearnerRpc for Service {
             max_envs: hub.spec.max_envs,
         };
         let ask = check_join(request.into_inner(), &terms)?;
-        let num_envs = ask.num_envs.unwrap_or(hub.config.ppo.num_envs);
+        // An actor that names no width runs the batch's, within what a
+        // chunk may hold (check_join refused a named width beyond it).
+        let num_envs = ask
+            .num_envs
+            .unwrap_or(hub.config.ppo.num_envs.min(hub.spec.max_envs));
         let (index, version) = {
             let mut intake = hub.intake();
             (intake.join(ask.run_id), intake.current())

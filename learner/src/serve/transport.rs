@@ -30,10 +30,7 @@ impl Transport for GrpcTransport {
     ) -> Result<(), TransportError> {
         let pieces = encode_weights(self.hub.incarnation, version, &weights);
         self.hub.intake().start_batch(version);
-        self.hub.weights.send_replace(Some(Arc::new(Published {
-            pieces,
-            complete: false,
-        })));
+        self.hub.weights.send_replace(Some(Published::new(pieces)));
         Ok(())
     }
 
