@@ -82,6 +82,14 @@ pub enum CheckpointError {
         /// The I/O error.
         source: std::io::Error,
     },
+    /// Adam's saved moments do not fit the model's parameters.
+    #[error("checkpoint {}: {source}", path.display())]
+    Optimizer {
+        /// `optimizer.safetensors`.
+        path: PathBuf,
+        /// Which moment does not fit.
+        source: crate::optim::OptimStateError,
+    },
     /// A file is not what this code wrote.
     #[error("checkpoint {}: {message}", path.display())]
     Invalid {
@@ -265,7 +273,10 @@ pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointE
     let tensors =
         Tensor::read_safetensors(&opt_path).map_err(|e| invalid(&opt_path, e.to_string()))?;
     opt.load_state(&tensors, state.adam_steps)
-        .map_err(|e| invalid(&opt_path, e.to_string()))?;
+        .map_err(|source| CheckpointError::Optimizer {
+            path: opt_path.clone(),
+            source,
+        })?;
     Ok(state)
 }
 

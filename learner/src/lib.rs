@@ -102,7 +102,10 @@ impl LearnerError {
             | LearnerError::Config(_)
             | LearnerError::Device(_)
             | LearnerError::Option { .. } => 2,
-            LearnerError::Checkpoint(checkpoint::CheckpointError::Invalid { .. }) => 2,
+            LearnerError::Checkpoint(
+                checkpoint::CheckpointError::Invalid { .. }
+                | checkpoint::CheckpointError::Optimizer { .. },
+            ) => 2,
             LearnerError::Checkpoint(checkpoint::CheckpointError::Io { source, .. })
                 if source.kind() == std::io::ErrorKind::NotFound =>
             {

@@ -32,13 +32,24 @@ pub enum TokenError {
         source: std::io::Error,
     },
     /// Empty, or not a valid header value.
-    #[error("token file {file}: {message}")]
+    #[error("token file {file}: {problem}")]
     Invalid {
         /// The file.
         file: String,
         /// What is wrong.
-        message: &'static str,
+        problem: TokenProblem,
     },
+}
+
+/// What is wrong with a token's text.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum TokenProblem {
+    /// No characters.
+    #[error("the token is empty")]
+    Empty,
+    /// A space, a control character or a non-ASCII one.
+    #[error("the token must be visible ASCII without spaces")]
+    NotVisibleAscii,
 }
 
 impl BearerToken {
@@ -49,16 +60,16 @@ impl BearerToken {
             file: file.clone(),
             source,
         })?;
-        BearerToken::new(text.trim()).map_err(|message| TokenError::Invalid { file, message })
+        BearerToken::new(text.trim()).map_err(|problem| TokenError::Invalid { file, problem })
     }
 
     /// A token from its text: non-empty visible ASCII.
-    pub fn new(text: &str) -> Result<BearerToken, &'static str> {
+    pub fn new(text: &str) -> Result<BearerToken, TokenProblem> {
         if text.is_empty() {
-            return Err("the token is empty");
+            return Err(TokenProblem::Empty);
         }
         if !text.bytes().all(|b| b.is_ascii_graphic()) {
-            return Err("the token must be visible ASCII without spaces");
+            return Err(TokenProblem::NotVisibleAscii);
         }
         Ok(BearerToken(text.into()))
     }
@@ -167,7 +178,10 @@ mod tests {
 
     #[test]
     fn empty_or_spaced_tokens_are_refused() {
-        assert!(BearerToken::new("").is_err());
-        assert!(BearerToken::new("a b").is_err());
+        assert_eq!(BearerToken::new("").unwrap_err(), TokenProblem::Empty);
+        assert_eq!(
+            BearerToken::new("a b").unwrap_err(),
+            TokenProblem::NotVisibleAscii
+        );
     }
 }

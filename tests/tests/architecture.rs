@@ -137,3 +137,59 @@ fn every_source_file_opens_with_a_module_doc() {
     }
     assert!(missing.is_empty(), "no //! doc: {missing:#?}");
 }
+
+/// Lines of the non-test code (before the first `#[cfg(test)]`) of every
+/// library and binary source, with comments cut, that `matches`:
+/// `path:line` for each.
+fn code_lines_where(matches: impl Fn(&str) -> bool) -> Vec<String> {
+    let mut hits = Vec::new();
+    for krate in ["common", "proto", "actor", "learner"] {
+        for file in rust_files(&root().join(krate).join("src")) {
+            let text = std::fs::read_to_string(&file).expect("readable");
+            let code = text.split("#[cfg(test)]").next().unwrap_or("");
+            for (n, line) in code.lines().enumerate() {
+                let line = line.split("//").next().unwrap_or("");
+                if matches(line) {
+                    let rel = file.strip_prefix(root()).unwrap_or(&file);
+                    hits.push(format!("{}:{}", rel.display(), n + 1));
+                }
+            }
+        }
+    }
+    hits
+}
+
+/// `needle` stands only in the `allowed` files (workspace-relative paths).
+fn only_in(needle: &str, allowed: &[&str]) {
+    let outside: Vec<String> = code_lines_where(|l| l.contains(needle))
+        .into_iter()
+        .filter(|hit| !allowed.iter().any(|a| hit.starts_with(&format!("{a}:"))))
+        .collect();
+    assert!(
+        outside.is_empty(),
+        "`{needle}` outside {allowed:?}: {outside:#?}"
+    );
+}
+
+#[test]
+fn no_function_returns_a_string_as_its_error() {
+    let hits = code_lines_where(|l| {
+        l.contains("Result<") && (l.contains(", String>") || l.contains(", &'static str>"))
+    });
+    assert!(hits.is_empty(), "Result<_, String>: {hits:#?}");
+}
+
+#[test]
+fn only_a_main_chooses_an_exit_code() {
+    for needle in ["ExitCode", "process::exit"] {
+        only_in(needle, &["learner/src/main.rs", "actor/src/main.rs"]);
+    }
+}
+
+#[test]
+fn one_shutdown_signal_and_one_seeded_global_generator() {
+    for needle in ["signal::ctrl_c", "SignalKind::terminate"] {
+        only_in(needle, &["proto/src/shutdown.rs"]);
+    }
+    only_in("manual_seed", &["common/src/agent/policy.rs"]);
+}
