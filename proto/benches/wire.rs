@@ -26,7 +26,10 @@ use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, TrajectoryChu
 use dialnav_common::env::input::{InputKind, RunShape};
 use dialnav_common::env::sim::{EpisodeStats, Sim};
 use dialnav_proto::pb;
-use dialnav_proto::trajectory::{ChunkIds, ChunkSpec, trajectory_from_wire, trajectory_to_wire};
+use dialnav_proto::trajectory::{
+    ChunkIds, ChunkSpec, episodes_to_wire, initial_state_to_wire, trajectory_from_wire,
+    trajectory_to_wire,
+};
 use prost::Message;
 
 /// Version 1's `Trajectory`, field for field (the messages it nests did not
@@ -77,7 +80,6 @@ struct TrajectoryV1 {
 
 /// Version 1's `trajectory_to_wire`.
 fn v1_to_wire(chunk: &TrajectoryChunk, ids: ChunkIds) -> TrajectoryV1 {
-    let [ah, ac, ch, cc] = chunk.initial_state.clone();
     TrajectoryV1 {
         run_id: ids.run_id,
         incarnation: ids.incarnation,
@@ -96,21 +98,8 @@ fn v1_to_wire(chunk: &TrajectoryChunk, ids: ChunkIds) -> TrajectoryV1 {
         truncation_values: chunk.truncation_values.clone(),
         last_values: chunk.last_values.clone(),
         env_steps: chunk.env_steps,
-        initial_state: Some(pb::RecurrentState {
-            actor_h: ah,
-            actor_c: ac,
-            critic_h: ch,
-            critic_c: cc,
-        }),
-        episodes: chunk
-            .episodes
-            .iter()
-            .map(|e| pb::Episode {
-                success: e.success,
-                length: e.length,
-                proximity_rate: e.proximity_rate,
-            })
-            .collect(),
+        initial_state: Some(initial_state_to_wire(chunk)),
+        episodes: episodes_to_wire(chunk),
         collect_seconds: 0.0,
     }
 }

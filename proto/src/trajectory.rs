@@ -41,13 +41,36 @@ pub struct ChunkIds {
     pub incarnation: u64,
 }
 
+/// A chunk's initial recurrent state on the wire.
+pub fn initial_state_to_wire(chunk: &TrajectoryChunk) -> pb::RecurrentState {
+    let [actor_h, actor_c, critic_h, critic_c] = chunk.initial_state.clone();
+    pb::RecurrentState {
+        actor_h,
+        actor_c,
+        critic_h,
+        critic_c,
+    }
+}
+
+/// A chunk's finished episodes on the wire.
+pub fn episodes_to_wire(chunk: &TrajectoryChunk) -> Vec<pb::Episode> {
+    chunk
+        .episodes
+        .iter()
+        .map(|e| pb::Episode {
+            success: e.success,
+            length: e.length,
+            proximity_rate: e.proximity_rate,
+        })
+        .collect()
+}
+
 /// A chunk on the wire.
 pub fn trajectory_to_wire(
     chunk: &TrajectoryChunk,
     ids: ChunkIds,
     collect_seconds: f64,
 ) -> pb::Trajectory {
-    let [ah, ac, ch, cc] = chunk.initial_state.clone();
     pb::Trajectory {
         run_id: ids.run_id,
         incarnation: ids.incarnation,
@@ -66,21 +89,8 @@ pub fn trajectory_to_wire(
         truncation_values: Some(sparse_to_wire(&chunk.truncation_values)),
         last_values: chunk.last_values.clone(),
         env_steps: chunk.env_steps,
-        initial_state: Some(pb::RecurrentState {
-            actor_h: ah,
-            actor_c: ac,
-            critic_h: ch,
-            critic_c: cc,
-        }),
-        episodes: chunk
-            .episodes
-            .iter()
-            .map(|e| pb::Episode {
-                success: e.success,
-                length: e.length,
-                proximity_rate: e.proximity_rate,
-            })
-            .collect(),
+        initial_state: Some(initial_state_to_wire(chunk)),
+        episodes: episodes_to_wire(chunk),
         collect_seconds,
     }
 }
