@@ -49,7 +49,7 @@ impl Default for ActorMetrics {
 impl ActorMetrics {
     /// Every metric, registered in a fresh registry.
     pub fn new() -> ActorMetrics {
-        let r = Registry::new();
+        let r = dialnav_proto::metrics_http::registry_with_process_metrics();
         let rollout = Histogram::with_opts(
             HistogramOpts::new(
                 "dialnav_actor_rollout_duration_seconds",
@@ -114,7 +114,10 @@ mod tests {
         let readme = include_str!("../../README.md");
         for family in m.registry.gather() {
             let name = family.name();
-            assert!(name.starts_with("dialnav_actor_"), "{name}");
+            assert!(
+                name.starts_with("dialnav_actor_") || name.starts_with("process_"),
+                "{name}"
+            );
             assert!(
                 readme.contains(&format!("`{name}`")),
                 "README's metric table lacks {name}"

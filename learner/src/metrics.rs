@@ -102,7 +102,7 @@ impl Default for LearnerMetrics {
 impl LearnerMetrics {
     /// Every metric, registered in a fresh registry.
     pub fn new() -> LearnerMetrics {
-        let r = Registry::new();
+        let r = dialnav_proto::metrics_http::registry_with_process_metrics();
         let seconds = prometheus::exponential_buckets(0.01, 2.0, 14).expect("buckets");
         let rejected = IntCounterVec::new(
             Opts::new(
@@ -325,7 +325,10 @@ mod tests {
         let readme = include_str!("../../README.md");
         for family in m.registry.gather() {
             let name = family.name();
-            assert!(name.starts_with("dialnav_learner_"), "{name}");
+            assert!(
+                name.starts_with("dialnav_learner_") || name.starts_with("process_"),
+                "{name}"
+            );
             if family.get_field_type() == prometheus::proto::MetricType::COUNTER {
                 assert!(name.ends_with("_total"), "counter {name} lacks _total");
             }

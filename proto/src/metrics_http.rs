@@ -1,5 +1,8 @@
 //! The Prometheus endpoint: `GET /metrics` in the text exposition format
-//! for one registry (both binaries serve it on `--metrics-listen`).
+//! for one registry (both binaries serve it on `--metrics-listen`), and the
+//! registry both binaries start from: it carries the process's own
+//! `process_*` metrics (CPU seconds, resident memory, open file descriptors,
+//! threads), as the prometheus crate collects them on Linux.
 
 use std::future::Future;
 use std::sync::Arc;
@@ -10,6 +13,18 @@ use axum::http::{StatusCode, header};
 use axum::response::IntoResponse;
 use axum::routing::get;
 use prometheus::{Encoder, Registry, TextEncoder};
+
+/// A fresh registry holding this process's `process_*` metrics (Linux; on
+/// other systems the registry starts empty).
+pub fn registry_with_process_metrics() -> Registry {
+    let r = Registry::new();
+    #[cfg(target_os = "linux")]
+    r.register(Box::new(
+        prometheus::process_collector::ProcessCollector::for_self(),
+    ))
+    .expect("a fresh registry takes the process collector");
+    r
+}
 
 /// Runs just before each scrape (to refresh gauges such as "seconds since").
 pub type BeforeScrape = Arc<dyn Fn() + Send + Sync>;
@@ -52,4 +67,26 @@ pub async fn serve_metrics(
     axum::serve(listener, app)
         .with_graceful_shutdown(shutdown)
         .await
+}
+
+#[cfg(all(test, target_os = "linux"))]
+mod process_tests {
+    use super::*;
+
+    #[test]
+    fn the_registry_reports_the_process() {
+        let names: Vec<String> = registry_with_process_metrics()
+            .gather()
+            .iter()
+            .map(|f| f.name().to_owned())
+            .collect();
+        for want in [
+            "process_cpu_seconds_total",
+            "process_resident_memory_bytes",
+            "process_open_fds",
+            "process_threads",
+        ] {
+            assert!(names.iter().any(|n| n == want), "{want} missing: {names:?}");
+        }
+    }
 }
