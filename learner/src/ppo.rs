@@ -219,6 +219,75 @@ pub fn compute_gae(
     (advantages, returns)
 }
 
+/// V-trace (Espeholt et al. 2018, IMPALA) over a rollout stored as
+/// [`compute_gae`]'s, for chunks collected by an older policy: `log_rhos[t,
+/// b]` is log π(a_t | x_t) − log μ(a_t | x_t), the current policy against
+/// the behaviour policy. With ρ_t = min(ρ̄, e^{log ρ_t}) and
+/// c_t = λ min(c̄, e^{log ρ_t}):
+///
+/// - `δ_t = ρ_t (r_t + γ V_next − V_t)`,
+/// - `v_t = V_t + δ_t + γ c_t (v_{t+1} − V_{t+1})` within an episode (the
+///   value targets), bootstrapped like GAE at episode ends and after the
+///   rollout,
+/// - `A_t = ρ_t (r_t + γ v_{t+1} − V_t)` (the policy-gradient advantages).
+///
+/// Returns `(advantages, value_targets)`. On-policy (`log_rhos` 0 and
+/// ρ̄ = c̄ = 1) the value targets are GAE's returns for the same λ. Not yet
+/// used by the update (async mode's correction is measured before it is
+/// chosen).
+#[allow(clippy::too_many_arguments)]
+pub fn compute_vtrace(
+    rewards: &[f32],
+    values: &[f32],
+    episode_ends: &[bool],
+    truncation_values: &[f32],
+    last_values: &[f32],
+    log_rhos: &[f32],
+    gamma: f32,
+    lambda: f32,
+    rho_bar: f32,
+    c_bar: f32,
+) -> (Vec<f32>, Vec<f32>) {
+    let b = last_values.len();
+    let n = rewards.len();
+    assert!(
+        b > 0 && n.is_multiple_of(b),
+        "rollout of {n} steps is not [T, {b}]"
+    );
+    assert!(
+        values.len() == n
+            && episode_ends.len() == n
+            && truncation_values.len() == n
+            && log_rhos.len() == n
+    );
+    let t_len = n / b;
+    let mut advantages = vec![0.0f32; n];
+    let mut targets = vec![0.0f32; n];
+    for (env, &last_value) in last_values.iter().enumerate() {
+        // v_{t+1} − V_{t+1} and v_{t+1} of the step after t.
+        let (mut next_correction, mut next_target) = (0.0f32, last_value);
+        for t in (0..t_len).rev() {
+            let i = t * b + env;
+            let (next_value, next_target_here, carry) = if episode_ends[i] {
+                (truncation_values[i], truncation_values[i], 0.0)
+            } else if t + 1 < t_len {
+                (values[i + b], next_target, next_correction)
+            } else {
+                (last_value, last_value, 0.0)
+            };
+            let ratio = log_rhos[i].exp();
+            let rho = ratio.min(rho_bar);
+            let c = lambda * ratio.min(c_bar);
+            let delta = rho * (rewards[i] + gamma * next_value - values[i]);
+            next_correction = delta + gamma * c * carry;
+            targets[i] = values[i] + next_correction;
+            advantages[i] = rho * (rewards[i] + gamma * next_target_here - values[i]);
+            next_target = targets[i];
+        }
+    }
+    (advantages, targets)
+}
+
 /// The mean of `x` over the positions where `mask` is 1.
 pub fn masked_mean(x: &Tensor, mask: &Tensor) -> Tensor {
     (x * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
@@ -327,6 +396,13 @@ mod tests {
         (a - b).abs() < 1e-5
     }
 
+    fn assert_close(got: &[f32], want: &[f32]) {
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(want) {
+            assert!(close(f64::from(*g), f64::from(*w)), "{got:?} vs {want:?}");
+        }
+    }
+
     #[test]
     fn paper_defaults_validate() {
         let c = PpoConfig::default();
@@ -391,6 +467,75 @@ mod tests {
             0.5,
         );
         assert_eq!(adv, vec![1.0 + 0.25 * 3.0, 3.0, 2.0]);
+    }
+
+    /// T = 2, one env, γ = 0.5, r = [1, 2], V = [0.5, 1], V after = 2, λ = 1.
+    /// On-policy: v_1 = 1 + (2 + 0.5·2 − 1) = 3, and v_0 = 0.5 plus
+    /// (1 + 0.5·1 − 0.5) plus 0.5·(3 − 1), which is 2.5 (= 1 + 0.5·2 +
+    /// 0.25·2); A_0 = 1 + 0.5·3 − 0.5 = 2,
+    /// A_1 = 2 + 0.5·2 − 1 = 2. Off-policy, ρ = [2 → 1, 0.5]: δ_1 = 0.5·2 = 1,
+    /// v_1 = 2; δ_0 = 1, v_0 = 0.5 + 1 + 0.5·1·(2 − 1) = 2; A_0 = 1 + 0.5·2 −
+    /// 0.5 = 1.5, A_1 = 0.5·(2 + 1 − 1) = 1.
+    #[test]
+    fn vtrace_by_hand_one_env() {
+        let run = |log_rhos: &[f32]| {
+            compute_vtrace(
+                &[1.0, 2.0],
+                &[0.5, 1.0],
+                &[false, false],
+                &[0.0, 0.0],
+                &[2.0],
+                log_rhos,
+                0.5,
+                1.0,
+                1.0,
+                1.0,
+            )
+        };
+        let (adv, targets) = run(&[0.0, 0.0]);
+        assert_close(&targets, &[2.5, 3.0]);
+        assert_close(&adv, &[2.0, 2.0]);
+        let (adv, targets) = run(&[2f32.ln(), 0.5f32.ln()]);
+        assert_close(&targets, &[2.0, 2.0]);
+        assert_close(&adv, &[1.5, 1.0]);
+    }
+
+    #[test]
+    fn vtrace_on_policy_targets_are_gae_returns() {
+        // T = 4, B = 2, a termination in env 0 at t = 1, a truncation in env 1
+        // at t = 2.
+        let rewards = [0.1, -0.2, 1.0, 0.3, -0.5, 0.7, 0.2, 0.4];
+        let values = [0.3, 0.1, -0.4, 0.6, 0.2, 0.5, 0.9, -0.1];
+        let mut ends = [false; 8];
+        ends[2] = true; // t = 1, env 0
+        ends[5] = true; // t = 2, env 1
+        let mut truncation_values = [0.0; 8];
+        truncation_values[5] = 0.8;
+        let last = [0.25, -0.35];
+        for lambda in [1.0, 0.95, 0.5] {
+            let (_, returns) = compute_gae(
+                &rewards,
+                &values,
+                &ends,
+                &truncation_values,
+                &last,
+                0.9,
+                lambda,
+            );
+            let (_, targets) = compute_vtrace(
+                &rewards,
+                &values,
+                &ends,
+                &truncation_values,
+                &last,
+                &[0.0; 8],
+                0.9,
+                lambda,
+                1.0,
+                1.0,
+            );
+            assert_close(&targets, &returns);
+        }
     }
 
     #[test]
