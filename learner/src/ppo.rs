@@ -169,6 +169,17 @@ impl PpoConfig {
     }
 }
 
+/// T of a `[T, B]` rollout of `n` steps whose other arrays have `lens`;
+/// panics (a caller's bug) when the shapes disagree.
+fn rollout_steps(b: usize, n: usize, lens: &[usize]) -> usize {
+    assert!(
+        b > 0 && n.is_multiple_of(b),
+        "rollout of {n} steps is not [T, {b}]"
+    );
+    assert!(lens.iter().all(|&l| l == n), "arrays of {lens:?}, not {n}");
+    n / b
+}
+
 /// Generalised advantage estimation over a rollout stored time-major,
 /// `[T, B]` row-major (index `t * B + b`).
 ///
@@ -190,14 +201,12 @@ pub fn compute_gae(
     gamma: f32,
     lambda: f32,
 ) -> (Vec<f32>, Vec<f32>) {
-    let b = last_values.len();
-    let n = rewards.len();
-    assert!(
-        b > 0 && n.is_multiple_of(b),
-        "rollout of {n} steps is not [T, {b}]"
+    let (b, n) = (last_values.len(), rewards.len());
+    let t_len = rollout_steps(
+        b,
+        n,
+        &[values.len(), episode_ends.len(), truncation_values.len()],
     );
-    assert!(values.len() == n && episode_ends.len() == n && truncation_values.len() == n);
-    let t_len = n / b;
     let mut advantages = vec![0.0f32; n];
     for (env, &last_value) in last_values.iter().enumerate() {
         let mut next_advantage = 0.0f32;
@@ -248,19 +257,17 @@ pub fn compute_vtrace(
     rho_bar: f32,
     c_bar: f32,
 ) -> (Vec<f32>, Vec<f32>) {
-    let b = last_values.len();
-    let n = rewards.len();
-    assert!(
-        b > 0 && n.is_multiple_of(b),
-        "rollout of {n} steps is not [T, {b}]"
+    let (b, n) = (last_values.len(), rewards.len());
+    let t_len = rollout_steps(
+        b,
+        n,
+        &[
+            values.len(),
+            episode_ends.len(),
+            truncation_values.len(),
+            log_rhos.len(),
+        ],
     );
-    assert!(
-        values.len() == n
-            && episode_ends.len() == n
-            && truncation_values.len() == n
-            && log_rhos.len() == n
-    );
-    let t_len = n / b;
     let mut advantages = vec![0.0f32; n];
     let mut targets = vec![0.0f32; n];
     for (env, &last_value) in last_values.iter().enumerate() {

@@ -24,11 +24,11 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use dialnav_common::agent::policy::{ActorCritic, PolicyConfig};
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, TrajectoryChunk};
 use dialnav_common::env::input::{InputKind, RunShape};
-use dialnav_common::env::sim::{EpisodeStats, Sim};
+use dialnav_common::env::sim::Sim;
 use dialnav_proto::pb;
 use dialnav_proto::trajectory::{
-    ChunkIds, ChunkSpec, episodes_to_wire, initial_state_to_wire, trajectory_from_wire,
-    trajectory_to_wire,
+    ChunkIds, ChunkSpec, episodes_from_wire, episodes_to_wire, initial_state_to_wire,
+    trajectory_from_wire, trajectory_to_wire,
 };
 use prost::Message;
 
@@ -170,15 +170,7 @@ fn v1_from_wire(t: TrajectoryV1, spec: &ChunkSpec) -> TrajectoryChunk {
         last_values: t.last_values,
         env_steps: t.env_steps,
         initial_state: [state.actor_h, state.actor_c, state.critic_h, state.critic_c],
-        episodes: t
-            .episodes
-            .into_iter()
-            .map(|e| EpisodeStats {
-                success: e.success,
-                length: e.length,
-                proximity_rate: e.proximity_rate,
-            })
-            .collect(),
+        episodes: episodes_from_wire(t.episodes),
     }
 }
 

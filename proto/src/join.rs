@@ -156,12 +156,7 @@ impl JoinError {
 
 impl From<JoinError> for tonic::Status {
     fn from(e: JoinError) -> tonic::Status {
-        let message = e.to_string();
-        match e.code() {
-            WireCode::InvalidArgument => tonic::Status::invalid_argument(message),
-            WireCode::OutOfRange => tonic::Status::out_of_range(message),
-            WireCode::FailedPrecondition => tonic::Status::failed_precondition(message),
-        }
+        e.code().status(e.to_string())
     }
 }
 

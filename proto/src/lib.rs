@@ -128,13 +128,19 @@ impl WireError {
     }
 }
 
-impl From<WireError> for tonic::Status {
-    fn from(e: WireError) -> tonic::Status {
-        let message = e.to_string();
-        match e.code {
+impl WireCode {
+    /// A gRPC status of this code carrying `message`.
+    pub fn status(self, message: String) -> tonic::Status {
+        match self {
             WireCode::InvalidArgument => tonic::Status::invalid_argument(message),
             WireCode::OutOfRange => tonic::Status::out_of_range(message),
             WireCode::FailedPrecondition => tonic::Status::failed_precondition(message),
         }
+    }
+}
+
+impl From<WireError> for tonic::Status {
+    fn from(e: WireError) -> tonic::Status {
+        e.code.status(e.to_string())
     }
 }

@@ -65,6 +65,18 @@ pub fn episodes_to_wire(chunk: &TrajectoryChunk) -> Vec<pb::Episode> {
         .collect()
 }
 
+/// Finished episodes from the wire (their ranges are checked with the chunk).
+pub fn episodes_from_wire(episodes: Vec<pb::Episode>) -> Vec<EpisodeStats> {
+    episodes
+        .into_iter()
+        .map(|e| EpisodeStats {
+            success: e.success,
+            length: e.length,
+            proximity_rate: e.proximity_rate,
+        })
+        .collect()
+}
+
 /// A chunk on the wire.
 pub fn trajectory_to_wire(
     chunk: &TrajectoryChunk,
@@ -459,15 +471,7 @@ pub fn trajectory_from_wire(
         last_values: t.last_values,
         env_steps: t.env_steps,
         initial_state: [state.actor_h, state.actor_c, state.critic_h, state.critic_c],
-        episodes: t
-            .episodes
-            .into_iter()
-            .map(|e| EpisodeStats {
-                success: e.success,
-                length: e.length,
-                proximity_rate: e.proximity_rate,
-            })
-            .collect(),
+        episodes: episodes_from_wire(t.episodes),
     };
     Ok((ids, chunk))
 }
