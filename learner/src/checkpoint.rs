@@ -22,8 +22,16 @@ use tch::{Device, Tensor};
 use crate::config::RunConfig;
 use crate::optim::Adam;
 
-/// The format this code writes and reads.
-pub const FORMAT: u32 = 1;
+/// The format this code writes and reads. Format 2: each rollout
+/// environment samples from its own env slot's stream (format 1 had one
+/// generator per worker, so its episodes cannot continue exactly).
+pub const FORMAT: u32 = 2;
+
+/// Just the format of a `state.json`, read before the rest.
+#[derive(Deserialize)]
+struct FormatOnly {
+    format: u32,
+}
 
 /// The best evaluation so far.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -254,15 +262,17 @@ pub fn read_state(dir: &Path) -> Result<RunState, CheckpointError> {
     let dir = &resolve(dir);
     let state_path = dir.join("state.json");
     let text = fs::read(&state_path).map_err(io(&state_path))?;
-    let state: RunState =
+    let FormatOnly { format } =
         serde_json::from_slice(&text).map_err(|e| invalid(&state_path, e.to_string()))?;
-    if state.format != FORMAT {
+    if format != FORMAT {
         return Err(invalid(
             &state_path,
-            format!("format {} (this build reads {FORMAT})", state.format),
+            format!(
+                "format {format} (this build reads {FORMAT}; a run of another format cannot resume)"
+            ),
         ));
     }
-    Ok(state)
+    serde_json::from_slice(&text).map_err(|e| invalid(&state_path, e.to_string()))
 }
 
 /// Loads Adam's moments (onto their parameters' device) and the run state.
@@ -403,6 +413,31 @@ mod tests {
         let e = load_model(&dir, other.model_mut()).unwrap_err();
         assert!(matches!(e, CheckpointError::Invalid { .. }), "{e}");
         assert!(e.to_string().contains("has shape"), "{e}");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    /// A `state.json` of format 1 (one sampling generator per worker) is
+    /// refused by its format, not by a field serde misses.
+    #[test]
+    fn a_state_of_another_format_is_refused_by_its_format() {
+        let dir = std::env::temp_dir().join(format!("dialnav-ckpt-format-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let mut old = serde_json::to_value(state()).unwrap();
+        old["format"] = 1.into();
+        old["worker"] = serde_json::json!({"rng": [1, 2, 3, 4]});
+        fs::write(dir.join("state.json"), old.to_string()).unwrap();
+        let e = read_state(&dir).unwrap_err();
+        assert!(matches!(e, CheckpointError::Invalid { .. }), "{e}");
+        assert!(
+            e.to_string().contains("format 1 (this build reads 2"),
+            "{e}"
+        );
+        fs::write(
+            dir.join("state.json"),
+            serde_json::to_vec(&state()).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(read_state(&dir).unwrap(), state());
         let _ = fs::remove_dir_all(&dir);
     }
 }

@@ -20,7 +20,7 @@ use tch::{Device, Kind, Tensor};
 use crate::agent::policy::{ActorCritic, FlatWeights, PolicyConfig, RecurrentState, WeightsError};
 use crate::env::batch::{EnvBatch, SnapshotMismatch};
 use crate::env::input::{InputKind, RunShape};
-use crate::env::seeds::mix64;
+use crate::env::seeds::{SlotGroup, slot_sampling_seed};
 use crate::env::sim::{EpisodeStats, Sim};
 
 /// Why a rollout worker refused weights or a snapshot.
@@ -235,7 +235,7 @@ pub struct WorkerSnapshot {
     batch: crate::env::batch::BatchSnapshot,
     state: [Vec<f32>; 4],
     starts: Vec<bool>,
-    rng: Xoshiro256PlusPlus,
+    rngs: Vec<Xoshiro256PlusPlus>,
     n_steps: usize,
 }
 
@@ -248,13 +248,15 @@ pub struct RolloutWorker {
     state: RecurrentState,
     /// `[B]` the current observation starts an episode.
     starts: Vec<bool>,
-    rng: Xoshiro256PlusPlus,
+    /// `[B]` each environment's action sampling (its slot's stream).
+    rngs: Vec<Xoshiro256PlusPlus>,
     n_steps: usize,
 }
 
 impl RolloutWorker {
-    /// `num_envs` environments of `sim` seeded by `seed`, a model of
-    /// `config` (weights arrive with [`RolloutWorker::set_weights`]).
+    /// `num_envs` environments of `sim` seeded by `seed` (env slots
+    /// `0 .. num_envs` in generation 0), a model of `config` (weights arrive
+    /// with [`RolloutWorker::set_weights`]).
     pub fn new(
         sim: Arc<Sim>,
         kind: InputKind,
@@ -263,7 +265,29 @@ impl RolloutWorker {
         n_steps: usize,
         seed: u64,
     ) -> RolloutWorker {
-        let batch = EnvBatch::new(sim, kind, num_envs, seed);
+        RolloutWorker::for_slots(
+            sim,
+            kind,
+            config,
+            SlotGroup::first_run(num_envs),
+            n_steps,
+            seed,
+        )
+    }
+
+    /// The env slots of `group` in a run seeded `run_seed`: each
+    /// environment plays its slot's episodes and samples from its slot's
+    /// stream, so the chunk does not depend on who collects it.
+    pub fn for_slots(
+        sim: Arc<Sim>,
+        kind: InputKind,
+        config: &PolicyConfig,
+        group: SlotGroup,
+        n_steps: usize,
+        run_seed: u64,
+    ) -> RolloutWorker {
+        let batch = EnvBatch::for_slots(sim, kind, run_seed, group);
+        let num_envs = group.count;
         let model = ActorCritic::new(
             config,
             batch.layout().dim,
@@ -277,7 +301,16 @@ impl RolloutWorker {
             model,
             version: PolicyVersion(0),
             starts: vec![true; num_envs],
-            rng: Xoshiro256PlusPlus::seed_from_u64(mix64(seed ^ 0x726f_6c6c)),
+            rngs: group
+                .slots()
+                .map(|s| {
+                    Xoshiro256PlusPlus::seed_from_u64(slot_sampling_seed(
+                        run_seed,
+                        s,
+                        group.generation,
+                    ))
+                })
+                .collect(),
             n_steps,
         }
     }
@@ -299,7 +332,7 @@ impl RolloutWorker {
             batch: self.batch.snapshot(),
             state: self.state.to_vecs(),
             starts: self.starts.clone(),
-            rng: self.rng.clone(),
+            rngs: self.rngs.clone(),
             n_steps: self.n_steps,
         }
     }
@@ -325,6 +358,7 @@ impl RolloutWorker {
             .iter()
             .any(|v| v.len() as i64 != b as i64 * hidden)
             || snapshot.starts.len() != b
+            || snapshot.rngs.len() != b
         {
             return Err(RolloutError::StateSnapshot);
         }
@@ -334,9 +368,14 @@ impl RolloutWorker {
             model,
             version: PolicyVersion(0),
             starts: snapshot.starts,
-            rng: snapshot.rng,
+            rngs: snapshot.rngs,
             n_steps: snapshot.n_steps,
         })
+    }
+
+    /// The env slots the worker plays.
+    pub fn group(&self) -> SlotGroup {
+        self.batch.group()
     }
 
     /// Runs `n_steps` batch steps and returns them as a chunk.
@@ -356,12 +395,12 @@ impl RolloutWorker {
             let values: Vec<f32> = Vec::try_from(values).expect("f32 values");
             let a_len = log_p.len() / b;
             let mut probs = vec![0.0f32; a_len];
-            for (i, action) in actions.iter_mut().enumerate() {
+            for (i, (action, rng)) in actions.iter_mut().zip(&mut self.rngs).enumerate() {
                 let row = &log_p[i * a_len..(i + 1) * a_len];
                 for (p, lp) in probs.iter_mut().zip(row) {
                     *p = lp.exp();
                 }
-                let a = sample_categorical(&probs, self.rng.random::<f32>());
+                let a = sample_categorical(&probs, rng.random::<f32>());
                 *action = a as u32;
                 chunk.log_probs.push(row[a]);
             }
@@ -484,6 +523,48 @@ mod tests {
         }
         assert_eq!(c.episodes.len(), a.episodes.len() + b.episodes.len());
         assert_eq!(TrajectoryChunk::concat_envs(vec![a.clone()]), a);
+    }
+
+    /// A slot simulates the same episodes whichever batch holds it, and
+    /// the same chunk whichever worker collects its group; another
+    /// generation is another stream.
+    #[test]
+    fn a_slot_group_plays_its_own_streams_whoever_collects_it() {
+        let sim = Arc::new(Sim::paper());
+        let group = |first, count, generation| SlotGroup {
+            first,
+            count,
+            generation,
+        };
+        let mut all = EnvBatch::new(sim.clone(), InputKind::Joint, 8, 5);
+        let mut part = EnvBatch::for_slots(sim.clone(), InputKind::Joint, 5, group(4, 4, 0));
+        let dim = all.layout().dim;
+        for t in 0..120u32 {
+            let actions: Vec<u32> = (0..8).map(|i| (t * 7 + i * 3) % 20).collect();
+            all.step(&actions).unwrap();
+            part.step(&actions[4..]).unwrap();
+            assert_eq!(all.obs()[4 * dim..], part.obs()[..], "step {t}");
+            assert_eq!(all.rewards()[4..], part.rewards()[..], "step {t}");
+            assert_eq!(all.terminated()[4..], part.terminated()[..]);
+        }
+        let config = PolicyConfig {
+            lstm_hidden: 8,
+            mlp_hidden: 8,
+            ..PolicyConfig::default()
+        };
+        let weights = ActorCritic::new_seeded(&config, 79, 20, Device::Cpu, 3).to_flat();
+        let chunk = |g: SlotGroup| {
+            let mut w = RolloutWorker::for_slots(sim.clone(), InputKind::Joint, &config, g, 30, 5);
+            assert_eq!(w.group(), g);
+            w.set_weights(PolicyVersion(1), &weights).unwrap();
+            (w.collect(), w.collect())
+        };
+        assert_eq!(chunk(group(4, 4, 0)), chunk(group(4, 4, 0)));
+        let (a, _) = chunk(group(4, 4, 0));
+        let (b, _) = chunk(group(4, 4, 1));
+        assert_ne!(a.obs, b.obs, "generation 1 plays other episodes");
+        let (c, _) = chunk(group(0, 4, 0));
+        assert_ne!(a.actions, c.actions, "other slots, other streams");
     }
 
     #[test]

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use crate::env::act::Action;
 use crate::env::dialog::DialogMacro;
 use crate::env::input::{InputKind, InputLayout};
-use crate::env::seeds::train_episode_seed;
+use crate::env::seeds::{SlotGroup, slot_episode_seed};
 use crate::env::sim::{EnvState, EpisodeStats, Observation, Sim};
 use crate::env::tracker::Tracker;
 
@@ -51,6 +51,7 @@ pub struct SnapshotMismatch {
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BatchSnapshot {
     run_seed: u64,
+    group: SlotGroup,
     kind: InputKind,
     states: Vec<EnvState>,
     trackers: Vec<Tracker>,
@@ -66,6 +67,8 @@ pub struct EnvBatch {
     sim: Arc<Sim>,
     layout: InputLayout,
     run_seed: u64,
+    /// The env slots the batch plays (environment i is slot `group.first + i`).
+    group: SlotGroup,
     /// `[B]` hidden states.
     states: Vec<EnvState>,
     /// `[B]` trackers.
@@ -94,13 +97,22 @@ pub struct EnvBatch {
 
 impl EnvBatch {
     /// `num_envs` environments; environment i plays the training episodes
-    /// `train_episode_seed(run_seed, i, k)` for k = 0, 1, ….
+    /// `train_episode_seed(run_seed, i, k)` for k = 0, 1, … (slots
+    /// `0 .. num_envs` in generation 0).
     pub fn new(sim: Arc<Sim>, kind: InputKind, num_envs: usize, run_seed: u64) -> EnvBatch {
+        EnvBatch::for_slots(sim, kind, run_seed, SlotGroup::first_run(num_envs))
+    }
+
+    /// The env slots of `group`: environment i plays slot `group.first + i`'s
+    /// episodes, `slot_episode_seed(run_seed, slot, group.generation, k)`.
+    pub fn for_slots(sim: Arc<Sim>, kind: InputKind, run_seed: u64, group: SlotGroup) -> EnvBatch {
         let layout = InputLayout::new(kind, sim.actions(), sim.config().max_steps);
         let e = sim.domain().num_entities();
         let dim = layout.dim;
-        let states: Vec<EnvState> = (0..num_envs as u64)
-            .map(|i| sim.new_state(train_episode_seed(run_seed, i, 0)))
+        let num_envs = group.count;
+        let states: Vec<EnvState> = group
+            .slots()
+            .map(|s| sim.new_state(slot_episode_seed(run_seed, s, group.generation, 0)))
             .collect();
         let mut batch = EnvBatch {
             last_obs: vec![
@@ -126,6 +138,7 @@ impl EnvBatch {
             sim,
             layout,
             run_seed,
+            group,
         };
         for i in 0..num_envs {
             batch.start_episode(i);
@@ -134,7 +147,12 @@ impl EnvBatch {
     }
 
     fn start_episode(&mut self, i: usize) {
-        let seed = train_episode_seed(self.run_seed, i as u64, self.episodes_started[i]);
+        let seed = slot_episode_seed(
+            self.run_seed,
+            self.group.first + i,
+            self.group.generation,
+            self.episodes_started[i],
+        );
         self.episodes_started[i] += 1;
         let obs = self.sim.reset(&mut self.states[i], seed);
         self.trackers[i].reset();
@@ -267,6 +285,7 @@ impl EnvBatch {
     pub fn snapshot(&self) -> BatchSnapshot {
         BatchSnapshot {
             run_seed: self.run_seed,
+            group: self.group,
             kind: self.layout.kind,
             states: self.states.clone(),
             trackers: self.trackers.clone(),
@@ -283,7 +302,8 @@ impl EnvBatch {
         let layout = InputLayout::new(snapshot.kind, sim.actions(), sim.config().max_steps);
         let b = snapshot.states.len();
         let e = sim.domain().num_entities();
-        if snapshot.obs.len() != b * layout.dim
+        if snapshot.group.count != b
+            || snapshot.obs.len() != b * layout.dim
             || snapshot.trackers.len() != b
             || snapshot.trackers.iter().any(|t| t.states().len() != e)
             || [
@@ -310,7 +330,18 @@ impl EnvBatch {
             sim,
             layout,
             run_seed: snapshot.run_seed,
+            group: snapshot.group,
         })
+    }
+
+    /// The env slots the batch plays.
+    pub fn group(&self) -> SlotGroup {
+        self.group
+    }
+
+    /// The run seed the slots' streams derive from.
+    pub fn run_seed(&self) -> u64 {
+        self.run_seed
     }
 
     /// B.
