@@ -2,19 +2,25 @@
 //! learner's `Join`; it follows the weights stream, swaps weights only
 //! between chunks (a version is applied once all its pieces arrived and the
 //! checksum holds), collects chunks with batched inference (no autograd) and
-//! pushes them. Any failure ends the session: the actor joins again with a
+//! pushes them. In sync mode it runs one rollout worker per slot group it
+//! holds (its assignment arrives at the join and on the weights stream),
+//! collects one chunk per group and version, then waits for the next
+//! version; holding no group, it waits idle. In async mode it runs one
+//! worker and pushes chunk after chunk with the newest weights. Any failure ends the session: the actor joins again with a
 //! new run id after an exponential backoff with jitter, so a restarted
 //! learner (new incarnation) is met with fresh weights before more chunks.
 //! A refused handshake or token ends the actor with an error instead.
 
+use std::collections::BTreeMap;
 use std::future::Future;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use dialnav_common::agent::policy::FlatWeights;
-use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, StalenessPolicy};
+use dialnav_common::agent::rollout::{HeldGroup, PolicyVersion, RolloutWorker, TrajectoryChunk};
 use dialnav_common::env::domain::Domain;
 use dialnav_common::env::input::RunShape;
+use dialnav_common::env::seeds::SlotGroup;
 use dialnav_common::env::sim::Sim;
 use dialnav_proto::MAX_MESSAGE_BYTES;
 use dialnav_proto::auth::{AttachBearer, BearerToken, attach_bearer};
@@ -71,12 +77,21 @@ fn retry(what: &str) -> impl FnOnce(Status) -> Failure + '_ {
     }
 }
 
-/// The newest complete weights the stream delivered, or how it ended.
+/// What the weights stream delivered so far: the newest complete weights,
+/// the newest slot assignment (sync mode), or how it ended.
+#[derive(Debug, Clone, Default)]
+struct Feed {
+    weights: Option<(PolicyVersion, Arc<FlatWeights>)>,
+    held: Option<Vec<HeldGroup>>,
+    end: Option<StreamEnd>,
+}
+
+/// How the weights stream ended.
 #[derive(Debug, Clone)]
-enum Latest {
-    Nothing,
-    Weights(PolicyVersion, Arc<FlatWeights>),
+enum StreamEnd {
+    /// The learner's run is complete.
     Complete,
+    /// Anything else: join again.
     Ended(String),
 }
 
@@ -157,7 +172,7 @@ pub async fn run(
 async fn open_weights(
     client: &mut Client,
     run_id: u64,
-) -> Result<tonic::Streaming<pb::WeightsChunk>, Status> {
+) -> Result<tonic::Streaming<pb::WeightsUpdate>, Status> {
     let call = client.weights(Request::new(weights_request(run_id)));
     match tokio::time::timeout(JOIN_DEADLINE, call).await {
         Ok(response) => Ok(response?.into_inner()),
@@ -168,46 +183,51 @@ async fn open_weights(
     }
 }
 
-/// Follows the weights stream, publishing each complete version.
+/// Follows the weights stream, publishing each complete version and each
+/// assignment in the order they came.
 async fn follow_weights(
-    mut stream: tonic::Streaming<pb::WeightsChunk>,
+    mut stream: tonic::Streaming<pb::WeightsUpdate>,
     incarnation: u64,
-    tx: watch::Sender<Latest>,
+    env_slots: Option<usize>,
+    tx: watch::Sender<Feed>,
 ) {
-    let mut asm = WeightsAssembler::new(incarnation);
+    let mut asm = WeightsAssembler::new(incarnation, env_slots);
     let end = loop {
-        let piece = match stream.message().await {
-            Ok(Some(p)) => p,
-            Ok(None) => break Latest::Ended("the learner ended the weights stream".into()),
+        let update = match stream.message().await {
+            Ok(Some(u)) => u,
+            Ok(None) => break StreamEnd::Ended("the learner ended the weights stream".into()),
             Err(s) => {
-                break Latest::Ended(format!("weights stream: {:?}: {}", s.code(), s.message()));
+                break StreamEnd::Ended(format!("weights stream: {:?}: {}", s.code(), s.message()));
             }
         };
-        match asm.push(piece) {
+        match asm.push_update(update) {
             Ok(WeightsEvent::Version(version, weights)) => {
-                tx.send_replace(Latest::Weights(version, Arc::new(weights)));
+                tx.send_modify(|f| f.weights = Some((version, Arc::new(weights))));
+            }
+            Ok(WeightsEvent::Assignment(held)) => {
+                tx.send_modify(|f| f.held = Some(held));
             }
             Ok(WeightsEvent::Pending) => {}
-            Ok(WeightsEvent::RunComplete) => break Latest::Complete,
+            Ok(WeightsEvent::RunComplete) => break StreamEnd::Complete,
             Ok(WeightsEvent::Restarted) => {
-                break Latest::Ended("the learner restarted (new incarnation)".into());
+                break StreamEnd::Ended("the learner restarted (new incarnation)".into());
             }
-            Err(e) => break Latest::Ended(format!("weights stream: {e}")),
+            Err(e) => break StreamEnd::Ended(format!("weights stream: {e}")),
         }
     };
-    tx.send_replace(end);
+    tx.send_modify(|f| f.end = Some(end));
 }
 
-/// A joined session: the client, the run id, the learner's grant and a
-/// worker built from it.
+/// A joined session: the client, the run id, the learner's grant and the
+/// simulator built from it.
 struct Joined {
     client: Client,
     run_id: u64,
     grant: JoinGrant,
-    worker: RolloutWorker,
+    sim: Arc<Sim>,
 }
 
-/// Connects, joins and builds the worker the learner's answer describes.
+/// Connects, joins and builds the simulator the learner's answer describes.
 async fn join_learner(endpoint: &Endpoint, opts: &ConnectOptions) -> Result<Joined, Failure> {
     let channel: Channel = endpoint
         .connect()
@@ -253,26 +273,28 @@ async fn join_learner(endpoint: &Endpoint, opts: &ConnectOptions) -> Result<Join
         )));
     }
     tch::set_num_threads(i32::try_from(grant.torch_threads).unwrap_or(i32::MAX));
-    let worker = RolloutWorker::new(
-        Arc::new(sim),
-        grant.shape.kind,
-        &grant.policy,
-        grant.num_envs,
-        grant.n_steps,
-        grant.seed,
-    );
-    tracing::info!(
-        run_id,
-        incarnation = grant.incarnation,
-        num_envs = grant.num_envs,
-        seed = grant.seed,
-        "joined"
-    );
+    match &grant.slots {
+        Some(s) => tracing::info!(
+            run_id,
+            incarnation = grant.incarnation,
+            env_slots = s.env_slots,
+            slots = s.held.iter().map(|h| h.group.count).sum::<usize>(),
+            idle = s.held.is_empty(),
+            "joined (sync mode: env slots)"
+        ),
+        None => tracing::info!(
+            run_id,
+            incarnation = grant.incarnation,
+            num_envs = grant.num_envs,
+            seed = grant.seed,
+            "joined"
+        ),
+    }
     Ok(Joined {
         client,
         run_id,
         grant,
-        worker,
+        sim: Arc::new(sim),
     })
 }
 
@@ -286,30 +308,31 @@ async fn session(
         mut client,
         run_id,
         grant,
-        worker,
+        sim,
     } = join_learner(endpoint, opts).await?;
-    let mut worker = Some(worker);
     metrics.connected.set(1);
 
     let stream = open_weights(&mut client, run_id)
         .await
         .map_err(retry("Weights"))?;
-    let (tx, mut latest) = watch::channel(Latest::Nothing);
-    let follower = tokio::spawn(follow_weights(stream, grant.incarnation, tx));
-    let ids = ChunkIds {
+    let env_slots = grant.slots.as_ref().map(|s| s.env_slots);
+    let (tx, mut feed) = watch::channel(Feed {
+        held: grant.slots.as_ref().map(|s| s.held.clone()),
+        ..Feed::default()
+    });
+    let follower = tokio::spawn(follow_weights(stream, grant.incarnation, env_slots, tx));
+    let mut session = Session {
+        client,
         run_id,
-        incarnation: grant.incarnation,
-    };
-    let result = collect_and_push(
-        &mut client,
-        &mut latest,
-        &mut worker,
-        grant.staleness,
-        ids,
+        grant,
+        sim,
         metrics,
         progressed,
-    )
-    .await;
+    };
+    let result = match session.grant.slots {
+        Some(_) => session.collect_slots(&mut feed).await,
+        None => session.collect_async(&mut feed).await,
+    };
     follower.abort();
     let _ = follower.await;
     result
@@ -318,75 +341,176 @@ async fn session(
 /// The learner's client, with the token attached to every call.
 type Client = LearnerClient<InterceptedService<Channel, AttachBearer>>;
 
-async fn collect_and_push(
-    client: &mut Client,
-    latest: &mut watch::Receiver<Latest>,
-    worker: &mut Option<RolloutWorker>,
-    staleness: StalenessPolicy,
-    ids: ChunkIds,
-    metrics: &ActorMetrics,
-    progressed: &mut bool,
-) -> Result<(), Failure> {
-    let mut applied: Option<PolicyVersion> = None;
-    let mut last_pushed: Option<PolicyVersion> = None;
-    let mut want_more = true;
+/// A rollout worker with the policy version it has loaded.
+struct Loaded {
+    worker: RolloutWorker,
+    version: Option<PolicyVersion>,
+}
+
+/// One joined session's collecting and pushing.
+struct Session<'a> {
+    client: Client,
+    run_id: u64,
+    grant: JoinGrant,
+    sim: Arc<Sim>,
+    metrics: &'a ActorMetrics,
+    progressed: &'a mut bool,
+}
+
+/// Waits for the next feed that `ready` finds work in; the stream's end
+/// ends the wait.
+async fn next_work<T>(
+    feed: &mut watch::Receiver<Feed>,
+    mut ready: impl FnMut(&Feed) -> Option<T>,
+) -> Result<Option<T>, Failure> {
     loop {
-        // The newest complete version this chunk may use.
-        let (version, weights) = loop {
-            let current = latest.borrow_and_update().clone();
-            match current {
-                Latest::Complete => return Ok(()),
-                Latest::Ended(why) => return Err(Failure::Retry(why)),
-                Latest::Weights(v, w) => {
-                    let fresh = match (staleness, last_pushed) {
-                        (StalenessPolicy::Sync, Some(p)) if !want_more => v > p,
-                        _ => true,
-                    };
-                    if fresh {
-                        break (v, w);
-                    }
-                }
-                Latest::Nothing => {}
-            }
-            if latest.changed().await.is_err() {
-                return Err(Failure::Retry("the weights follower stopped".into()));
-            }
-        };
-        let mut w = worker.take().expect("the worker is back after each chunk");
-        if applied != Some(version) {
-            w.set_weights(version, &weights)
-                .map_err(|e| Failure::Fatal(ActorError::Incompatible(format!("weights: {e}"))))?;
-            applied = Some(version);
-            metrics.policy_version.set(version.0 as i64);
+        let current = feed.borrow_and_update().clone();
+        match current.end {
+            Some(StreamEnd::Complete) => return Ok(None),
+            Some(StreamEnd::Ended(why)) => return Err(Failure::Retry(why)),
+            None => {}
         }
-        let (w, chunk, seconds) = tokio::task::spawn_blocking(move || {
+        if let Some(work) = ready(&current) {
+            return Ok(Some(work));
+        }
+        if feed.changed().await.is_err() {
+            return Err(Failure::Retry("the weights follower stopped".into()));
+        }
+    }
+}
+
+impl Session<'_> {
+    /// Sync mode: for each version, one chunk per held group (in slot
+    /// order) whose `from` version has come; then wait for the next version
+    /// or a new assignment.
+    async fn collect_slots(&mut self, feed: &mut watch::Receiver<Feed>) -> Result<(), Failure> {
+        let mut workers: BTreeMap<SlotGroup, Loaded> = BTreeMap::new();
+        // Groups pushed for `pushed_version`.
+        let mut pushed: Vec<SlotGroup> = Vec::new();
+        let mut pushed_version = None;
+        loop {
+            let work = next_work(feed, |f| {
+                let (v, w) = f.weights.clone()?;
+                let held = f.held.as_ref()?;
+                let done: &[SlotGroup] = if pushed_version == Some(v) {
+                    &pushed
+                } else {
+                    &[]
+                };
+                let group = held
+                    .iter()
+                    .find(|h| h.from <= v && !done.contains(&h.group))?
+                    .group;
+                Some((v, w, group, held.clone()))
+            })
+            .await?;
+            let Some((version, weights, group, held)) = work else {
+                return Ok(());
+            };
+            // Workers of groups no longer held go (their episodes end there).
+            workers.retain(|g, _| held.iter().any(|h| h.group == *g));
+            if pushed_version != Some(version) {
+                pushed.clear();
+                pushed_version = Some(version);
+            }
+            let loaded = workers.remove(&group).unwrap_or_else(|| Loaded {
+                worker: RolloutWorker::for_slots(
+                    self.sim.clone(),
+                    self.grant.shape.kind,
+                    &self.grant.policy,
+                    group,
+                    self.grant.n_steps,
+                    self.grant.seed,
+                ),
+                version: None,
+            });
+            let (loaded, chunk, seconds) = self.collect(loaded, version, &weights).await?;
+            workers.insert(group, loaded);
+            self.push(&chunk, Some(group), seconds).await?;
+            pushed.push(group);
+        }
+    }
+
+    /// Async mode: chunk after chunk with the newest weights.
+    async fn collect_async(&mut self, feed: &mut watch::Receiver<Feed>) -> Result<(), Failure> {
+        let mut loaded = Loaded {
+            worker: RolloutWorker::new(
+                self.sim.clone(),
+                self.grant.shape.kind,
+                &self.grant.policy,
+                self.grant.num_envs,
+                self.grant.n_steps,
+                self.grant.seed,
+            ),
+            version: None,
+        };
+        loop {
+            let Some((version, weights)) = next_work(feed, |f| f.weights.clone()).await? else {
+                return Ok(());
+            };
+            let (l, chunk, seconds) = self.collect(loaded, version, &weights).await?;
+            loaded = l;
+            self.push(&chunk, None, seconds).await?;
+        }
+    }
+
+    /// One chunk with `version`'s weights (loaded first where the worker
+    /// has another), on a blocking thread.
+    async fn collect(
+        &self,
+        mut loaded: Loaded,
+        version: PolicyVersion,
+        weights: &FlatWeights,
+    ) -> Result<(Loaded, TrajectoryChunk, f64), Failure> {
+        if loaded.version != Some(version) {
+            loaded
+                .worker
+                .set_weights(version, weights)
+                .map_err(|e| Failure::Fatal(ActorError::Incompatible(format!("weights: {e}"))))?;
+            loaded.version = Some(version);
+            self.metrics.policy_version.set(version.0 as i64);
+        }
+        let (loaded, chunk, seconds) = tokio::task::spawn_blocking(move || {
             let start = Instant::now();
-            let chunk = tch::no_grad(|| w.collect());
-            (w, chunk, start.elapsed().as_secs_f64())
+            let chunk = tch::no_grad(|| loaded.worker.collect());
+            (loaded, chunk, start.elapsed().as_secs_f64())
         })
         .await
         .map_err(|e| Failure::Retry(format!("rollout task: {e}")))?;
-        *worker = Some(w);
-        metrics.rollout_duration.observe(seconds);
-        metrics.env_steps.inc_by(chunk.env_steps);
-        metrics.episodes.inc_by(chunk.episodes.len() as u64);
-        let msg = trajectory_to_wire(&chunk, ids, seconds);
+        self.metrics.rollout_duration.observe(seconds);
+        self.metrics.env_steps.inc_by(chunk.env_steps);
+        self.metrics.episodes.inc_by(chunk.episodes.len() as u64);
+        Ok((loaded, chunk, seconds))
+    }
+
+    /// Pushes one chunk (of `group` in sync mode).
+    async fn push(
+        &mut self,
+        chunk: &TrajectoryChunk,
+        group: Option<SlotGroup>,
+        seconds: f64,
+    ) -> Result<(), Failure> {
+        let ids = ChunkIds {
+            run_id: self.run_id,
+            incarnation: self.grant.incarnation,
+            group,
+        };
+        let msg = trajectory_to_wire(chunk, ids, seconds);
         let bytes = msg.encoded_len() as u64;
         let mut push = Request::new(tokio_stream::once(msg));
         push.set_timeout(PUSH_DEADLINE);
         let outcome = push_reply_from_wire(
-            client
+            self.client
                 .push_trajectories(push)
                 .await
                 .map_err(retry("PushTrajectories"))?
                 .into_inner(),
         );
-        metrics.sent_bytes.inc_by(bytes);
-        metrics.chunks_accepted.inc_by(outcome.chunks_accepted);
-        metrics.chunks_stale.inc_by(outcome.chunks_stale);
-        *progressed = true;
-        want_more = outcome.wants_more;
-        last_pushed = Some(chunk.policy_version);
+        self.metrics.sent_bytes.inc_by(bytes);
+        self.metrics.chunks_accepted.inc_by(outcome.chunks_accepted);
+        self.metrics.chunks_stale.inc_by(outcome.chunks_stale);
+        *self.progressed = true;
+        Ok(())
     }
 }
 
@@ -432,19 +556,32 @@ pub async fn bench_push(
         mut client,
         run_id,
         grant,
-        mut worker,
+        sim,
     } = join_learner(&endpoint, &opts).await.map_err(failed)?;
+    if grant.slots.is_some() {
+        return Err(ActorError::Options(
+            "bench-push needs a learner in async mode (learner serve --ingest-only --mode async): in sync mode each env slot delivers one chunk per version".into(),
+        ));
+    }
+    let mut worker = RolloutWorker::new(
+        sim,
+        grant.shape.kind,
+        &grant.policy,
+        grant.num_envs,
+        grant.n_steps,
+        grant.seed,
+    );
     let stream = open_weights(&mut client, run_id)
         .await
         .map_err(|s| ActorError::Refused(s.message().to_owned()))?;
-    let (tx, mut latest) = watch::channel(Latest::Nothing);
-    let follower = tokio::spawn(follow_weights(stream, grant.incarnation, tx));
+    let (tx, mut feed) = watch::channel(Feed::default());
+    let follower = tokio::spawn(follow_weights(stream, grant.incarnation, None, tx));
     let first = tokio::time::timeout(JOIN_DEADLINE, async {
         loop {
-            if let Latest::Weights(v, w) = latest.borrow_and_update().clone() {
+            if let Some((v, w)) = feed.borrow_and_update().weights.clone() {
                 return Some((v, w));
             }
-            if latest.changed().await.is_err() {
+            if feed.changed().await.is_err() {
                 return None;
             }
         }
@@ -465,6 +602,7 @@ pub async fn bench_push(
     let ids = ChunkIds {
         run_id,
         incarnation: grant.incarnation,
+        group: None,
     };
     let msg = trajectory_to_wire(&chunk, ids, 0.0);
     let chunk_bytes = msg.encoded_len() as u64;

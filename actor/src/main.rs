@@ -31,10 +31,15 @@ struct ConnectArgs {
     /// The learner's gRPC URL, e.g. http://learner:50051.
     #[arg(long, value_name = "URL")]
     connect: Option<String>,
-    /// Environments to run (default: the learner's ppo.num_envs).
+    /// Environments to run (default: the learner's ppo.num_envs; in sync
+    /// mode an equal share of its env slots among --min-actors). In sync
+    /// mode the learner gives up to this many env slots per group, or none
+    /// (the actor then waits idle until slots free up).
     #[arg(long)]
     envs: Option<usize>,
-    /// Seed of the environments and sampling (default: the learner assigns one).
+    /// Seed of the environments and sampling in async mode (default: the
+    /// learner assigns one); in sync mode env slots play the learner's seed
+    /// streams and this is unused.
     #[arg(long)]
     seed: Option<u64>,
     /// Address for Prometheus `/metrics` (none by default).

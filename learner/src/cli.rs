@@ -238,9 +238,13 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 60.0)]
     pub checkpoint_seconds: f64,
     /// Benchmark: accept and count chunks without training (the learner's
-    /// ingest capacity; pair with `--mode async` and `actor bench-push`).
+    /// ingest capacity; needs `--mode async`; pair with `actor bench-push`).
     #[arg(long)]
     pub ingest_only: bool,
+    /// Sync mode: seconds env slots may stay free (their actor left, or too
+    /// few actors joined) before the actors present take them over.
+    #[arg(long, default_value_t = 5.0, value_name = "SECONDS")]
+    pub slot_wait: f64,
 }
 
 /// `learner plot`.

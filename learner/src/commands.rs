@@ -179,6 +179,18 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
             "must be a positive number".into(),
         ));
     }
+    if !(args.slot_wait.is_finite() && args.slot_wait >= 0.0) {
+        return Err(option(
+            "--slot-wait",
+            "must be a number of seconds, at least 0".into(),
+        ));
+    }
+    if args.ingest_only && args.mode == ModeName::Sync {
+        return Err(option(
+            "--ingest-only",
+            "needs --mode async (in sync mode each env slot delivers one chunk per policy version, and the benchmark never publishes another)".into(),
+        ));
+    }
     let token = match &args.token_file {
         Some(path) => {
             Some(BearerToken::from_file(path).map_err(|e| option("--token-file", e.to_string()))?)
@@ -197,6 +209,7 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
         queue_chunks: args.queue_chunks,
         checkpoint_seconds: args.checkpoint_seconds,
         ingest_only: args.ingest_only,
+        slot_wait: std::time::Duration::from_secs_f64(args.slot_wait),
         ..ServeOptions::default()
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()

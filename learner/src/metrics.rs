@@ -31,6 +31,15 @@ pub struct LearnerMetrics {
     pub policy_version: IntGauge,
     /// Actors following the weights stream.
     pub connected_actors: IntGauge,
+    /// Sync mode: env slots the batch is split into (0 in async mode).
+    pub env_slots: IntGauge,
+    /// Sync mode: env slots some actor holds.
+    pub assigned_slots: IntGauge,
+    /// Sync mode: joined actors holding no slot (waiting for one to free).
+    pub idle_actors: IntGauge,
+    /// Sync mode: slot groups that changed hands after their first
+    /// assignment.
+    pub slot_reassignments: IntCounter,
     /// Last evaluation's success rate.
     pub eval_success_rate: Gauge,
     /// Last evaluation's mean episode length.
@@ -138,6 +147,26 @@ impl LearnerMetrics {
                 &r,
                 "dialnav_learner_connected_actors",
                 "Actors following the weights stream.",
+            ),
+            env_slots: int_gauge(
+                &r,
+                "dialnav_learner_env_slots",
+                "Sync mode: env slots the batch is split into (0 in async mode).",
+            ),
+            assigned_slots: int_gauge(
+                &r,
+                "dialnav_learner_assigned_slots",
+                "Sync mode: env slots an actor holds.",
+            ),
+            idle_actors: int_gauge(
+                &r,
+                "dialnav_learner_idle_actors",
+                "Sync mode: joined actors that hold no slot and wait for one.",
+            ),
+            slot_reassignments: counter(
+                &r,
+                "dialnav_learner_slot_reassignments_total",
+                "Sync mode: slot groups given to another actor after their first assignment.",
             ),
             eval_success_rate: gauge(
                 &r,

@@ -270,6 +270,7 @@ impl Variant {
 const IDS: ChunkIds = ChunkIds {
     run_id: 1,
     incarnation: 2,
+    group: None,
 };
 
 const VARIANTS: [Variant; 6] = [

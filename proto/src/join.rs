@@ -7,7 +7,7 @@
 //! refusal is a [`JoinError`] naming the field, with its gRPC code.
 
 use dialnav_common::agent::policy::PolicyConfig;
-use dialnav_common::agent::rollout::{PolicyVersion, StalenessPolicy};
+use dialnav_common::agent::rollout::{HeldGroup, PolicyVersion, StalenessPolicy};
 use dialnav_common::env::config::EnvConfig;
 use dialnav_common::env::input::{InputKind, RunShape};
 
@@ -15,6 +15,7 @@ use crate::convert::{
     env_config_from_wire, env_config_to_wire, method_from_wire, method_to_wire,
     policy_config_from_wire, policy_config_to_wire, staleness_from_wire, staleness_to_wire,
 };
+use crate::slots::{assignment_from_wire, assignment_to_wire};
 use crate::{PROTO_VERSION, WireCode, WireError, pb};
 
 /// Longest actor id the learner keeps (characters); longer ones are cut.
@@ -54,11 +55,13 @@ pub struct JoinGrant {
     pub domain_toml: String,
     /// The network's shape (validated).
     pub policy: PolicyConfig,
-    /// Environments the actor runs (at least 1).
+    /// Environments the actor runs (at least 1); in sync mode the most
+    /// slots one of its groups may hold.
     pub num_envs: usize,
     /// Steps per environment in a chunk (at least 1).
     pub n_steps: usize,
-    /// The seed of the actor's environments and sampling.
+    /// The seed of the actor's environments and sampling (sync mode: the
+    /// run seed of the slots' streams).
     pub seed: u64,
     /// The learner's policy version at the join.
     pub policy_version: PolicyVersion,
@@ -70,6 +73,18 @@ pub struct JoinGrant {
     /// Torch threads the actor should use for inference (at least 1; 0 on
     /// the wire reads as 1).
     pub torch_threads: usize,
+    /// Sync mode: the run's env slots and the actor's groups at the join
+    /// (`None` in async mode).
+    pub slots: Option<SlotGrant>,
+}
+
+/// Sync mode's part of a grant.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SlotGrant {
+    /// The run's env slots (`ppo.num_envs`).
+    pub env_slots: usize,
+    /// The groups the actor holds (none: it waits idle).
+    pub held: Vec<HeldGroup>,
 }
 
 /// Why a join was refused (by the learner) or its answer cannot be used (by
@@ -119,6 +134,14 @@ pub enum JoinError {
     /// The answer has no environments or no steps per chunk.
     #[error("JoinResponse.num_envs/n_steps: zero")]
     NoWork,
+    /// Env slots in async mode, or none in sync mode.
+    #[error("JoinResponse.env_slots: {env_slots} in {mode} mode")]
+    Slots {
+        /// The answer's.
+        env_slots: u32,
+        /// `sync` or `async`.
+        mode: &'static str,
+    },
     /// A field that does not convert (an unknown method or mode, an invalid
     /// network shape).
     #[error(transparent)]
@@ -135,7 +158,9 @@ impl JoinError {
                 WireCode::FailedPrecondition
             }
             JoinError::TooManyEnvs { .. } => WireCode::OutOfRange,
-            JoinError::Missing(_) | JoinError::NoWork => WireCode::InvalidArgument,
+            JoinError::Missing(_) | JoinError::NoWork | JoinError::Slots { .. } => {
+                WireCode::InvalidArgument
+            }
             JoinError::Field(e) => e.code,
         }
     }
@@ -149,6 +174,7 @@ impl JoinError {
             JoinError::TooManyEnvs { .. } => "JoinRequest.num_envs".into(),
             JoinError::Missing(field) => format!("JoinResponse.{field}"),
             JoinError::NoWork => "JoinResponse.num_envs/n_steps".into(),
+            JoinError::Slots { .. } => "JoinResponse.env_slots".into(),
             JoinError::Field(e) => e.field.clone(),
         }
     }
@@ -248,6 +274,8 @@ pub fn grant_to_wire(g: &JoinGrant) -> pb::JoinResponse {
         mode: mode as i32,
         max_policy_lag,
         torch_threads: g.torch_threads as u32,
+        env_slots: g.slots.as_ref().map_or(0, |s| s.env_slots as u32),
+        assignment: g.slots.as_ref().map(|s| assignment_to_wire(&s.held)),
     }
 }
 
@@ -263,6 +291,29 @@ pub fn grant_from_wire(r: pb::JoinResponse) -> Result<JoinGrant, JoinError> {
     if r.num_envs == 0 || r.n_steps == 0 {
         return Err(JoinError::NoWork);
     }
+    let slots = match (staleness, r.env_slots) {
+        (StalenessPolicy::Sync, 0) => {
+            return Err(JoinError::Slots {
+                env_slots: 0,
+                mode: "sync",
+            });
+        }
+        (StalenessPolicy::Sync, n) => Some(SlotGrant {
+            env_slots: n as usize,
+            held: assignment_from_wire(
+                &r.assignment.unwrap_or_default(),
+                n as usize,
+                "JoinResponse.assignment",
+            )?,
+        }),
+        (StalenessPolicy::Async { .. }, 0) => None,
+        (StalenessPolicy::Async { .. }, n) => {
+            return Err(JoinError::Slots {
+                env_slots: n,
+                mode: "async",
+            });
+        }
+    };
     Ok(JoinGrant {
         incarnation: r.incarnation,
         env,
@@ -279,6 +330,7 @@ pub fn grant_from_wire(r: pb::JoinResponse) -> Result<JoinGrant, JoinError> {
         },
         staleness,
         torch_threads: r.torch_threads.max(1) as usize,
+        slots,
     })
 }
 
@@ -330,6 +382,7 @@ mod tests {
             },
             staleness: StalenessPolicy::Async { max_policy_lag: 2 },
             torch_threads: 1,
+            slots: None,
         }
     }
 
@@ -357,9 +410,28 @@ mod tests {
         assert_eq!(grant_from_wire(grant_to_wire(&grant())).unwrap(), grant());
         let sync = JoinGrant {
             staleness: StalenessPolicy::Sync,
+            slots: Some(SlotGrant {
+                env_slots: 32,
+                held: vec![HeldGroup {
+                    group: dialnav_common::env::seeds::SlotGroup {
+                        first: 16,
+                        count: 16,
+                        generation: 1,
+                    },
+                    from: PolicyVersion(4),
+                }],
+            }),
             ..grant()
         };
         assert_eq!(grant_from_wire(grant_to_wire(&sync)).unwrap(), sync);
+        let idle = JoinGrant {
+            slots: Some(SlotGrant {
+                env_slots: 32,
+                held: vec![],
+            }),
+            ..sync.clone()
+        };
+        assert_eq!(grant_from_wire(grant_to_wire(&idle)).unwrap(), idle);
     }
 
     #[test]
@@ -447,7 +519,30 @@ mod tests {
 
     #[test]
     fn every_unusable_grant_names_its_field() {
-        let cases: [(Edit<pb::JoinResponse>, &str, &str); 7] = [
+        let cases: [(Edit<pb::JoinResponse>, &str, &str); 9] = [
+            (
+                Box::new(|r| r.env_slots = 8),
+                "JoinResponse.env_slots",
+                "JoinResponse.env_slots: 8 in async mode",
+            ),
+            (
+                Box::new(|r| {
+                    r.mode = pb::Mode::Sync as i32;
+                    r.env_slots = 8;
+                    r.assignment = Some(pb::SlotAssignment {
+                        groups: vec![pb::HeldGroup {
+                            group: Some(pb::SlotGroup {
+                                first_slot: 4,
+                                num_envs: 8,
+                                generation: 0,
+                            }),
+                            from_version: 0,
+                        }],
+                    });
+                }),
+                "JoinResponse.assignment.groups",
+                "JoinResponse.assignment.groups: slots 4..12 beyond the run's 8",
+            ),
             (
                 Box::new(|r| r.method = 0),
                 "JoinResponse.method",

@@ -15,6 +15,7 @@ pub mod convert;
 pub mod join;
 pub mod metrics_http;
 pub mod shutdown;
+pub mod slots;
 pub mod trajectory;
 pub mod weights;
 
@@ -25,9 +26,10 @@ pub mod pb {
 }
 
 /// The wire contract's version; a join from another version is refused
-/// (`FAILED_PRECONDITION`). 2: a `Trajectory`'s observations and truncation
+/// (`FAILED_PRECONDITION`). 3: env slots (sync mode) and the weights stream
+/// as `WeightsUpdate`; 2: a `Trajectory`'s observations and truncation
 /// values are `SparseFloats` and its flags bitsets (1: plain arrays).
-pub const PROTO_VERSION: u32 = 2;
+pub const PROTO_VERSION: u32 = 3;
 
 /// Largest message either side decodes, and the most a decoded trajectory
 /// chunk may hold: a chunk of the paper's size is about 250 KB on the wire
@@ -69,11 +71,14 @@ pub enum Rejection {
     Undecodable,
     /// A policy version the learner never published.
     FutureVersion,
+    /// Sync mode: a chunk of a slot group the actor does not hold, or of
+    /// none.
+    Slots,
 }
 
 impl Rejection {
     /// Every reason, for registering the counter's label values up front.
-    pub const ALL: [Rejection; 7] = [
+    pub const ALL: [Rejection; 8] = [
         Rejection::Shape,
         Rejection::NonFinite,
         Rejection::OutOfRange,
@@ -81,6 +86,7 @@ impl Rejection {
         Rejection::Oversized,
         Rejection::Undecodable,
         Rejection::FutureVersion,
+        Rejection::Slots,
     ];
 
     /// The label value.
@@ -93,6 +99,7 @@ impl Rejection {
             Rejection::Oversized => "oversized",
             Rejection::Undecodable => "undecodable",
             Rejection::FutureVersion => "future_version",
+            Rejection::Slots => "slots",
         }
     }
 }

@@ -11,8 +11,10 @@
 //! chunk the actor collected.
 
 use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk};
+use dialnav_common::env::seeds::SlotGroup;
 use dialnav_common::env::sim::EpisodeStats;
 
+use crate::slots::{slot_group_from_wire, slot_group_to_wire};
 use crate::{MAX_MESSAGE_BYTES, Rejection, WireCode, WireError, pb};
 
 /// What the learner's run expects of every chunk.
@@ -39,6 +41,9 @@ pub struct ChunkIds {
     pub run_id: u64,
     /// The learner incarnation the actor joined.
     pub incarnation: u64,
+    /// Sync mode: the slot group the chunk is of (its `count` the chunk's
+    /// `num_envs`).
+    pub group: Option<SlotGroup>,
 }
 
 /// A chunk's initial recurrent state on the wire.
@@ -104,6 +109,7 @@ pub fn trajectory_to_wire(
         initial_state: Some(initial_state_to_wire(chunk)),
         episodes: episodes_to_wire(chunk),
         collect_seconds,
+        slots: ids.group.map(slot_group_to_wire),
     }
 }
 
@@ -450,9 +456,23 @@ pub fn trajectory_from_wire(
             ));
         }
     }
+    let group = match &t.slots {
+        None => None,
+        Some(g) => {
+            let g = slot_group_from_wire(g, "Trajectory.slots")?;
+            if g.count != b {
+                return Err(shape(
+                    "slots.num_envs",
+                    format!("{}, the chunk has {b} environments", g.count),
+                ));
+            }
+            Some(g)
+        }
+    };
     let ids = ChunkIds {
         run_id: t.run_id,
         incarnation: t.incarnation,
+        group,
     };
     let chunk = TrajectoryChunk {
         policy_version: PolicyVersion(t.policy_version),
@@ -526,6 +546,7 @@ mod tests {
     const IDS: ChunkIds = ChunkIds {
         run_id: 77,
         incarnation: 9,
+        group: None,
     };
 
     #[test]
@@ -558,7 +579,26 @@ mod tests {
     fn chunks_round_trip() {
         let c = chunk();
         let wire = trajectory_to_wire(&c, IDS, 0.5);
-        assert_eq!(trajectory_from_wire(wire, &SPEC).unwrap(), (IDS, c));
+        assert_eq!(trajectory_from_wire(wire, &SPEC).unwrap(), (IDS, c.clone()));
+        // Sync mode's chunks name their slot group, of the chunk's width.
+        let slotted = ChunkIds {
+            group: Some(SlotGroup {
+                first: 6,
+                count: 2,
+                generation: 3,
+            }),
+            ..IDS
+        };
+        let wire = trajectory_to_wire(&c, slotted, 0.5);
+        assert_eq!(
+            trajectory_from_wire(wire.clone(), &SPEC).unwrap(),
+            (slotted, c)
+        );
+        let mut wide = wire;
+        wide.slots.as_mut().unwrap().num_envs = 3;
+        let e = trajectory_from_wire(wide, &SPEC).unwrap_err();
+        assert_eq!(e.field, "Trajectory.slots.num_envs");
+        assert_eq!(e.reason, Rejection::Shape);
     }
 
     /// Bits, not values: `-0.0 == 0.0` and NaN != NaN would hide a change.

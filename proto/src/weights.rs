@@ -3,13 +3,17 @@
 //! of the whole blob, and put back together by a [`WeightsAssembler`] that
 //! yields a model only once every piece has arrived and the checksum holds.
 //! The stream ends with the [`run_complete_marker`] when the run is over;
-//! [`weights_request`] opens it.
+//! [`weights_request`] opens it. Each message of the stream is a
+//! `WeightsUpdate`: a piece ([`piece_update`]) or, in sync mode, the actor's
+//! slot assignment ([`assignment_update`]); [`WeightsAssembler::push_update`]
+//! reads either.
 
 use bytes::Bytes;
 use dialnav_common::agent::policy::FlatWeights;
-use dialnav_common::agent::rollout::PolicyVersion;
+use dialnav_common::agent::rollout::{HeldGroup, PolicyVersion};
 use prost::Message;
 
+use crate::slots::{assignment_from_wire, assignment_to_wire};
 use crate::{Rejection, WEIGHTS_PIECE_BYTES, WireCode, WireError, pb};
 
 /// Encodes one policy version as pieces (at least one).
@@ -75,6 +79,23 @@ pub fn is_run_complete(pieces: &[pb::WeightsChunk]) -> bool {
     pieces.iter().any(|p| p.run_complete)
 }
 
+/// A piece as a message of the weights stream.
+pub fn piece_update(piece: pb::WeightsChunk) -> pb::WeightsUpdate {
+    pb::WeightsUpdate {
+        update: Some(pb::weights_update::Update::Piece(piece)),
+    }
+}
+
+/// An actor's slot assignment (sync mode) as a message of the weights
+/// stream: every group it holds from now on.
+pub fn assignment_update(held: &[HeldGroup]) -> pb::WeightsUpdate {
+    pb::WeightsUpdate {
+        update: Some(pb::weights_update::Update::Assignment(assignment_to_wire(
+            held,
+        ))),
+    }
+}
+
 /// What one piece of the weights stream meant to an actor.
 #[derive(Debug, Clone, PartialEq)]
 pub enum WeightsEvent {
@@ -87,6 +108,8 @@ pub enum WeightsEvent {
     /// A piece of another learner incarnation: the learner restarted, the
     /// actor must join again.
     Restarted,
+    /// Sync mode: the groups the actor holds from now on, in slot order.
+    Assignment(Vec<HeldGroup>),
 }
 
 /// Collects the pieces of one version at a time, for the incarnation the
@@ -94,6 +117,7 @@ pub enum WeightsEvent {
 #[derive(Debug)]
 pub struct WeightsAssembler {
     incarnation: u64,
+    env_slots: Option<usize>,
     current: Option<pb::WeightsChunk>,
     buf: Vec<u8>,
     next: u32,
@@ -105,10 +129,12 @@ fn bad(field: &str, message: String) -> WireError {
 
 impl WeightsAssembler {
     /// An assembler for the stream of the learner incarnation `incarnation`
-    /// (the join's).
-    pub fn new(incarnation: u64) -> WeightsAssembler {
+    /// (the join's), of a run with `env_slots` env slots (`None`: async
+    /// mode, where an assignment is an error).
+    pub fn new(incarnation: u64, env_slots: Option<usize>) -> WeightsAssembler {
         WeightsAssembler {
             incarnation,
+            env_slots,
             current: None,
             buf: Vec::new(),
             next: 0,
@@ -118,6 +144,28 @@ impl WeightsAssembler {
     /// The learner incarnation it expects.
     pub fn incarnation(&self) -> u64 {
         self.incarnation
+    }
+
+    /// Reads one message of the stream: a piece (as [`Self::push`]) or an
+    /// assignment, checked against the run's slots.
+    pub fn push_update(&mut self, update: pb::WeightsUpdate) -> Result<WeightsEvent, WireError> {
+        match update.update {
+            Some(pb::weights_update::Update::Piece(piece)) => self.push(piece),
+            Some(pb::weights_update::Update::Assignment(a)) => {
+                let Some(env_slots) = self.env_slots else {
+                    return Err(bad(
+                        "WeightsUpdate.assignment",
+                        "an assignment in async mode, which has no env slots".into(),
+                    ));
+                };
+                Ok(WeightsEvent::Assignment(assignment_from_wire(
+                    &a,
+                    env_slots,
+                    "WeightsUpdate.assignment",
+                )?))
+            }
+            None => Err(bad("WeightsUpdate.update", "missing".into())),
+        }
     }
 
     /// Adds a piece: the run-complete marker (of any incarnation) is
@@ -238,7 +286,7 @@ mod tests {
         let pieces = encode_weights(9, PolicyVersion(7), &w);
         assert_eq!(pieces.len(), 4);
         assert!(pieces.iter().all(|p| p.data.len() <= WEIGHTS_PIECE_BYTES));
-        let mut asm = WeightsAssembler::new(9);
+        let mut asm = WeightsAssembler::new(9, None);
         let mut out = WeightsEvent::Pending;
         for p in pieces {
             assert_eq!(out, WeightsEvent::Pending, "complete before the last piece");
@@ -251,7 +299,7 @@ mod tests {
     fn a_corrupted_or_missing_piece_never_yields_weights() {
         let w = weights(600_000);
         let mut pieces = encode_weights(1, PolicyVersion(2), &w);
-        let mut asm = WeightsAssembler::new(1);
+        let mut asm = WeightsAssembler::new(1, None);
         let mut corrupt = pieces[1].data.to_vec();
         corrupt[10] ^= 1;
         pieces[1].data = corrupt.into();
@@ -275,7 +323,7 @@ mod tests {
     #[test]
     fn another_incarnation_or_the_marker_ends_the_stream() {
         let w = weights(10);
-        let mut asm = WeightsAssembler::new(4);
+        let mut asm = WeightsAssembler::new(4, None);
         assert_eq!(asm.incarnation(), 4);
         let other = encode_weights(5, PolicyVersion(0), &w);
         assert_eq!(asm.push(other[0].clone()).unwrap(), WeightsEvent::Restarted);
@@ -298,5 +346,39 @@ mod tests {
             WeightsEvent::Version(PolicyVersion(1), w)
         );
         assert_eq!(weights_request_run_id(&weights_request(77)), 77);
+    }
+
+    #[test]
+    fn the_stream_carries_pieces_and_checked_assignments() {
+        use dialnav_common::env::seeds::SlotGroup;
+        let w = weights(10);
+        let held = vec![HeldGroup {
+            group: SlotGroup {
+                first: 8,
+                count: 8,
+                generation: 2,
+            },
+            from: PolicyVersion(3),
+        }];
+        let mut asm = WeightsAssembler::new(4, Some(16));
+        assert_eq!(
+            asm.push_update(assignment_update(&held)).unwrap(),
+            WeightsEvent::Assignment(held.clone())
+        );
+        let piece = encode_weights(4, PolicyVersion(3), &w).remove(0);
+        assert_eq!(
+            asm.push_update(piece_update(piece)).unwrap(),
+            WeightsEvent::Version(PolicyVersion(3), w)
+        );
+        let mut small = WeightsAssembler::new(4, Some(12));
+        let e = small.push_update(assignment_update(&held)).unwrap_err();
+        assert!(e.to_string().contains("beyond the run's 12"), "{e}");
+        let mut unslotted = WeightsAssembler::new(4, None);
+        let e = unslotted.push_update(assignment_update(&held)).unwrap_err();
+        assert_eq!(e.field, "WeightsUpdate.assignment");
+        let e = asm
+            .push_update(pb::WeightsUpdate { update: None })
+            .unwrap_err();
+        assert_eq!(e.field, "WeightsUpdate.update");
     }
 }

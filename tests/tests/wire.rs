@@ -11,6 +11,7 @@ use std::time::Duration;
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
 use dialnav_common::env::domain::Domain;
 use dialnav_common::env::input::InputKind;
+use dialnav_common::env::seeds::SlotGroup;
 use dialnav_common::env::sim::Sim;
 use dialnav_learner::config::RunConfig;
 use dialnav_learner::engine::RunOptions;
@@ -18,6 +19,7 @@ use dialnav_learner::serve::{Listeners, ServeOptions, serve};
 use dialnav_proto::PROTO_VERSION;
 use dialnav_proto::auth::{AttachBearer, BearerToken, attach_bearer};
 use dialnav_proto::convert::{env_config_from_wire, method_to_wire, policy_config_from_wire};
+use dialnav_proto::join::grant_from_wire;
 use dialnav_proto::pb::{self, learner_client::LearnerClient};
 use dialnav_proto::trajectory::{ChunkIds, trajectory_to_wire};
 use dialnav_proto::weights::{WeightsAssembler, WeightsEvent};
@@ -123,17 +125,33 @@ fn join_request(run_id: u64) -> pb::JoinRequest {
     }
 }
 
-/// A valid chunk for the run `r` describes, acted by version 0's weights.
-async fn valid_chunk(c: &mut Client, r: &pb::JoinResponse, run_id: u64) -> pb::Trajectory {
-    let mut stream = c
+/// The weights stream of a joined run, open (in sync mode the actor holds
+/// its env slots while it is), and its reader.
+struct Following {
+    stream: tonic::Streaming<pb::WeightsUpdate>,
+    asm: WeightsAssembler,
+}
+
+/// A valid chunk for the run `r` describes (sync mode: of its first slot
+/// group), acted by version 0's weights, and the open weights stream.
+async fn valid_chunk(
+    c: &mut Client,
+    r: &pb::JoinResponse,
+    run_id: u64,
+) -> (pb::Trajectory, Following) {
+    let grant = grant_from_wire(r.clone()).unwrap();
+    let stream = c
         .weights(pb::WeightsRequest { run_id })
         .await
         .unwrap()
         .into_inner();
-    let mut asm = WeightsAssembler::new(r.incarnation);
+    let mut following = Following {
+        stream,
+        asm: WeightsAssembler::new(r.incarnation, grant.slots.as_ref().map(|s| s.env_slots)),
+    };
     let (version, weights) = loop {
-        let piece = stream.message().await.unwrap().expect("weights");
-        if let WeightsEvent::Version(v, w) = asm.push(piece).unwrap() {
+        let update = following.stream.message().await.unwrap().expect("weights");
+        if let WeightsEvent::Version(v, w) = following.asm.push_update(update).unwrap() {
             break (v, w);
         }
     };
@@ -146,24 +164,27 @@ async fn valid_chunk(c: &mut Client, r: &pb::JoinResponse, run_id: u64) -> pb::T
     )
     .unwrap();
     let policy = policy_config_from_wire(r.policy.as_ref().unwrap()).unwrap();
-    let mut w = RolloutWorker::new(
+    let group = grant.slots.as_ref().map(|s| s.held[0].group);
+    let mut w = RolloutWorker::for_slots(
         Arc::new(sim),
         InputKind::Joint,
         &policy,
-        r.num_envs as usize,
+        group.unwrap_or(SlotGroup::first_run(r.num_envs as usize)),
         r.n_steps as usize,
         r.seed,
     );
     w.set_weights(version, &weights).unwrap();
     let chunk = w.collect();
-    trajectory_to_wire(
+    let wire = trajectory_to_wire(
         &chunk,
         ChunkIds {
             run_id,
             incarnation: r.incarnation,
+            group,
         },
         0.1,
-    )
+    );
+    (wire, following)
 }
 
 async fn push(c: &mut Client, chunks: Vec<pb::Trajectory>) -> Result<pb::PushReply, tonic::Status> {
@@ -252,7 +273,7 @@ async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_
     let run_id = 77;
     let r = c.join(join_request(run_id)).await.unwrap().into_inner();
     assert_eq!((r.num_envs, r.n_steps), (16, 32));
-    let good = valid_chunk(&mut c, &r, run_id).await;
+    let (good, mut following) = valid_chunk(&mut c, &r, run_id).await;
 
     let mut wrong = good.clone();
     wrong.obs.as_mut().unwrap().ones.pop();
@@ -334,16 +355,10 @@ async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_
         Code::InvalidArgument,
         "rewards",
     );
-    let mut stream = c
-        .weights(pb::WeightsRequest { run_id })
-        .await
-        .unwrap()
-        .into_inner();
-    let mut asm = WeightsAssembler::new(r.incarnation);
     let newest = tokio::time::timeout(Duration::from_secs(60), async {
         loop {
-            let piece = stream.message().await.unwrap().expect("weights");
-            if let WeightsEvent::Version(v, _) = asm.push(piece).unwrap()
+            let update = following.stream.message().await.unwrap().expect("weights");
+            if let WeightsEvent::Version(v, _) = following.asm.push_update(update).unwrap()
                 && v > PolicyVersion(0)
             {
                 return v;
@@ -491,7 +506,7 @@ async fn a_compressed_frame_is_refused_uninflated_and_the_learner_keeps_serving(
     let mut c = client(&url, Some("s3cret")).await;
     let run_id = 5;
     let r = c.join(join_request(run_id)).await.unwrap().into_inner();
-    let good = valid_chunk(&mut c, &r, run_id).await;
+    let (good, _following) = valid_chunk(&mut c, &r, run_id).await;
 
     let bomb = zstd_bomb(512);
     assert!(bomb.len() < 4096, "{} bytes", bomb.len());

@@ -51,6 +51,17 @@ impl PolicyVersion {
     }
 }
 
+/// A slot group an actor holds (sync mode), from the first policy version
+/// it collects it for: a group whose slots already delivered the current
+/// version's chunk (its former holder's) starts at the next version.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct HeldGroup {
+    /// The slots.
+    pub group: SlotGroup,
+    /// The first version to collect it for.
+    pub from: PolicyVersion,
+}
+
 /// Which chunks an update may use, by how many versions older than the
 /// learner's policy they are.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -5,19 +5,18 @@
 //! learner slow its actors down (the push call waits), so memory stays
 //! bounded.
 //!
-//! Sync mode: the intake accepts chunks of the current policy version until
-//! the batch has `num_envs` environments and tells actors whether it wants
-//! more (`PushReply.want_more`); anything else of that version is dropped as
-//! stale. Async mode: chunks up to `max_policy_lag` versions old are
-//! accepted and the PPO ratio is taken against their behaviour
+//! Sync mode: the batch's `num_envs` environments are env slots
+//! ([`slots`]) that actors hold in groups; for each policy version the
+//! intake takes exactly one chunk per group, and the batch is the groups'
+//! chunks in slot order. Async mode: chunks up to `max_policy_lag` versions
+//! old are accepted and the PPO ratio is taken against their behaviour
 //! log-probabilities.
 //!
 //! - [`service`]: the tonic handlers;
 //! - [`intake`]: accept / stale / refuse, as a pure decision;
 //! - [`transport`]: the engine's side (publish, gather batches);
 //! - [`ingest`]: the ingest-only benchmark's engine;
-//! - [`slots`]: sync mode's env slots (the table; not yet wired into the
-//!   service);
+//! - [`slots`]: sync mode's env slots (who holds which, what delivered);
 //! - this module: the shared hub and the lifecycle — tasks and shutdown.
 //!
 //! Tasks: the gRPC server and the metrics server run on the runtime, the
@@ -35,6 +34,7 @@ use std::time::Duration;
 
 use dialnav_common::agent::rollout::{StalenessPolicy, TrajectoryChunk};
 use dialnav_common::env::input::RunShape;
+use dialnav_common::env::seeds::{SlotGroup, mix64};
 use dialnav_proto::MAX_MESSAGE_BYTES;
 use dialnav_proto::auth::{BearerToken, require_bearer};
 use dialnav_proto::pb::{self, learner_server::LearnerServer};
@@ -97,9 +97,16 @@ pub struct ServeOptions {
     /// Largest message decoded; a bigger frame is `OUT_OF_RANGE`.
     pub max_message_bytes: usize,
     /// Benchmark: accept and count chunks, never update (the policy stays at
-    /// version 0); measures the learner's ingest capacity.
+    /// version 0); measures the learner's ingest capacity (async mode only).
     pub ingest_only: bool,
+    /// Sync mode: how long env slots may stay free (their actor left, or too
+    /// few joined) before the actors present take them over.
+    pub slot_wait: Duration,
 }
+
+/// How long a joined actor has to open its weights stream before its env
+/// slots go back to the pool (the actor's own deadline for that call).
+const JOIN_GRACE: Duration = Duration::from_secs(10);
 
 impl Default for ServeOptions {
     fn default() -> Self {
@@ -113,6 +120,7 @@ impl Default for ServeOptions {
             engine_stop_grace: Duration::from_secs(60),
             max_message_bytes: MAX_MESSAGE_BYTES,
             ingest_only: false,
+            slot_wait: Duration::from_secs(5),
         }
     }
 }
@@ -142,9 +150,21 @@ impl Published {
     }
 }
 
+/// A chunk the service accepted, on its way to the engine.
+#[derive(Debug)]
+struct Queued {
+    /// Sync mode: the chunk's slot group.
+    group: Option<SlotGroup>,
+    chunk: TrajectoryChunk,
+}
+
 /// State shared by the service handlers and the engine's transport.
 struct Hub {
     config: RunConfig,
+    /// Sync mode: the run seed of the env slots' streams (the run's seed;
+    /// a resumed run's is derived from it and the incarnation, so it plays
+    /// new episodes).
+    slot_seed: u64,
     domain_toml: String,
     shape: RunShape,
     spec: ChunkSpec,
@@ -159,7 +179,10 @@ struct Hub {
     engine_stop: watch::Sender<bool>,
     /// Streams and servers should end.
     server_stop: watch::Sender<bool>,
-    queue: mpsc::Sender<TrajectoryChunk>,
+    queue: mpsc::Sender<Queued>,
+    /// Bumped whenever the slot table changes (weights streams then send
+    /// their actor's new assignment).
+    slot_epoch: watch::Sender<u64>,
 }
 
 impl Hub {
@@ -170,9 +193,19 @@ impl Hub {
         options: &ServeOptions,
         shape: RunShape,
         metrics: Arc<LearnerMetrics>,
-    ) -> (Arc<Hub>, mpsc::Receiver<TrajectoryChunk>) {
+    ) -> (Arc<Hub>, mpsc::Receiver<Queued>) {
         let (queue, queue_rx) = mpsc::channel(options.queue_chunks.max(1));
+        let incarnation: u64 = rand::random();
+        let sync = options.staleness == StalenessPolicy::Sync;
+        metrics
+            .env_slots
+            .set(if sync { config.ppo.num_envs as i64 } else { 0 });
         let hub = Hub {
+            slot_seed: if opts.resume {
+                mix64(config.train.seed ^ mix64(incarnation))
+            } else {
+                config.train.seed
+            },
             domain_toml: opts.domain_toml.clone(),
             shape,
             spec: ChunkSpec {
@@ -183,7 +216,7 @@ impl Hub {
                 max_envs: max_actor_envs(config, shape),
                 max_steps: config.env.max_steps,
             },
-            incarnation: rand::random(),
+            incarnation,
             resumed: opts.resume,
             metrics,
             intake: Mutex::new(Intake::new(options.staleness, config.ppo.num_envs)),
@@ -192,6 +225,7 @@ impl Hub {
             engine_stop: watch::channel(false).0,
             server_stop: watch::channel(false).0,
             queue,
+            slot_epoch: watch::channel(0).0,
             options: options.clone(),
             config: config.clone(),
         };
@@ -200,6 +234,21 @@ impl Hub {
 
     fn intake(&self) -> std::sync::MutexGuard<'_, Intake> {
         self.intake.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// After a change of the slot table: the gauges follow it and the
+    /// weights streams are told (they send their actor's assignment if it
+    /// changed).
+    fn slots_changed(&self, intake: &Intake) {
+        let Some(t) = intake.slots() else {
+            return;
+        };
+        let m = &self.metrics;
+        m.assigned_slots.set(t.assigned_slots() as i64);
+        m.idle_actors.set(t.idle_actors() as i64);
+        m.slot_reassignments
+            .inc_by(t.reassignments().saturating_sub(m.slot_reassignments.get()));
+        self.slot_epoch.send_modify(|e| *e += 1);
     }
 }
 
@@ -273,6 +322,7 @@ pub async fn serve(
                 queue: queue_rx,
                 runtime,
                 waited_for_actors: false,
+                free_since: None,
             };
             let result = if hub.options.ingest_only {
                 ingest::run(transport, &opts)

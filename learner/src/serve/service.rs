@@ -1,28 +1,30 @@
-//! The tonic service `dialnav.v1.Learner`: `Join` (the handshake), `Weights`
-//! (every policy version to each actor, in pieces) and `PushTrajectories`
-//! (chunks through the wire checks, the intake's decision and the queue).
+//! The tonic service `dialnav.v1.Learner`: `Join` (the handshake; in sync
+//! mode it hands out env slots), `Weights` (every policy version to each
+//! actor, in pieces, and in sync mode the actor's slot assignment whenever
+//! it changes) and `PushTrajectories` (chunks through the wire checks, the
+//! intake's decision and the queue).
 
 use std::collections::VecDeque;
 use std::pin::Pin;
 use std::sync::Arc;
 
-use dialnav_common::agent::rollout::PolicyVersion;
+use dialnav_common::agent::rollout::{HeldGroup, PolicyVersion};
 use dialnav_common::env::seeds::mix64;
 use dialnav_proto::Rejection;
-use dialnav_proto::join::{JoinGrant, JoinTerms, check_join, grant_to_wire};
+use dialnav_proto::join::{JoinGrant, JoinTerms, SlotGrant, check_join, grant_to_wire};
 use dialnav_proto::pb::learner_server::Learner as LearnerRpc;
 use dialnav_proto::pb::{self};
 use dialnav_proto::trajectory::{
     ChunkIds, PushOutcome, collect_seconds, push_reply_to_wire, trajectory_from_wire,
 };
-use dialnav_proto::weights::weights_request_run_id;
+use dialnav_proto::weights::{assignment_update, piece_update, weights_request_run_id};
 use futures_util::Stream;
 use prost::Message;
 use tokio::sync::watch;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::intake::Decision;
-use super::{Hub, Published};
+use super::{Hub, Published, Queued};
 
 /// The gRPC service.
 #[derive(Clone)]
@@ -30,31 +32,56 @@ pub(super) struct Service {
     pub(super) hub: Arc<Hub>,
 }
 
-type WeightsStream = Pin<Box<dyn Stream<Item = Result<pb::WeightsChunk, Status>> + Send>>;
+type WeightsStream = Pin<Box<dyn Stream<Item = Result<pb::WeightsUpdate, Status>> + Send>>;
 
 struct WeightsState {
     rx: watch::Receiver<Option<Arc<Published>>>,
     stop: watch::Receiver<bool>,
-    pending: VecDeque<pb::WeightsChunk>,
+    /// Sync mode: the slot table changed.
+    slots: watch::Receiver<u64>,
+    /// Sync mode: the assignment last sent (`None`: none yet).
+    sent: Option<Vec<HeldGroup>>,
+    /// The version last sent.
+    sent_weights: Option<Arc<Published>>,
+    pending: VecDeque<pb::WeightsUpdate>,
     complete: bool,
-    _connected: Connected,
+    connected: Connected,
 }
 
-/// Counts an actor on the weights stream while it lives.
-struct Connected(Arc<Hub>);
+/// Counts an actor on the weights stream while it lives; when the stream
+/// ends (the actor left), its env slots go back to the pool.
+struct Connected {
+    hub: Arc<Hub>,
+    run_id: u64,
+}
 
 impl Connected {
-    fn new(hub: Arc<Hub>) -> Connected {
+    fn new(hub: Arc<Hub>, run_id: u64) -> Connected {
         hub.connected.send_modify(|n| *n += 1);
         hub.metrics.connected_actors.inc();
-        Connected(hub)
+        Connected { hub, run_id }
     }
 }
 
 impl Drop for Connected {
     fn drop(&mut self) {
-        self.0.connected.send_modify(|n| *n = n.saturating_sub(1));
-        self.0.metrics.connected_actors.dec();
+        let hub = &self.hub;
+        {
+            let mut intake = hub.intake();
+            if let Some(t) = intake.slots_mut() {
+                let held = t.leave(self.run_id);
+                if !held.is_empty() {
+                    tracing::info!(
+                        run_id = self.run_id,
+                        groups = held.len(),
+                        "actor left; its env slots are free"
+                    );
+                }
+                hub.slots_changed(&intake);
+            }
+        }
+        hub.connected.send_modify(|n| *n = n.saturating_sub(1));
+        hub.metrics.connected_actors.dec();
     }
 }
 
@@ -118,24 +145,52 @@ impl LearnerRpc for Service {
             max_envs: hub.spec.max_envs,
         };
         let ask = check_join(request.into_inner(), &terms)?;
-        // An actor that names no width runs the batch's, within what a
-        // chunk may hold (check_join refused a named width beyond it).
-        let num_envs = ask
-            .num_envs
-            .unwrap_or(hub.config.ppo.num_envs.min(hub.spec.max_envs));
-        let (index, version) = {
-            let mut intake = hub.intake();
-            (intake.join(ask.run_id), intake.current())
-        };
-        let seed = ask.seed.unwrap_or_else(|| {
-            if index == 0 && !hub.resumed {
-                hub.config.train.seed
-            } else {
-                mix64(hub.config.train.seed ^ mix64(hub.incarnation ^ index))
-            }
+        let batch = hub.config.ppo.num_envs;
+        // An actor that names no width runs the batch's (sync mode: an equal
+        // share among --min-actors), within what a chunk may hold
+        // (check_join refused a named width beyond it).
+        let num_envs = ask.num_envs.unwrap_or_else(|| {
+            let share = match hub.options.staleness {
+                dialnav_common::agent::rollout::StalenessPolicy::Sync => {
+                    batch.div_ceil(hub.options.min_actors.max(1))
+                }
+                dialnav_common::agent::rollout::StalenessPolicy::Async { .. } => batch,
+            };
+            share.min(hub.spec.max_envs)
         });
+        let (index, version, slots) = {
+            let mut intake = hub.intake();
+            let index = intake.join(ask.run_id);
+            let version = intake.current();
+            let slots = intake.slots_mut().map(|t| SlotGrant {
+                env_slots: t.num_slots(),
+                held: t.join(ask.run_id, num_envs, std::time::Instant::now()),
+            });
+            hub.slots_changed(&intake);
+            (index, version, slots)
+        };
+        let seed = match &slots {
+            // The learner owns the slots' seed streams.
+            Some(_) => hub.slot_seed,
+            None => ask.seed.unwrap_or_else(|| {
+                if index == 0 && !hub.resumed {
+                    hub.config.train.seed
+                } else {
+                    mix64(hub.config.train.seed ^ mix64(hub.incarnation ^ index))
+                }
+            }),
+        };
         let actor = &ask.actor_id;
-        tracing::info!(%actor, run_id = ask.run_id, num_envs, seed, "actor joined");
+        match &slots {
+            Some(s) => {
+                let held: usize = s.held.iter().map(|h| h.group.count).sum();
+                if ask.seed.is_some() {
+                    tracing::info!(%actor, "the actor's --seed is unused in sync mode: env slots play the learner's seed streams");
+                }
+                tracing::info!(%actor, run_id = ask.run_id, capacity = num_envs, slots = held, idle = held == 0, "actor joined");
+            }
+            None => tracing::info!(%actor, run_id = ask.run_id, num_envs, seed, "actor joined"),
+        }
         Ok(Response::new(grant_to_wire(&JoinGrant {
             incarnation: hub.incarnation,
             env: hub.config.env.clone(),
@@ -148,6 +203,7 @@ impl LearnerRpc for Service {
             shape: hub.shape,
             staleness: hub.options.staleness,
             torch_threads: 1,
+            slots,
         })))
     }
 
@@ -158,36 +214,68 @@ impl LearnerRpc for Service {
         request: Request<pb::WeightsRequest>,
     ) -> Result<Response<WeightsStream>, Status> {
         let run_id = weights_request_run_id(request.get_ref());
-        if !self.hub.intake().knows(run_id) {
-            return Err(Status::invalid_argument(format!(
-                "WeightsRequest.run_id: {run_id} is not a run of this learner; join first"
-            )));
+        {
+            let mut intake = self.hub.intake();
+            let known = match intake.slots_mut() {
+                // Sync mode: the actor must still hold its place (a silent
+                // join's slots expire).
+                Some(t) => t.stream_opened(run_id),
+                None => intake.knows(run_id),
+            };
+            if !known {
+                return Err(Status::invalid_argument(format!(
+                    "WeightsRequest.run_id: {run_id} is not a run of this learner; join first"
+                )));
+            }
         }
         let mut rx = self.hub.weights.subscribe();
         rx.mark_changed();
+        let mut slots = self.hub.slot_epoch.subscribe();
+        slots.mark_changed();
         let state = WeightsState {
             rx,
             stop: self.hub.server_stop.subscribe(),
+            slots,
+            sent: None,
+            sent_weights: None,
             pending: VecDeque::new(),
             complete: false,
-            _connected: Connected::new(self.hub.clone()),
+            connected: Connected::new(self.hub.clone(), run_id),
         };
         let stream = futures_util::stream::unfold(state, |mut s| async move {
             loop {
-                if let Some(piece) = s.pending.pop_front() {
-                    return Some((Ok(piece), s));
+                if let Some(update) = s.pending.pop_front() {
+                    return Some((Ok(update), s));
                 }
                 if s.complete || *s.stop.borrow() {
                     return None;
                 }
                 tokio::select! {
                     changed = s.rx.changed() => if changed.is_err() { return None },
+                    changed = s.slots.changed() => if changed.is_err() { return None },
                     _ = s.stop.wait_for(|v| *v) => return None,
                 }
+                // The assignment first: the table changes before a version
+                // is published, so the actor knows which groups to collect
+                // before it has the weights to collect them with.
+                s.slots.borrow_and_update();
+                let held = {
+                    let intake = s.connected.hub.intake();
+                    intake.slots().map(|t| t.held(s.connected.run_id))
+                };
+                if let Some(held) = held
+                    && s.sent.as_ref() != Some(&held)
+                {
+                    s.pending.push_back(assignment_update(&held));
+                    s.sent = Some(held);
+                }
                 let published = s.rx.borrow_and_update().clone();
-                if let Some(p) = published {
+                if let Some(p) = published
+                    && !s.sent_weights.as_ref().is_some_and(|w| Arc::ptr_eq(w, &p))
+                {
                     s.complete = p.complete;
-                    s.pending.extend(p.pieces.iter().cloned());
+                    s.pending.extend(p.pieces.iter().cloned().map(piece_update));
+                    s.sent_weights = Some(p);
                 }
             }
         });
@@ -241,9 +329,12 @@ impl LearnerRpc for Service {
             let policy_version = chunk.policy_version;
             let decision = {
                 let mut intake = hub.intake();
-                let decision = intake.decide(policy_version, chunk.num_envs);
+                let decision = intake.decide(policy_version, ids.run_id, ids.group);
                 if let Decision::Accept { .. } = decision {
-                    permit.send(chunk);
+                    permit.send(Queued {
+                        group: ids.group,
+                        chunk,
+                    });
                 }
                 decision
             };
@@ -254,6 +345,21 @@ impl LearnerRpc for Service {
                         "Trajectory.policy_version: {}, the learner's is {}",
                         policy_version.0, current.0
                     )));
+                }
+                Decision::NotHeld(group) => {
+                    hub.metrics.rejected(Rejection::Slots);
+                    let message = match group {
+                        None => "Trajectory.slots: missing; in sync mode every chunk names its slot group".to_owned(),
+                        Some(g) => format!(
+                            "Trajectory.slots: slots {}..{} (generation {}) are not held by run {}; join again",
+                            g.first,
+                            g.first + g.count,
+                            g.generation,
+                            ids.run_id
+                        ),
+                    };
+                    tracing::warn!(%message, "trajectory chunk refused");
+                    return Err(Status::failed_precondition(message));
                 }
                 Decision::Stale => {
                     hub.metrics.stale_chunks.inc();

@@ -2,24 +2,68 @@
 //! version to the weights streams and gathers batches of `ppo.num_envs`
 //! environments from the queue the service fills, dropping chunks that aged
 //! past the staleness bound while queued. A queued chunk is counted once,
-//! at dequeue: accepted (trained on) or stale.
+//! at dequeue: accepted (trained on) or stale. In sync mode a batch is one
+//! chunk per slot group, in slot order, and while it gathers the transport
+//! tends the slot table: silent joins expire, and slots left free for
+//! `slot_wait` go to the actors present.
 
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use dialnav_common::agent::policy::FlatWeights;
 use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk, WorkerSnapshot};
 use dialnav_proto::weights::encode_weights;
 use tokio::sync::mpsc;
 
-use super::{Hub, Published};
+use super::{Hub, JOIN_GRACE, Published, Queued};
 use crate::engine::{Transport, TransportError};
+
+/// How often the slot table is tended while a batch gathers.
+const SLOT_TICK: Duration = Duration::from_millis(250);
 
 /// The engine's side: publishes versions, gathers batches.
 pub(super) struct GrpcTransport {
     pub(super) hub: Arc<Hub>,
-    pub(super) queue: mpsc::Receiver<TrajectoryChunk>,
+    pub(super) queue: mpsc::Receiver<Queued>,
     pub(super) runtime: tokio::runtime::Handle,
     pub(super) waited_for_actors: bool,
+    /// Sync mode: since when some env slots have had no holder.
+    pub(super) free_since: Option<Instant>,
+}
+
+/// Sync mode: expires silent joins, and after `slot_wait` of free slots
+/// gives them to the actors present (counted as reassignments where they
+/// had a holder before).
+fn tend_slots(hub: &Hub, free_since: &mut Option<Instant>) {
+    let mut intake = hub.intake();
+    let Some(t) = intake.slots_mut() else {
+        return;
+    };
+    let now = Instant::now();
+    let expired = t.expire_silent(now, JOIN_GRACE);
+    for run_id in &expired {
+        tracing::warn!(
+            run_id,
+            "actor joined but never opened its weights stream; its env slots are free"
+        );
+    }
+    let mut changed = !expired.is_empty();
+    if t.free_slots() == 0 {
+        *free_since = None;
+    } else {
+        let since = *free_since.get_or_insert(now);
+        if now.duration_since(since) >= hub.options.slot_wait && t.assign_orphans() {
+            tracing::info!(
+                free = t.free_slots(),
+                "env slots free for the slot wait: the actors present took them over"
+            );
+            changed = true;
+            *free_since = None;
+        }
+    }
+    if changed {
+        hub.slots_changed(&intake);
+    }
 }
 
 impl Transport for GrpcTransport {
@@ -29,7 +73,14 @@ impl Transport for GrpcTransport {
         weights: Arc<FlatWeights>,
     ) -> Result<(), TransportError> {
         let pieces = encode_weights(self.hub.incarnation, version, &weights);
-        self.hub.intake().start_batch(version);
+        {
+            // The slot table moves to the new version (and may hand groups
+            // on) before the weights go out: each stream sends its actor's
+            // new assignment ahead of the pieces.
+            let mut intake = self.hub.intake();
+            intake.start_batch(version);
+            self.hub.slots_changed(&intake);
+        }
         self.hub.weights.send_replace(Some(Published::new(pieces)));
         Ok(())
     }
@@ -41,6 +92,7 @@ impl Transport for GrpcTransport {
         let first = !self.waited_for_actors;
         self.waited_for_actors = true;
         let queue = &mut self.queue;
+        let free_since = &mut self.free_since;
         self.runtime.block_on(async move {
             if first && hub.options.min_actors > 0 {
                 let mut connected = hub.connected.subscribe();
@@ -50,16 +102,22 @@ impl Transport for GrpcTransport {
                     _ = stop.wait_for(|s| *s) => return Ok(None),
                 }
             }
-            let mut batch = Vec::new();
+            let mut batch: Vec<Queued> = Vec::new();
             let mut envs = 0;
+            let mut tick = tokio::time::interval(SLOT_TICK);
             while envs < need {
-                let chunk = tokio::select! {
-                    c = queue.recv() => c,
+                let queued = tokio::select! {
+                    q = queue.recv() => q,
+                    _ = tick.tick() => {
+                        tend_slots(&hub, free_since);
+                        continue;
+                    }
                     _ = stop.wait_for(|s| *s) => return Ok(None),
                 };
-                let Some(chunk) = chunk else {
+                let Some(queued) = queued else {
                     return Err(TransportError::QueueClosed);
                 };
+                let chunk = &queued.chunk;
                 // Each chunk is counted once, here: trained on, or aged past
                 // the staleness bound while it was queued (async mode).
                 let lag = hub.intake().lag_at_dequeue(chunk.policy_version);
@@ -72,9 +130,14 @@ impl Transport for GrpcTransport {
                 // behaviour policy and the one being trained.
                 hub.metrics.policy_lag.observe(lag as f64);
                 envs += chunk.num_envs;
-                batch.push(chunk);
+                batch.push(queued);
             }
-            Ok(Some(TrajectoryChunk::concat_envs(batch)))
+            // Sync mode: the groups in slot order, so the batch does not
+            // depend on which chunk arrived first.
+            batch.sort_by_key(|q| q.group.map(|g| g.first));
+            Ok(Some(TrajectoryChunk::concat_envs(
+                batch.into_iter().map(|q| q.chunk).collect(),
+            )))
         })
     }
 
@@ -134,7 +197,10 @@ mod tests {
         // Accepted at push while versions 0 and 2 were within the lag …
         for v in [0, 2, 2] {
             hub.queue
-                .try_send(chunk(&config, v))
+                .try_send(Queued {
+                    group: None,
+                    chunk: chunk(&config, v),
+                })
                 .expect("room in the queue");
         }
         // … and the learner moved on to version 2 while they were queued.
@@ -148,6 +214,7 @@ mod tests {
             queue,
             runtime: runtime.handle().clone(),
             waited_for_actors: false,
+            free_since: None,
         };
         let batch = t.next_chunk().unwrap().expect("a batch");
         assert_eq!(batch.num_envs, 2);
