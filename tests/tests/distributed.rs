@@ -271,6 +271,179 @@ fn serve_with_one_actor_in_sync_mode_equals_local_mode() {
     assert_eq!(evals(&local_dir), evals(&serve_dir));
 }
 
+/// 16 env slots among `k` actors of 16 / k environments each, until at
+/// least 20 updates: not one chunk dropped or refused, each update one
+/// chunk per actor.
+fn sync_actors_drop_nothing(k: usize) {
+    let dir = temp_dir(&format!("slots-{k}"));
+    let min = k.to_string();
+    let mut learner = serve(
+        &dir,
+        &["--total-steps", "100000000", "--min-actors", &min],
+        &temp_dir(&format!("slots-{k}-serve.log")),
+    );
+    let m = learner.metrics.clone();
+    let envs = (16 / k).to_string();
+    let _actors: Vec<Proc> = (0..k)
+        .map(|i| {
+            actor(
+                &learner.grpc,
+                &["--envs", &envs],
+                &temp_dir(&format!("slots-{k}-{i}.log")),
+            )
+        })
+        .collect();
+    let s = wait_for(Duration::from_secs(180), "20 updates", || {
+        let s = scrape(&m)?;
+        (s["dialnav_learner_updates_total"] >= 20.0).then_some(s)
+    });
+    let updates = s["dialnav_learner_updates_total"];
+    assert_eq!(s["dialnav_learner_env_slots"], 16.0);
+    assert_eq!(s["dialnav_learner_assigned_slots"], 16.0);
+    assert_eq!(s["dialnav_learner_idle_actors"], 0.0);
+    assert_eq!(s["dialnav_learner_slot_reassignments_total"], 0.0);
+    assert_eq!(
+        s["dialnav_learner_stale_chunks_dropped_total"], 0.0,
+        "{k} actors: a chunk was wasted"
+    );
+    assert_eq!(
+        s["dialnav_learner_rejected_chunks_total{reason=\"slots\"}"],
+        0.0
+    );
+    // Counted at dequeue: the updates' chunks, plus at most one batch
+    // being gathered.
+    let accepted = s["dialnav_learner_accepted_chunks_total"];
+    let k = k as f64;
+    assert!(
+        accepted >= updates * k && accepted <= (updates + 1.0) * k,
+        "{accepted} chunks accepted for {updates} updates of {k} groups"
+    );
+    learner.proc.signal("TERM");
+    assert!(
+        learner
+            .proc
+            .wait(Duration::from_secs(30))
+            .is_some_and(|s| s.success())
+    );
+}
+
+#[test]
+fn sync_mode_with_two_actors_wastes_no_chunk() {
+    let _one = serialized();
+    sync_actors_drop_nothing(2);
+}
+
+#[test]
+fn sync_mode_with_four_actors_wastes_no_chunk() {
+    let _one = serialized();
+    sync_actors_drop_nothing(4);
+}
+
+/// Two runs of serve + two actors with the same seed end with the same
+/// weights and evaluations: each env slot plays the learner's seed
+/// streams, whichever actor holds it, and batches are in slot order.
+#[test]
+fn two_sync_runs_with_two_actors_give_identical_weights() {
+    let _one = serialized();
+    // 20 updates of 16 envs × 32 steps.
+    let steps = "10240";
+    let run = |name: &str| {
+        let dir = temp_dir(name);
+        let mut learner = serve(
+            &dir,
+            &["--total-steps", steps, "--seed", "3", "--min-actors", "2"],
+            &temp_dir(&format!("{name}-serve.log")),
+        );
+        let mut actors: Vec<Proc> = (0..2)
+            .map(|i| {
+                actor(
+                    &learner.grpc,
+                    &["--envs", "8"],
+                    &temp_dir(&format!("{name}-{i}.log")),
+                )
+            })
+            .collect();
+        let summary = learner.proc.line("{", Duration::from_secs(180));
+        assert!(summary.contains("\"env_steps\":10240"), "{summary}");
+        assert!(
+            learner
+                .proc
+                .wait(Duration::from_secs(20))
+                .is_some_and(|s| s.success())
+        );
+        for a in &mut actors {
+            assert!(a.wait(Duration::from_secs(20)).is_some_and(|s| s.success()));
+        }
+        dir
+    };
+    let (a, b) = (run("same-a"), run("same-b"));
+    assert_eq!(
+        weights(&a.join("last")),
+        weights(&b.join("last")),
+        "serve + two actors in sync mode with one seed gives one set of weights"
+    );
+    let evals = |d: &Path| std::fs::read_to_string(d.join("evals.csv")).unwrap();
+    assert_eq!(evals(&a), evals(&b));
+}
+
+/// A third actor finds every slot held and waits idle; when a holder is
+/// killed mid-run, the idle actor takes its slots over at once and
+/// training goes on, nothing wasted.
+#[test]
+fn an_idle_actor_takes_over_the_slots_of_one_that_leaves() {
+    let _one = serialized();
+    let dir = temp_dir("takeover");
+    let mut learner = serve(
+        &dir,
+        &["--total-steps", "100000000", "--min-actors", "2"],
+        &temp_dir("takeover-serve.log"),
+    );
+    let m = learner.metrics.clone();
+    let a = actor(&learner.grpc, &["--envs", "8"], &temp_dir("takeover-a.log"));
+    let _b = actor(&learner.grpc, &["--envs", "8"], &temp_dir("takeover-b.log"));
+    wait_for(Duration::from_secs(60), "two actors training", || {
+        (metric(&m, "dialnav_learner_updates_total")? >= 2.0).then_some(())
+    });
+    let _c = actor(&learner.grpc, &["--envs", "8"], &temp_dir("takeover-c.log"));
+    wait_for(Duration::from_secs(60), "the third actor idle", || {
+        let s = scrape(&m)?;
+        (s["dialnav_learner_idle_actors"] == 1.0 && s["dialnav_learner_connected_actors"] == 3.0)
+            .then_some(())
+    });
+    a.signal("KILL");
+    let s = wait_for(
+        Duration::from_secs(30),
+        "the idle actor to take over",
+        || {
+            let s = scrape(&m)?;
+            (s["dialnav_learner_slot_reassignments_total"] >= 1.0).then_some(s)
+        },
+    );
+    assert_eq!(s["dialnav_learner_idle_actors"], 0.0);
+    assert_eq!(s["dialnav_learner_assigned_slots"], 16.0);
+    let at = s["dialnav_learner_updates_total"];
+    let s = wait_for(
+        Duration::from_secs(60),
+        "updates after the takeover",
+        || {
+            let s = scrape(&m)?;
+            (s["dialnav_learner_updates_total"] >= at + 3.0).then_some(s)
+        },
+    );
+    assert_eq!(s["dialnav_learner_stale_chunks_dropped_total"], 0.0);
+    assert_eq!(
+        s["dialnav_learner_rejected_chunks_total{reason=\"slots\"}"],
+        0.0
+    );
+    learner.proc.signal("TERM");
+    assert!(
+        learner
+            .proc
+            .wait(Duration::from_secs(30))
+            .is_some_and(|s| s.success())
+    );
+}
+
 #[test]
 fn two_actors_train_one_killed_does_not_stop_training_and_sigterm_ends_cooperatively() {
     let _one = serialized();
