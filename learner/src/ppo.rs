@@ -1,6 +1,8 @@
-//! RecurrentPPO's configuration and its pure pieces: `compute_gae`, the
-//! clipped surrogate, the value and entropy losses, per-minibatch advantage
-//! normalisation. Every loss takes a mask so padding never counts.
+//! RecurrentPPO's configuration and its pure pieces: `compute_gae`,
+//! `compute_vtrace` (the off-policy correction for chunks of older policy
+//! versions), the clipped surrogate, the value and entropy losses,
+//! per-minibatch advantage normalisation. Every loss takes a mask so padding
+//! never counts.
 
 use dialnav_common::agent::sequence::SequenceMethod;
 use serde::{Deserialize, Serialize};
@@ -52,6 +54,28 @@ pub struct PpoConfig {
     /// weights, Adam and the losses stay f32). Measured 2.5× slower than f32
     /// on the 2-core development CPU (`--bench update`), so off.
     pub bf16: bool,
+    /// The advantages and value targets of an update: `gae` (GAE over the
+    /// behaviour critic's values, as sb3) or `vtrace` (IMPALA's V-trace over
+    /// the current critic's values, with truncated importance weights of the
+    /// current policy against the behaviour policy; for async mode's
+    /// lagging chunks). The PPO ratio is against the behaviour
+    /// log-probabilities either way.
+    pub advantages: AdvantageEstimator,
+    /// V-trace's ρ̄, the truncation of the importance weights in the
+    /// temporal differences and the advantages (IMPALA: 1).
+    pub vtrace_rho_bar: f64,
+    /// V-trace's c̄, the truncation of the trace coefficients (IMPALA: 1).
+    pub vtrace_c_bar: f64,
+}
+
+/// How an update turns a rollout into advantages and value targets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AdvantageEstimator {
+    /// Generalised advantage estimation on the behaviour values.
+    Gae,
+    /// V-trace on the current critic's values (off-policy corrected).
+    Vtrace,
 }
 
 impl Default for PpoConfig {
@@ -75,6 +99,9 @@ impl Default for PpoConfig {
             torch_threads: 2,
             sequence: SequenceMethod::Bucketed,
             bf16: false,
+            advantages: AdvantageEstimator::Gae,
+            vtrace_rho_bar: 1.0,
+            vtrace_c_bar: 1.0,
         }
     }
 }
@@ -154,6 +181,8 @@ impl PpoConfig {
             ("learning_rate", self.learning_rate),
             ("max_grad_norm", self.max_grad_norm),
             ("adam_eps", self.adam_eps),
+            ("vtrace_rho_bar", self.vtrace_rho_bar),
+            ("vtrace_c_bar", self.vtrace_c_bar),
         ] {
             if !(v > 0.0 && v.is_finite()) {
                 return err(field, format!("{v} must be positive and finite"));
@@ -241,9 +270,8 @@ pub fn compute_gae(
 /// - `A_t = ρ_t (r_t + γ v_{t+1} − V_t)` (the policy-gradient advantages).
 ///
 /// Returns `(advantages, value_targets)`. On-policy (`log_rhos` 0 and
-/// ρ̄ = c̄ = 1) the value targets are GAE's returns for the same λ. Not yet
-/// used by the update (async mode's correction is measured before it is
-/// chosen).
+/// ρ̄ = c̄ = 1) the value targets are GAE's returns for the same λ. The
+/// update uses it with `advantages = "vtrace"`.
 #[allow(clippy::too_many_arguments)]
 pub fn compute_vtrace(
     rewards: &[f32],
@@ -428,6 +456,16 @@ mod tests {
             ..PpoConfig::default()
         };
         assert_eq!(bad.validate().unwrap_err().field, "learning_rate");
+        let bad = PpoConfig {
+            vtrace_c_bar: 0.0,
+            ..PpoConfig::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "vtrace_c_bar");
+        assert_eq!(c.advantages, AdvantageEstimator::Gae);
+        let v: PpoConfig = toml::from_str("advantages = \"vtrace\"").unwrap();
+        assert_eq!(v.advantages, AdvantageEstimator::Vtrace);
+        let e = toml::from_str::<PpoConfig>("advantages = \"retrace\"").unwrap_err();
+        assert!(e.to_string().contains("retrace"), "{e}");
     }
 
     #[test]

@@ -24,9 +24,53 @@ use tch::{Device, Kind, Tensor};
 
 use crate::optim::Adam;
 use crate::ppo::{
-    PpoConfig, clip_fraction_and_kl, clipped_surrogate_loss, compute_gae, entropy,
-    explained_variance, normalize_advantages, value_loss,
+    AdvantageEstimator, PpoConfig, clip_fraction_and_kl, clipped_surrogate_loss, compute_gae,
+    compute_vtrace, entropy, explained_variance, normalize_advantages, value_loss,
 };
+
+/// A chunk's observations `[T, B, dim]`, actions `[T, B]` and initial
+/// recurrent state, on the learner's device.
+struct ChunkTensors {
+    obs: Tensor,
+    actions: Tensor,
+    init: RecurrentState,
+}
+
+impl ChunkTensors {
+    fn new(chunk: &TrajectoryChunk, device: Device) -> ChunkTensors {
+        let (t_len, b, dim) = (
+            chunk.n_steps as i64,
+            chunk.num_envs as i64,
+            chunk.obs_dim as i64,
+        );
+        let obs = Tensor::from_slice(&chunk.obs)
+            .view([t_len, b, dim])
+            .to_device(device);
+        let actions: Vec<i64> = chunk.actions.iter().map(|&a| i64::from(a)).collect();
+        let actions = Tensor::from_slice(&actions)
+            .view([t_len, b])
+            .to_device(device);
+        let hidden = (chunk.initial_state[0].len() as i64) / b;
+        let init = RecurrentState::from_vecs(&chunk.initial_state, b, hidden);
+        let on_device = |s: &tch::nn::LSTMState| {
+            tch::nn::LSTMState((s.0.0.to_device(device), s.0.1.to_device(device)))
+        };
+        ChunkTensors {
+            obs,
+            actions,
+            init: RecurrentState {
+                actor: on_device(&init.actor),
+                critic: on_device(&init.critic),
+            },
+        }
+    }
+}
+
+/// A `[T, B]` tensor's values, as f32 on the CPU, time-major.
+fn to_vec(t: &Tensor) -> Vec<f32> {
+    Vec::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1))
+        .expect("a float tensor")
+}
 
 /// What one update measured (means over its minibatches).
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -142,53 +186,82 @@ impl Learner {
         self.rng = rng;
     }
 
+    /// `ppo.advantages`' estimate for `chunk` (its observations, actions and
+    /// initial state already on the device): the advantages, the value
+    /// targets, and the values they are measured against (the behaviour
+    /// critic's for GAE, the current critic's for V-trace), each `[T, B]`.
+    fn advantages_and_targets(
+        &self,
+        chunk: &TrajectoryChunk,
+        obs: &Tensor,
+        actions: &Tensor,
+        init: &RecurrentState,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let p = &self.ppo;
+        match p.advantages {
+            AdvantageEstimator::Gae => {
+                let (adv, returns) = compute_gae(
+                    &chunk.rewards,
+                    &chunk.values,
+                    &chunk.episode_ends(),
+                    &chunk.truncation_values,
+                    &chunk.last_values,
+                    p.gamma as f32,
+                    p.gae_lambda as f32,
+                );
+                (adv, returns, chunk.values.clone())
+            }
+            AdvantageEstimator::Vtrace => {
+                // The current policy's log-probabilities and values of the
+                // behaviour's actions, over the whole chunk.
+                let (log_p, values) = tch::no_grad(|| {
+                    let (out, _) =
+                        self.model
+                            .forward_with(obs, &chunk.episode_starts, init, p.sequence);
+                    let log_p = out
+                        .logits
+                        .log_softmax(-1, Kind::Float)
+                        .gather(-1, &actions.unsqueeze(-1), false)
+                        .squeeze_dim(-1);
+                    (to_vec(&log_p), to_vec(&out.values))
+                });
+                let log_rhos: Vec<f32> = log_p
+                    .iter()
+                    .zip(&chunk.log_probs)
+                    .map(|(a, b)| a - b)
+                    .collect();
+                let (adv, targets) = compute_vtrace(
+                    &chunk.rewards,
+                    &values,
+                    &chunk.episode_ends(),
+                    &chunk.truncation_values,
+                    &chunk.last_values,
+                    &log_rhos,
+                    p.gamma as f32,
+                    p.gae_lambda as f32,
+                    p.vtrace_rho_bar as f32,
+                    p.vtrace_c_bar as f32,
+                );
+                (adv, targets, values)
+            }
+        }
+    }
+
     /// One PPO update on a rollout chunk; returns its statistics.
     pub fn update(&mut self, chunk: &TrajectoryChunk) -> UpdateStats {
         let start = Instant::now();
-        let (t_len, b, dim) = (
-            chunk.n_steps as i64,
-            chunk.num_envs as i64,
-            chunk.obs_dim as i64,
-        );
+        let (t_len, b) = (chunk.n_steps as i64, chunk.num_envs as i64);
         let p = &self.ppo;
-        let (adv, returns) = compute_gae(
-            &chunk.rewards,
-            &chunk.values,
-            &chunk.episode_ends(),
-            &chunk.truncation_values,
-            &chunk.last_values,
-            p.gamma as f32,
-            p.gae_lambda as f32,
-        );
-        let ev = explained_variance(&chunk.values, &returns);
         // The chunk's data moves to the device once; every minibatch picks
         // from these (a no-op on the CPU).
         let device = self.device();
         let tb = |v: &[f32]| Tensor::from_slice(v).view([t_len, b]).to_device(device);
-        let obs = Tensor::from_slice(&chunk.obs)
-            .view([t_len, b, dim])
-            .to_device(device);
-        let actions = Tensor::from_slice(
-            &chunk
-                .actions
-                .iter()
-                .map(|&a| i64::from(a))
-                .collect::<Vec<_>>(),
-        )
-        .view([t_len, b])
-        .to_device(device);
+        let ChunkTensors { obs, actions, init } = ChunkTensors::new(chunk, device);
+        let (adv, returns, baseline) = self.advantages_and_targets(chunk, &obs, &actions, &init);
+        let ev = explained_variance(&baseline, &returns);
         let old_log_probs = tb(&chunk.log_probs);
         let adv = tb(&adv);
         let returns = tb(&returns);
-        let hidden = (chunk.initial_state[0].len() as i64) / b;
-        let init = RecurrentState::from_vecs(&chunk.initial_state, b, hidden);
-        let on_device = |s: &tch::nn::LSTMState| {
-            tch::nn::LSTMState((s.0.0.to_device(device), s.0.1.to_device(device)))
-        };
-        let init = RecurrentState {
-            actor: on_device(&init.actor),
-            critic: on_device(&init.critic),
-        };
         let envs_per_mb = (p.minibatch_size / chunk.n_steps).clamp(1, chunk.num_envs);
 
         let mut sums = [0.0f64; 6];
@@ -302,6 +375,101 @@ mod tests {
         let flat = learner.model().to_flat();
         let weights = flat.tensors.into_iter().flat_map(|(_, _, v)| v).collect();
         (learner, weights)
+    }
+
+    /// A small learner with `advantages`, and a chunk its current weights
+    /// collected.
+    fn learner_and_chunk(advantages: AdvantageEstimator) -> (Learner, TrajectoryChunk) {
+        let sim = Arc::new(Sim::paper());
+        let shape = RunShape::new(InputKind::Joint, &sim);
+        let policy = PolicyConfig {
+            lstm_hidden: 16,
+            mlp_hidden: 8,
+            ..PolicyConfig::default()
+        };
+        let ppo = PpoConfig {
+            num_envs: 4,
+            n_steps: 32,
+            minibatch_size: 64,
+            n_epochs: 4,
+            advantages,
+            ..PpoConfig::default()
+        };
+        let learner = Learner::new(
+            &policy,
+            &ppo,
+            shape.input_dim,
+            shape.num_actions,
+            5,
+            Device::Cpu,
+        );
+        let mut worker = RolloutWorker::new(sim, InputKind::Joint, &policy, 4, 32, 5);
+        worker
+            .set_weights(learner.version(), &learner.model().to_flat())
+            .unwrap();
+        let chunk = worker.collect();
+        (learner, chunk)
+    }
+
+    fn estimate(learner: &Learner, chunk: &TrajectoryChunk) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let t = ChunkTensors::new(chunk, Device::Cpu);
+        learner.advantages_and_targets(chunk, &t.obs, &t.actions, &t.init)
+    }
+
+    fn max_gap(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
+    /// On a chunk its own weights collected, V-trace (ρ̄ = c̄ = 1) reads the
+    /// rollout's values back from the current critic and gives GAE's value
+    /// targets.
+    #[test]
+    fn vtrace_on_an_on_policy_chunk_gives_gaes_value_targets() {
+        let (vtrace, chunk) = learner_and_chunk(AdvantageEstimator::Vtrace);
+        let (gae, _) = learner_and_chunk(AdvantageEstimator::Gae);
+        let (_, targets, values) = estimate(&vtrace, &chunk);
+        let (_, returns, behaviour) = estimate(&gae, &chunk);
+        assert_eq!(behaviour, chunk.values);
+        assert!(
+            max_gap(&values, &chunk.values) < 1e-5,
+            "the current critic is the behaviour's"
+        );
+        assert!(
+            max_gap(&targets, &returns) < 1e-4,
+            "{}",
+            max_gap(&targets, &returns)
+        );
+    }
+
+    /// After an update, the chunk is an older policy's: V-trace's importance
+    /// weights move its targets away from GAE's, and training on it stays
+    /// finite.
+    #[test]
+    fn vtrace_corrects_a_chunk_of_an_older_policy() {
+        let (mut learner, chunk) = learner_and_chunk(AdvantageEstimator::Vtrace);
+        learner.update(&chunk);
+        let (adv, targets, values) = estimate(&learner, &chunk);
+        assert!(max_gap(&values, &chunk.values) > 1e-3, "the critic moved");
+        let (_, gae_returns) = compute_gae(
+            &chunk.rewards,
+            &chunk.values,
+            &chunk.episode_ends(),
+            &chunk.truncation_values,
+            &chunk.last_values,
+            0.99,
+            0.95,
+        );
+        assert!(max_gap(&targets, &gae_returns) > 1e-3);
+        assert!(adv.iter().chain(&targets).all(|x| x.is_finite()));
+        let stats = learner.update(&chunk);
+        assert!(
+            stats.value_loss.is_finite() && stats.policy_loss.is_finite(),
+            "{stats:?}"
+        );
     }
 
     #[test]
