@@ -1,9 +1,17 @@
 //! Checkpoints: a directory with the weights (`model.safetensors`), Adam's
 //! moments (`optimizer.safetensors`), counters, generator states and the
-//! rollout worker's snapshot (`state.json`), the run config (`config.toml`)
-//! and the domain (`domain.toml`). Written atomically: into a temporary
-//! directory, every file fsynced, then renamed into place, the previous
-//! checkpoint kept as `<name>.prev`.
+//! rollout worker's snapshot (`state.json`), the run config (`config.toml`),
+//! the domain (`domain.toml`) and `manifest.json`, the size and SHA-256 of
+//! each of those five files. Written atomically: into a temporary directory
+//! (`.<name>.tmp`), every file fsynced, the manifest last, then renamed into
+//! place, the previous checkpoint kept as `<name>.prev`.
+//!
+//! Every read checks the manifest first: a checkpoint whose files are
+//! missing, truncated or altered falls back to `<name>.prev` (a warning
+//! names what failed), and when both fail the error names both. A crash at
+//! any point of a save leaves the new checkpoint or the previous one
+//! loadable, never a mix (the unit tests stop a save after each of its
+//! steps).
 //!
 //! Device-independent: tensors are written from CPU copies and loaded onto
 //! whatever device the model and the optimizer live on, so a run trained on
@@ -17,6 +25,7 @@ use dialnav_common::agent::policy::ActorCritic;
 use dialnav_common::agent::rollout::WorkerSnapshot;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 use tch::{Device, Tensor};
 
 use crate::config::RunConfig;
@@ -122,16 +131,140 @@ fn invalid(path: &Path, message: impl Into<String>) -> CheckpointError {
     }
 }
 
+/// The files of a checkpoint the manifest covers, in writing order.
+pub const FILES: [&str; 5] = [
+    "model.safetensors",
+    "optimizer.safetensors",
+    "state.json",
+    "config.toml",
+    "domain.toml",
+];
+
+/// The manifest's name.
+const MANIFEST: &str = "manifest.json";
+
+/// One file's size and digest.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileDigest {
+    bytes: u64,
+    sha256: String,
+}
+
+/// `manifest.json`: each file's size and SHA-256.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Manifest {
+    files: std::collections::BTreeMap<String, FileDigest>,
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+fn digest_of(path: &Path) -> Result<FileDigest, CheckpointError> {
+    let bytes = fs::read(path).map_err(io(path))?;
+    Ok(FileDigest {
+        bytes: bytes.len() as u64,
+        sha256: sha256_hex(&bytes),
+    })
+}
+
+/// Test-only fault injection: a save stops (as if the process died) at
+/// its `n`-th step — after a file's write, its fsync, a removal or a rename.
+#[cfg(test)]
+pub(crate) mod fault {
+    use std::cell::Cell;
+
+    thread_local! {
+        static STOP_AT: Cell<Option<usize>> = const { Cell::new(None) };
+        static STEPS: Cell<usize> = const { Cell::new(0) };
+    }
+
+    /// The next save on this thread stops after `n` steps (`None`: never).
+    pub(crate) fn stop_after(n: Option<usize>) {
+        STOP_AT.with(|s| s.set(n));
+        STEPS.with(|s| s.set(0));
+    }
+
+    /// Steps taken since the last `stop_after`.
+    pub(crate) fn steps() -> usize {
+        STEPS.with(Cell::get)
+    }
+
+    pub(super) fn step(what: &str) -> Result<(), super::CheckpointError> {
+        let n = STEPS.with(|s| {
+            s.set(s.get() + 1);
+            s.get()
+        });
+        if STOP_AT.with(Cell::get) == Some(n) {
+            return Err(super::CheckpointError::Invalid {
+                path: what.into(),
+                message: format!("fault injected after step {n}"),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A step of a save, where the tests may stop it.
+#[cfg(test)]
+fn step(what: &str) -> Result<(), CheckpointError> {
+    fault::step(what)
+}
+
+#[cfg(not(test))]
+#[inline(always)]
+fn step(_what: &str) -> Result<(), CheckpointError> {
+    Ok(())
+}
+
 fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     let mut f = File::create(path).map_err(io(path))?;
     f.write_all(bytes).map_err(io(path))?;
-    f.sync_all().map_err(io(path))
+    step("write")?;
+    f.sync_all().map_err(io(path))?;
+    step("fsync")
 }
 
 fn sync_file(path: &Path) -> Result<(), CheckpointError> {
+    step("write")?;
     File::open(path)
         .and_then(|f| f.sync_all())
-        .map_err(io(path))
+        .map_err(io(path))?;
+    step("fsync")
+}
+
+/// The temporary directory a save of `dir` writes into first.
+fn tmp_dir(dir: &Path) -> PathBuf {
+    let name = dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("checkpoint");
+    dir.with_file_name(format!(".{name}.tmp"))
+}
+
+/// The previous checkpoint a save of `dir` keeps.
+fn prev_dir(dir: &Path) -> PathBuf {
+    let name = dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("checkpoint");
+    dir.with_file_name(format!("{name}.prev"))
+}
+
+/// Removes what an interrupted save of `dir` left behind (its temporary
+/// directory); returns whether there was any.
+pub fn remove_leftovers(dir: &Path) -> Result<bool, CheckpointError> {
+    let tmp = tmp_dir(dir);
+    if !tmp.exists() {
+        return Ok(false);
+    }
+    fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    Ok(true)
 }
 
 /// Writes a checkpoint to `dir` atomically, keeping the previous one as
@@ -144,39 +277,100 @@ pub fn save(
     config: &RunConfig,
     domain_toml: &str,
 ) -> Result<(), CheckpointError> {
-    let name = dir
-        .file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or("checkpoint");
     let parent = dir.parent().unwrap_or(Path::new("."));
-    let tmp = parent.join(format!(".{name}.tmp"));
-    let prev = parent.join(format!("{name}.prev"));
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-    }
+    let tmp = tmp_dir(dir);
+    let prev = prev_dir(dir);
+    remove_leftovers(dir)?;
     fs::create_dir_all(&tmp).map_err(io(&tmp))?;
-    let model_path = tmp.join("model.safetensors");
     let mut weights: Vec<(String, Tensor)> = model.var_store().variables().into_iter().collect();
     weights.sort_by(|a, b| a.0.cmp(&b.0));
-    write_cpu_tensors(&model_path, &weights)?;
-    let opt_path = tmp.join("optimizer.safetensors");
-    write_cpu_tensors(&opt_path, &opt.state_tensors())?;
+    write_cpu_tensors(&tmp.join(FILES[0]), &weights)?;
+    write_cpu_tensors(&tmp.join(FILES[1]), &opt.state_tensors())?;
     write_synced(
-        &tmp.join("state.json"),
+        &tmp.join(FILES[2]),
         &serde_json::to_vec(state).expect("run state serializes"),
     )?;
-    write_synced(&tmp.join("config.toml"), config.to_toml().as_bytes())?;
-    write_synced(&tmp.join("domain.toml"), domain_toml.as_bytes())?;
+    write_synced(&tmp.join(FILES[3]), config.to_toml().as_bytes())?;
+    write_synced(&tmp.join(FILES[4]), domain_toml.as_bytes())?;
+    let mut files = std::collections::BTreeMap::new();
+    for name in FILES {
+        files.insert(name.to_owned(), digest_of(&tmp.join(name))?);
+    }
+    write_synced(
+        &tmp.join(MANIFEST),
+        &serde_json::to_vec_pretty(&Manifest { files }).expect("a manifest serializes"),
+    )?;
     if dir.exists() {
         if prev.exists() {
             fs::remove_dir_all(&prev).map_err(io(&prev))?;
+            step("remove prev")?;
         }
         fs::rename(dir, &prev).map_err(io(dir))?;
+        step("rename to prev")?;
     }
     fs::rename(&tmp, dir).map_err(io(dir))?;
+    step("rename into place")?;
     File::open(parent)
         .and_then(|d| d.sync_all())
         .map_err(io(parent))
+}
+
+fn format_error(state_path: &Path, format: u32) -> CheckpointError {
+    invalid(
+        state_path,
+        format!(
+            "format {format} (this build reads {FORMAT}; a run of another format cannot resume)"
+        ),
+    )
+}
+
+/// Why `dir` is not a checkpoint to trust: a missing or unreadable
+/// manifest, a file missing, of another size or another digest.
+fn verify(dir: &Path) -> Result<(), CheckpointError> {
+    if !dir.is_dir() {
+        return Err(CheckpointError::Io {
+            path: dir.to_path_buf(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such directory"),
+        });
+    }
+    let path = dir.join(MANIFEST);
+    if !path.exists() {
+        // A checkpoint of format 1 had no manifest: name its format.
+        let state_path = dir.join(FILES[2]);
+        if let Ok(text) = fs::read(&state_path)
+            && let Ok(FormatOnly { format }) = serde_json::from_slice(&text)
+            && format != FORMAT
+        {
+            return Err(format_error(&state_path, format));
+        }
+        return Err(invalid(&path, "missing: not a checkpoint directory"));
+    }
+    let text = fs::read(&path).map_err(io(&path))?;
+    let manifest: Manifest =
+        serde_json::from_slice(&text).map_err(|e| invalid(&path, e.to_string()))?;
+    for name in FILES {
+        let file = dir.join(name);
+        let Some(want) = manifest.files.get(name) else {
+            return Err(invalid(&path, format!("does not list {name}")));
+        };
+        let got = digest_of(&file)?;
+        if got.bytes != want.bytes {
+            return Err(invalid(
+                &file,
+                format!(
+                    "{} bytes, the manifest says {} (truncated or altered)",
+                    got.bytes, want.bytes
+                ),
+            ));
+        }
+        if got.sha256 != want.sha256 {
+            return Err(invalid(
+                &file,
+                "its SHA-256 differs from the manifest's (corrupt)",
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Writes `tensors` as safetensors from CPU copies (a no-op copy for CPU
@@ -190,28 +384,37 @@ fn write_cpu_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<(), Ch
     sync_file(path)
 }
 
-/// The directory to read a checkpoint from: `dir`, or, when a crash
-/// interrupted a rotation after the old checkpoint moved aside and before
-/// the new one moved in, the previous one (`<dir>.prev`).
-pub fn resolve(dir: &Path) -> PathBuf {
-    if dir.join("model.safetensors").exists() {
-        return dir.to_path_buf();
+/// The directory to read a checkpoint from: `dir` when its manifest holds,
+/// else the previous one (`<dir>.prev`: a crash between the two renames of
+/// a save, or a damaged `dir`) with a warning naming what failed; an error
+/// naming both when neither holds.
+pub fn resolve(dir: &Path) -> Result<PathBuf, CheckpointError> {
+    let first = match verify(dir) {
+        Ok(()) => return Ok(dir.to_path_buf()),
+        Err(e) => e,
+    };
+    let prev = prev_dir(dir);
+    if !prev.exists() {
+        return Err(first);
     }
-    let name = dir
-        .file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or("checkpoint");
-    let prev = dir.with_file_name(format!("{name}.prev"));
-    if !dir.exists() && prev.join("model.safetensors").exists() {
-        tracing::warn!(checkpoint = %dir.display(), fallback = %prev.display(), "checkpoint missing; using the previous one");
-        return prev;
+    match verify(&prev) {
+        Ok(()) => {
+            tracing::warn!(checkpoint = %dir.display(), error = %first, fallback = %prev.display(), "checkpoint unusable; using the previous one");
+            Ok(prev)
+        }
+        Err(second) => Err(invalid(
+            dir,
+            format!(
+                "unusable ({first}), and so is {} ({second})",
+                prev.display()
+            ),
+        )),
     }
-    dir.to_path_buf()
 }
 
 /// The run config and domain text a checkpoint was trained with.
 pub fn read_config(dir: &Path) -> Result<(RunConfig, String), CheckpointError> {
-    let dir = &resolve(dir);
+    let dir = &resolve(dir)?;
     let config_path = dir.join("config.toml");
     let text = fs::read_to_string(&config_path).map_err(io(&config_path))?;
     let config = RunConfig::from_toml_str(&text, &config_path.display().to_string())
@@ -224,7 +427,7 @@ pub fn read_config(dir: &Path) -> Result<(RunConfig, String), CheckpointError> {
 /// Loads the weights into `model`, on whatever device it lives on: the
 /// file's CPU tensors are copied to each variable's device.
 pub fn load_model(dir: &Path, model: &mut ActorCritic) -> Result<(), CheckpointError> {
-    let dir = &resolve(dir);
+    let dir = &resolve(dir)?;
     let path = dir.join("model.safetensors");
     if !path.exists() {
         return Err(invalid(&path, "missing: not a checkpoint directory"));
@@ -259,18 +462,13 @@ pub fn load_model(dir: &Path, model: &mut ActorCritic) -> Result<(), CheckpointE
 
 /// The run state alone (counters, generators), without the optimiser.
 pub fn read_state(dir: &Path) -> Result<RunState, CheckpointError> {
-    let dir = &resolve(dir);
+    let dir = &resolve(dir)?;
     let state_path = dir.join("state.json");
     let text = fs::read(&state_path).map_err(io(&state_path))?;
     let FormatOnly { format } =
         serde_json::from_slice(&text).map_err(|e| invalid(&state_path, e.to_string()))?;
     if format != FORMAT {
-        return Err(invalid(
-            &state_path,
-            format!(
-                "format {format} (this build reads {FORMAT}; a run of another format cannot resume)"
-            ),
-        ));
+        return Err(format_error(&state_path, format));
     }
     serde_json::from_slice(&text).map_err(|e| invalid(&state_path, e.to_string()))
 }
@@ -278,7 +476,7 @@ pub fn read_state(dir: &Path) -> Result<RunState, CheckpointError> {
 /// Loads Adam's moments (onto their parameters' device) and the run state.
 pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointError> {
     let state = read_state(dir)?;
-    let dir = &resolve(dir);
+    let dir = &resolve(dir)?;
     let opt_path = dir.join("optimizer.safetensors");
     let tensors =
         Tensor::read_safetensors(&opt_path).map_err(|e| invalid(&opt_path, e.to_string()))?;
@@ -421,7 +619,20 @@ mod tests {
     #[test]
     fn a_state_of_another_format_is_refused_by_its_format() {
         let dir = std::env::temp_dir().join(format!("dialnav-ckpt-format-{}", std::process::id()));
-        fs::create_dir_all(&dir).unwrap();
+        let _ = fs::remove_dir_all(&dir);
+        let (config, l) = small(1);
+        save(
+            &dir,
+            l.model(),
+            l.optimizer(),
+            &state(),
+            &config,
+            PAPER_DOMAIN_TOML,
+        )
+        .unwrap();
+        assert_eq!(read_state(&dir).unwrap(), state());
+        // Format 1 had no manifest and one sampling generator per worker.
+        fs::remove_file(dir.join("manifest.json")).unwrap();
         let mut old = serde_json::to_value(state()).unwrap();
         old["format"] = 1.into();
         old["worker"] = serde_json::json!({"rng": [1, 2, 3, 4]});
@@ -432,12 +643,150 @@ mod tests {
             e.to_string().contains("format 1 (this build reads 2"),
             "{e}"
         );
-        fs::write(
-            dir.join("state.json"),
-            serde_json::to_vec(&state()).unwrap(),
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    /// A small learner whose weights depend on `seed`.
+    fn small(seed: u64) -> (RunConfig, Learner) {
+        let mut config = RunConfig::default();
+        config.policy.lstm_hidden = 16;
+        config.policy.mlp_hidden = 8;
+        let l = learner(&config, seed, Device::Cpu);
+        (config, l)
+    }
+
+    fn state_at(env_steps: u64) -> RunState {
+        RunState {
+            env_steps,
+            ..state()
+        }
+    }
+
+    fn save_at(dir: &Path, seed: u64) {
+        let (config, l) = small(seed);
+        save(
+            dir,
+            l.model(),
+            l.optimizer(),
+            &state_at(seed),
+            &config,
+            PAPER_DOMAIN_TOML,
         )
         .unwrap();
-        assert_eq!(read_state(&dir).unwrap(), state());
-        let _ = fs::remove_dir_all(&dir);
+    }
+
+    /// The seed of the checkpoint `dir` resolves to, read back from both
+    /// its state and its weights: they must agree (never a mix).
+    fn loaded_seed(dir: &Path) -> u64 {
+        let seed = read_state(dir).unwrap().env_steps;
+        let (_, mut l) = small(999);
+        load_model(dir, l.model_mut()).unwrap();
+        assert_eq!(
+            l.model().to_flat(),
+            small(seed).1.model().to_flat(),
+            "the weights are those of the state's save"
+        );
+        seed
+    }
+
+    fn flip_a_byte(path: &Path) {
+        let mut bytes = fs::read(path).unwrap();
+        let i = bytes.len() / 2;
+        bytes[i] ^= 0x40;
+        fs::write(path, bytes).unwrap();
+    }
+
+    #[test]
+    fn a_damaged_last_falls_back_to_prev_and_two_damaged_ones_are_named() {
+        let root = std::env::temp_dir().join(format!("dialnav-ckpt-digest-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&root);
+        let last = root.join("last");
+        for damage in ["flip", "truncate", "manifest", "missing"] {
+            let _ = fs::remove_dir_all(&root);
+            save_at(&last, 1);
+            save_at(&last, 2);
+            assert_eq!(loaded_seed(&last), 2);
+            match damage {
+                "flip" => flip_a_byte(&last.join("model.safetensors")),
+                "truncate" => {
+                    let f = fs::OpenOptions::new()
+                        .write(true)
+                        .open(last.join("optimizer.safetensors"))
+                        .unwrap();
+                    f.set_len(100).unwrap();
+                }
+                "manifest" => fs::remove_file(last.join("manifest.json")).unwrap(),
+                _ => fs::remove_file(last.join("state.json")).unwrap(),
+            }
+            assert_eq!(loaded_seed(&last), 1, "{damage}: the previous checkpoint");
+            let mut opt = small(1).1;
+            load_training(&last, opt.optimizer_mut()).unwrap();
+        }
+        // Both damaged: an error naming both (bad input, exit 2).
+        flip_a_byte(&root.join("last.prev").join("state.json"));
+        let e = read_state(&last).unwrap_err();
+        let text = e.to_string();
+        assert!(matches!(e, CheckpointError::Invalid { .. }), "{e}");
+        assert!(
+            text.contains("last.prev") && text.contains("state.json") && text.contains("SHA-256"),
+            "{text}"
+        );
+        assert_eq!(crate::LearnerError::Checkpoint(e).exit_code(), 2);
+        let _ = fs::remove_dir_all(&root);
+    }
+
+    /// A save stopped after each of its steps (every write, fsync, removal
+    /// and rename) leaves a checkpoint that loads as the new save or as the
+    /// previous one, never a mix; the next save or start removes what it
+    /// left.
+    #[test]
+    fn a_save_stopped_at_any_step_leaves_the_new_or_the_previous_checkpoint() {
+        let root = std::env::temp_dir().join(format!("dialnav-ckpt-crash-{}", std::process::id()));
+        let last = root.join("last");
+        let _ = fs::remove_dir_all(&root);
+        save_at(&last, 1);
+        save_at(&last, 2);
+        fault::stop_after(None);
+        save_at(&last, 3);
+        let steps = fault::steps();
+        assert!(steps >= 15, "{steps} steps in a save");
+        let mut seen = std::collections::BTreeSet::new();
+        for n in 1..=steps {
+            let _ = fs::remove_dir_all(&root);
+            save_at(&last, 1);
+            save_at(&last, 2);
+            fault::stop_after(Some(n));
+            let (config, l) = small(3);
+            let stopped = save(
+                &last,
+                l.model(),
+                l.optimizer(),
+                &state_at(3),
+                &config,
+                PAPER_DOMAIN_TOML,
+            );
+            fault::stop_after(None);
+            assert!(stopped.is_err(), "step {n} of {steps} stops the save");
+            let seed = loaded_seed(&last);
+            assert!(
+                seed == 2 || seed == 3,
+                "step {n}: loaded the save of seed {seed}"
+            );
+            seen.insert(seed);
+            remove_leftovers(&last).unwrap();
+            assert!(!root.join(".last.tmp").exists());
+            save_at(&last, 4);
+            assert_eq!(
+                loaded_seed(&last),
+                4,
+                "step {n}: a save after the crash works"
+            );
+        }
+        assert_eq!(
+            seen.into_iter().collect::<Vec<_>>(),
+            vec![2, 3],
+            "early stops keep the old, the last ones the new"
+        );
+        let _ = fs::remove_dir_all(&root);
     }
 }

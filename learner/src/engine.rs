@@ -203,6 +203,13 @@ impl<'a, T: Transport> Engine<'a, T> {
                 message: "cannot be used with --resume".into(),
             });
         }
+        // A save the last process did not finish (a crash, a full disk)
+        // left its temporary directory: it is never read, so it goes.
+        for name in ["last", "best"] {
+            if checkpoint::remove_leftovers(&run_dir.join(name))? {
+                tracing::warn!(checkpoint = %run_dir.join(name).display(), "removed the temporary directory of an unfinished save");
+            }
+        }
         if opts.resume {
             checkpoint::load_model(&last_dir, learner.model_mut())?;
             state = checkpoint::load_training(&last_dir, learner.optimizer_mut())?;
