@@ -380,7 +380,17 @@ fn write_cpu_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<(), Ch
         .iter()
         .map(|(n, t)| (n.as_str(), t.to_device(Device::Cpu).contiguous()))
         .collect();
-    Tensor::write_safetensors(&cpu, path).map_err(|e| invalid(path, e.to_string()))?;
+    Tensor::write_safetensors(&cpu, path).map_err(|e| match e {
+        // A full disk or a failing device is I/O (exit 1), not a bad file.
+        tch::TchError::SafeTensorError {
+            err: safetensors::SafeTensorError::IoError(source),
+            ..
+        } => CheckpointError::Io {
+            path: path.to_path_buf(),
+            source,
+        },
+        e => invalid(path, e.to_string()),
+    })?;
     sync_file(path)
 }
 

@@ -250,3 +250,108 @@ fn linear_schedules_move_the_learning_rate_and_the_entropy_weight_per_update() {
         [0.002, 0.0015, 0.001, 0.0005],
     );
 }
+
+/// Why this machine cannot run the full-disk test, if it cannot: it needs
+/// root and a mount namespace of its own (`unshare --mount`).
+fn mount_namespace_unavailable() -> Option<String> {
+    let probe = std::process::Command::new("unshare")
+        .args(["--mount", "--propagation", "private", "true"])
+        .output();
+    match probe {
+        Err(e) => Some(format!("unshare: {e}")),
+        Ok(o) if !o.status.success() => Some(format!(
+            "unshare --mount: {} (needs root)",
+            String::from_utf8_lossy(&o.stderr).trim()
+        )),
+        Ok(_) => None,
+    }
+}
+
+/// A run directory on a 3 MiB tmpfs (in a mount namespace the test makes):
+/// the disk fills at a later checkpoint; `learner local` exits 1 naming the
+/// directory and the error, the `last/` it wrote before still loads, and the
+/// temporary directory the failed save left is removed at the next start.
+#[test]
+fn a_full_disk_ends_the_run_with_exit_1_and_leaves_last_loadable() {
+    if let Some(why) = mount_namespace_unavailable() {
+        eprintln!("full-disk test skipped: {why}");
+        return;
+    }
+    let dir = temp_dir("enospc");
+    let (mnt, out) = (dir.join("mnt"), dir.join("out"));
+    std::fs::create_dir_all(&mnt).unwrap();
+    std::fs::create_dir_all(&out).unwrap();
+    let (mut config, domain) = easy_short(10_000_000, 1024, 5);
+    config.train.seed = 1;
+    let config_path = dir.join("config.toml");
+    std::fs::write(&config_path, config.to_toml()).unwrap();
+    let domain_path = dir.join("domain.toml");
+    std::fs::write(&domain_path, &domain).unwrap();
+    let run = mnt.join("run");
+    let script = format!(
+        "set -u
+mount -t tmpfs -o size=3m tmpfs '{mnt}'
+'{learner}' local --config '{config}' --domain '{domain}' --run-dir '{run}' >'{out}/stdout' 2>'{out}/stderr'
+echo $? >'{out}/rc'
+cp -a '{run}' '{out}/run'",
+        mnt = mnt.display(),
+        learner = env!("CARGO_BIN_EXE_learner"),
+        config = config_path.display(),
+        domain = domain_path.display(),
+        run = run.display(),
+        out = out.display(),
+    );
+    let status = std::process::Command::new("timeout")
+        .args([
+            "300",
+            "unshare",
+            "--mount",
+            "--propagation",
+            "private",
+            "sh",
+            "-c",
+        ])
+        .arg(&script)
+        .status()
+        .unwrap();
+    assert!(status.success(), "the namespace script: {status}");
+    let rc = std::fs::read_to_string(out.join("rc")).unwrap();
+    let stderr = std::fs::read_to_string(out.join("stderr")).unwrap();
+    assert_eq!(rc.trim(), "1", "exit 1 on a full disk: {stderr}");
+    assert!(
+        stderr.contains(&run.display().to_string()) && stderr.contains("No space left on device"),
+        "the error names the directory and the cause: {stderr}"
+    );
+    let copy = out.join("run");
+    let before = column(&copy, "updates.jsonl", "env_steps").len();
+    assert!(before >= 2, "some training before the disk filled");
+    load_policy(&copy.join("last")).expect("last/ still loads");
+    let leftovers: Vec<_> = [".last.tmp", ".best.tmp"]
+        .iter()
+        .filter(|n| copy.join(n).exists())
+        .collect();
+    assert!(
+        !leftovers.is_empty(),
+        "the failed save left its temporary directory"
+    );
+    // The next start (here a resume with room to write) removes it.
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(copy.join("last/state.json")).unwrap())
+            .unwrap();
+    let at = state["env_steps"].as_u64().unwrap();
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_learner"))
+        .args(["local", "--resume", "--run-dir"])
+        .arg(&copy)
+        .args(["--total-steps", &(at + 512).to_string()])
+        .stdout(std::process::Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success(), "the resume: {status}");
+    for name in leftovers {
+        assert!(
+            !copy.join(name).exists(),
+            "{name} removed at the next start"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
