@@ -245,6 +245,24 @@ pub struct ServeArgs {
     /// few actors joined) before the actors present take them over.
     #[arg(long, default_value_t = 5.0, value_name = "SECONDS")]
     pub slot_wait: f64,
+    /// Open connections at most; one past it is closed at once.
+    #[arg(long, default_value_t = 256, value_name = "N")]
+    pub max_connections: usize,
+    /// Calls (HTTP/2 streams) one connection may have open at once.
+    #[arg(long, default_value_t = 16, value_name = "N")]
+    pub max_streams_per_connection: u32,
+    /// Seconds a new connection has to send the HTTP/2 preface and a first
+    /// complete request before it is closed.
+    #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
+    pub handshake_timeout: f64,
+    /// Seconds a push stream may go without a complete frame before it is
+    /// ended (DEADLINE_EXCEEDED).
+    #[arg(long, default_value_t = 60.0, value_name = "SECONDS")]
+    pub push_idle_timeout: f64,
+    /// Seconds a push may wait for a place in the learner's queue before it
+    /// is refused (RESOURCE_EXHAUSTED: load shedding).
+    #[arg(long, default_value_t = 30.0, value_name = "SECONDS")]
+    pub push_queue_wait: f64,
 }
 
 /// `learner plot`.

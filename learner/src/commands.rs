@@ -179,10 +179,27 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
             "must be a positive number".into(),
         ));
     }
-    if !(args.slot_wait.is_finite() && args.slot_wait >= 0.0) {
+    let seconds = |name: &'static str, value: f64, least: f64| {
+        if value.is_finite() && value >= least && value <= 86_400.0 {
+            Ok(std::time::Duration::from_secs_f64(value))
+        } else {
+            Err(option(
+                name,
+                format!("{value}: must be a number of seconds from {least} to 86400"),
+            ))
+        }
+    };
+    let slot_wait = seconds("--slot-wait", args.slot_wait, 0.0)?;
+    let handshake_timeout = seconds("--handshake-timeout", args.handshake_timeout, 0.1)?;
+    let push_idle_timeout = seconds("--push-idle-timeout", args.push_idle_timeout, 0.1)?;
+    let push_queue_wait = seconds("--push-queue-wait", args.push_queue_wait, 0.0)?;
+    if args.max_connections == 0 {
+        return Err(option("--max-connections", "must be at least 1".into()));
+    }
+    if args.max_streams_per_connection < 2 {
         return Err(option(
-            "--slot-wait",
-            "must be a number of seconds, at least 0".into(),
+            "--max-streams-per-connection",
+            "must be at least 2 (an actor keeps its weights stream open beside a push)".into(),
         ));
     }
     if args.ingest_only && args.mode == ModeName::Sync {
@@ -209,7 +226,12 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
         queue_chunks: args.queue_chunks,
         checkpoint_seconds: args.checkpoint_seconds,
         ingest_only: args.ingest_only,
-        slot_wait: std::time::Duration::from_secs_f64(args.slot_wait),
+        slot_wait,
+        max_connections: args.max_connections,
+        max_streams_per_connection: args.max_streams_per_connection,
+        handshake_timeout,
+        push_idle_timeout,
+        push_queue_wait,
         ..ServeOptions::default()
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()

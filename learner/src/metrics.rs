@@ -60,6 +60,8 @@ pub struct LearnerMetrics {
     pub accepted_chunks: IntCounter,
     /// Chunks refused, by reason.
     pub rejected_chunks: IntCounterVec,
+    /// Connections and calls a limit refused or ended, by limit.
+    pub limited: IntCounterVec,
     /// Encoded trajectory bytes received.
     pub received_bytes: IntCounter,
     /// Last update's clipped surrogate loss.
@@ -125,6 +127,19 @@ impl LearnerMetrics {
             .expect("unique metric");
         for reason in Rejection::ALL {
             rejected.with_label_values(&[reason.as_str()]);
+        }
+        let limited = IntCounterVec::new(
+            Opts::new(
+                "dialnav_learner_limited_total",
+                "Connections and calls a limit refused or ended, by limit.",
+            ),
+            &["limit"],
+        )
+        .expect("valid metric");
+        r.register(Box::new(limited.clone()))
+            .expect("unique metric");
+        for limit in crate::serve::limits::Limit::ALL {
+            limited.with_label_values(&[limit.as_str()]);
         }
         LearnerMetrics {
             env_steps: counter(
@@ -217,6 +232,7 @@ impl LearnerMetrics {
                 "Chunks the engine took into an update batch.",
             ),
             rejected_chunks: rejected,
+            limited,
             received_bytes: counter(
                 &r,
                 "dialnav_learner_received_bytes_total",

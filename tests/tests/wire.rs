@@ -46,6 +46,7 @@ fn data(name: &str) -> String {
 
 struct Running {
     url: String,
+    metrics: String,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<
         Result<dialnav_learner::run_dir::Summary, dialnav_learner::LearnerError>,
@@ -53,23 +54,25 @@ struct Running {
 }
 
 async fn start(token: Option<&str>, max_message_bytes: usize) -> Running {
-    let mut config: RunConfig = toml::from_str(&data("easy.toml")).unwrap();
-    config.train.total_steps = 100_000_000;
-    let dir = std::env::temp_dir().join(format!(
-        "dialnav-wire-{}-{}",
-        std::process::id(),
-        max_message_bytes
-    ));
-    let _ = std::fs::remove_dir_all(&dir);
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let url = format!("http://{}", listener.local_addr().unwrap());
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let options = ServeOptions {
         token: token.map(|t| BearerToken::new(t).unwrap()),
         min_actors: 0,
         max_message_bytes,
         ..ServeOptions::default()
     };
+    start_with(options, &max_message_bytes.to_string()).await
+}
+
+async fn start_with(options: ServeOptions, tag: &str) -> Running {
+    let mut config: RunConfig = toml::from_str(&data("easy.toml")).unwrap();
+    config.train.total_steps = 100_000_000;
+    let dir = std::env::temp_dir().join(format!("dialnav-wire-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("http://{}", listener.local_addr().unwrap());
+    let metrics = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let metrics_addr = metrics.local_addr().unwrap().to_string();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let opts = RunOptions {
         run_dir: dir,
         resume: false,
@@ -80,7 +83,7 @@ async fn start(token: Option<&str>, max_message_bytes: usize) -> Running {
     let task = tokio::spawn(serve(
         Listeners {
             grpc: listener,
-            metrics: None,
+            metrics: Some(metrics),
         },
         config,
         opts,
@@ -91,9 +94,24 @@ async fn start(token: Option<&str>, max_message_bytes: usize) -> Running {
     ));
     Running {
         url,
+        metrics: metrics_addr,
         stop: Some(stop),
         task,
     }
+}
+
+/// One value of the learner's `/metrics` (the line `name value`).
+async fn metric(addr: &str, name: &str) -> f64 {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    s.write_all(format!("GET /metrics HTTP/1.0\r\nHost: {addr}\r\n\r\n").as_bytes())
+        .await
+        .unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).await.unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or_else(|| panic!("no {name} in /metrics"))
 }
 
 async fn connect(url: &str) -> Channel {
@@ -531,4 +549,163 @@ async fn a_compressed_frame_is_refused_uninflated_and_the_learner_keeps_serving(
         .expect("stops in bounded time")
         .unwrap()
         .unwrap();
+}
+
+/// Whether the server closes `conn` within `within` (a read returns end of
+/// file or an error).
+async fn closed_within(conn: &mut tokio::net::TcpStream, within: Duration) -> bool {
+    use tokio::io::AsyncReadExt;
+    let mut buf = [0u8; 256];
+    let deadline = tokio::time::Instant::now() + within;
+    loop {
+        match tokio::time::timeout_at(deadline, conn.read(&mut buf)).await {
+            Err(_) => return false,
+            Ok(Ok(0)) | Ok(Err(_)) => return true,
+            // The server's SETTINGS and the like: keep reading.
+            Ok(Ok(_)) => {}
+        }
+    }
+}
+
+/// Past `--max-connections` a connection is closed at once; idle and
+/// trickling connections are closed after `--handshake-timeout`; a real
+/// client past its handshake is not, and each closing is counted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_past_the_cap_or_without_a_request_in_time_are_closed() {
+    let _serial = ONE_AT_A_TIME.lock().await;
+    let options = ServeOptions {
+        min_actors: 0,
+        max_connections: 4,
+        handshake_timeout: Duration::from_secs(1),
+        ..ServeOptions::default()
+    };
+    let mut running = start_with(options, "conns").await;
+    let addr = running.url.trim_start_matches("http://").to_owned();
+    let mut idle = Vec::new();
+    for _ in 0..4 {
+        idle.push(tokio::net::TcpStream::connect(&addr).await.unwrap());
+    }
+    // All four places are held (an accepted connection holds its place at
+    // once): the fifth is closed without waiting for the handshake timeout.
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut extra = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    assert!(
+        closed_within(&mut extra, Duration::from_millis(800)).await,
+        "a connection past the cap is closed at once"
+    );
+    for conn in &mut idle {
+        assert!(
+            closed_within(conn, Duration::from_secs(5)).await,
+            "an idle connection is closed after the handshake timeout"
+        );
+    }
+    // A trickler: the preface at a byte every 100 ms would take 2.4 s.
+    let mut trickle = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let preface = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
+    let mut closed = false;
+    for b in preface {
+        use tokio::io::AsyncWriteExt;
+        if trickle.write_all(&[*b]).await.is_err() {
+            closed = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(
+        closed || closed_within(&mut trickle, Duration::from_secs(3)).await,
+        "a trickling connection is closed"
+    );
+    // A real client past its handshake keeps its connection.
+    let mut c = client(&running.url, None).await;
+    c.join(join_request(1)).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    c.join(join_request(2))
+        .await
+        .expect("the same connection, after the timeout");
+    let m = &running.metrics;
+    assert!(metric(m, "dialnav_learner_limited_total{limit=\"connections\"}").await >= 1.0);
+    assert!(metric(m, "dialnav_learner_limited_total{limit=\"handshake\"}").await >= 5.0);
+    running.stop.take().unwrap().send(()).unwrap();
+    let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
+}
+
+/// A connection may hold `--max-streams-per-connection` calls: the next one
+/// is served only when one of them ends.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calls_past_the_stream_limit_wait_for_a_free_stream() {
+    let _serial = ONE_AT_A_TIME.lock().await;
+    let options = ServeOptions {
+        min_actors: 0,
+        staleness: dialnav_common::agent::rollout::StalenessPolicy::Async { max_policy_lag: 1 },
+        max_streams_per_connection: 3,
+        ..ServeOptions::default()
+    };
+    let mut running = start_with(options, "streams").await;
+    let mut c = client(&running.url, None).await;
+    c.join(join_request(7)).await.unwrap();
+    let mut open = Vec::new();
+    for _ in 0..3 {
+        open.push(c.weights(pb::WeightsRequest { run_id: 7 }).await.unwrap());
+    }
+    let mut c4 = c.clone();
+    let fourth = tokio::spawn(async move { c4.weights(pb::WeightsRequest { run_id: 7 }).await });
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    assert!(
+        !fourth.is_finished(),
+        "a fourth stream on the connection is not served"
+    );
+    open.pop();
+    let served = tokio::time::timeout(Duration::from_secs(5), fourth)
+        .await
+        .expect("served once a stream ended")
+        .unwrap();
+    assert!(served.is_ok());
+    running.stop.take().unwrap().send(()).unwrap();
+    let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
+}
+
+/// A push stream that sends nothing ends with DEADLINE_EXCEEDED after
+/// `--push-idle-timeout`; a push that finds the queue full for
+/// `--push-queue-wait` gets RESOURCE_EXHAUSTED (the engine here waits for
+/// actors that never come, so nothing leaves the one-chunk queue).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_push_ends_and_a_full_queue_sheds_load() {
+    let _serial = ONE_AT_A_TIME.lock().await;
+    let options = ServeOptions {
+        min_actors: 5,
+        staleness: dialnav_common::agent::rollout::StalenessPolicy::Async { max_policy_lag: 1 },
+        queue_chunks: 1,
+        push_idle_timeout: Duration::from_secs(1),
+        push_queue_wait: Duration::from_millis(500),
+        ..ServeOptions::default()
+    };
+    let mut running = start_with(options, "shed").await;
+    let mut c = client(&running.url, None).await;
+    let run_id = 11;
+    let r = c.join(join_request(run_id)).await.unwrap().into_inner();
+    let (good, _following) = valid_chunk(&mut c, &r, run_id).await;
+    let reply = push(&mut c, vec![good.clone()]).await.unwrap();
+    assert_eq!(reply.accepted, 1, "the queue's one place");
+    expect(
+        push(&mut c, vec![good]).await,
+        Code::ResourceExhausted,
+        "--push-queue-wait",
+    );
+    let started = std::time::Instant::now();
+    let silent = c
+        .push_trajectories(tokio_stream::pending::<pb::Trajectory>())
+        .await;
+    expect(silent, Code::DeadlineExceeded, "--push-idle-timeout");
+    assert!(started.elapsed() < Duration::from_secs(10));
+    let m = &running.metrics;
+    assert_eq!(
+        metric(m, "dialnav_learner_limited_total{limit=\"queue_full\"}").await,
+        1.0
+    );
+    assert_eq!(
+        metric(m, "dialnav_learner_limited_total{limit=\"push_idle\"}").await,
+        1.0
+    );
+    running.stop.take().unwrap().send(()).unwrap();
+    let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
 }

@@ -17,6 +17,7 @@
 //! - [`transport`]: the engine's side (publish, gather batches);
 //! - [`ingest`]: the ingest-only benchmark's engine;
 //! - [`slots`]: sync mode's env slots (who holds which, what delivered);
+//! - [`limits`]: the connection cap and the handshake timeout;
 //! - this module: the shared hub and the lifecycle — tasks and shutdown.
 //!
 //! Tasks: the gRPC server and the metrics server run on the runtime, the
@@ -24,6 +25,7 @@
 
 mod ingest;
 mod intake;
+pub mod limits;
 mod service;
 pub mod slots;
 mod transport;
@@ -71,10 +73,6 @@ fn max_actor_envs(config: &RunConfig, shape: RunShape) -> usize {
     (1..=MAX_ACTOR_ENVS).rev().find(|&b| fits(b)).unwrap_or(1)
 }
 
-/// Calls one connection may have open at once (an actor needs two: its
-/// weights stream and one push).
-const CALLS_PER_CONNECTION: usize = 8;
-
 /// What `learner serve` needs besides the run.
 #[derive(Debug, Clone)]
 pub struct ServeOptions {
@@ -102,6 +100,20 @@ pub struct ServeOptions {
     /// Sync mode: how long env slots may stay free (their actor left, or too
     /// few joined) before the actors present take them over.
     pub slot_wait: Duration,
+    /// Open connections at most; one past it is closed at once.
+    pub max_connections: usize,
+    /// HTTP/2 streams (calls) one connection may have open at once; more
+    /// are refused (an actor needs two: its weights stream and one push).
+    pub max_streams_per_connection: u32,
+    /// How long a new connection has to send the HTTP/2 preface and one
+    /// complete request before it is closed.
+    pub handshake_timeout: Duration,
+    /// How long a `PushTrajectories` stream may go without a complete frame
+    /// before it is ended with DEADLINE_EXCEEDED.
+    pub push_idle_timeout: Duration,
+    /// How long a push may wait for a place in the queue before it is
+    /// refused with RESOURCE_EXHAUSTED (load shedding).
+    pub push_queue_wait: Duration,
 }
 
 /// How long a joined actor has to open its weights stream before its env
@@ -121,6 +133,11 @@ impl Default for ServeOptions {
             max_message_bytes: MAX_MESSAGE_BYTES,
             ingest_only: false,
             slot_wait: Duration::from_secs(5),
+            max_connections: 256,
+            max_streams_per_connection: 16,
+            handshake_timeout: Duration::from_secs(10),
+            push_idle_timeout: Duration::from_secs(60),
+            push_queue_wait: Duration::from_secs(30),
         }
     }
 }
@@ -287,20 +304,27 @@ pub async fn serve(
             .max_encoding_message_size(MAX_MESSAGE_BYTES),
         require_bearer(options.token.clone()),
     );
+    let incoming = limits::incoming(
+        listeners.grpc,
+        limits::ConnectionLimits {
+            max_connections: options.max_connections,
+            handshake_timeout: options.handshake_timeout,
+        },
+        metrics.limited.clone(),
+    );
     let grpc = tokio::spawn(
-        // Memory stays bounded: at most CALLS_PER_CONNECTION calls per
-        // connection, each holding at most one decoded frame
-        // (max_message_bytes) besides the queue's queue_chunks chunks.
+        // Memory stays bounded: at most max_connections connections of at
+        // most max_streams_per_connection calls, each holding at most one
+        // decoded frame (max_message_bytes), besides the queue's
+        // queue_chunks chunks.
         tonic::transport::Server::builder()
-            .concurrency_limit_per_connection(CALLS_PER_CONNECTION)
+            .max_concurrent_streams(Some(options.max_streams_per_connection))
+            .concurrency_limit_per_connection(options.max_streams_per_connection as usize)
             .http2_keepalive_interval(Some(Duration::from_secs(10)))
             .http2_keepalive_timeout(Some(Duration::from_secs(10)))
             .add_service(health_service)
             .add_service(learner_service)
-            .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(listeners.grpc),
-                until_true(hub.server_stop.subscribe()),
-            ),
+            .serve_with_incoming_shutdown(incoming, until_true(hub.server_stop.subscribe())),
     );
     let metrics_task = listeners.metrics.map(|listener| {
         let m = metrics.clone();

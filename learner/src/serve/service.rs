@@ -24,6 +24,7 @@ use tokio::sync::watch;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::intake::Decision;
+use super::limits::Limit;
 use super::{Hub, Published, Queued};
 
 /// The gRPC service.
@@ -294,8 +295,22 @@ impl LearnerRpc for Service {
             wants_more: true,
             policy_version: PolicyVersion(0),
         };
+        let idle = hub.options.push_idle_timeout;
         loop {
-            let msg = match stream.message().await {
+            let next = match tokio::time::timeout(idle, stream.message()).await {
+                Ok(next) => next,
+                Err(_) => {
+                    hub.metrics
+                        .limited
+                        .with_label_values(&[Limit::PushIdle.as_str()])
+                        .inc();
+                    return Err(Status::deadline_exceeded(format!(
+                        "PushTrajectories: no complete frame for {} s (--push-idle-timeout)",
+                        idle.as_secs_f64()
+                    )));
+                }
+            };
+            let msg = match next {
                 Ok(Some(m)) => m,
                 Ok(None) => break,
                 Err(status) => return Err(refuse_frame(hub, status)),
@@ -322,8 +337,18 @@ impl LearnerRpc for Service {
             // batch is in the queue before the engine can publish a new
             // version.
             let mut stop = hub.engine_stop.subscribe();
+            let wait = hub.options.push_queue_wait;
             let permit = tokio::select! {
-                p = hub.queue.reserve() => p.map_err(|_| stopping())?,
+                p = tokio::time::timeout(wait, hub.queue.reserve()) => match p {
+                    Ok(p) => p.map_err(|_| stopping())?,
+                    Err(_) => {
+                        hub.metrics.limited.with_label_values(&[Limit::QueueFull.as_str()]).inc();
+                        return Err(Status::resource_exhausted(format!(
+                            "PushTrajectories: the learner's queue stayed full for {} s (--push-queue-wait); retry later",
+                            wait.as_secs_f64()
+                        )));
+                    }
+                },
                 _ = stop.wait_for(|s| *s) => return Err(stopping()),
             };
             let policy_version = chunk.policy_version;
