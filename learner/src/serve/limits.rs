@@ -1,20 +1,24 @@
 //! What one client may hold of `learner serve`: open connections are capped
-//! (one past the cap is closed at once), and a connection that has not sent
-//! the HTTP/2 preface and one complete request within the handshake
-//! timeout is closed — an idle TCP connection or one that trickles its
-//! first frame holds nothing for long. Streams per connection, the idle
-//! time between a push's frames and the wait for a queue place are limited
-//! where the service is built and where it reads (see `mod.rs`,
+//! (one past the cap is closed at once), and a connection that has not
+//! completed its (TLS and) HTTP/2 handshake and one request within the
+//! handshake timeout is closed — an idle TCP connection or one that
+//! trickles its first frame holds nothing for long. Streams per connection,
+//! the idle time between a push's frames and the wait for a queue place are
+//! limited where the service is built and where it reads (see `mod.rs`,
 //! `service.rs`).
 //!
 //! [`incoming`] accepts connections for tonic; each is a [`Guarded`]
-//! stream that holds a place under the cap until it closes and watches its
-//! first bytes with a [`PrefaceScan`].
+//! stream that holds a place under the cap until it closes. Its connection
+//! info ([`GuardInfo`]) reaches every request's extensions, where
+//! [`mark_requested`] (an interceptor on every service) notes the first
+//! request; until then the connection's reads fail once the deadline
+//! passes, which closes it.
 
 use std::future::Future;
 use std::io;
 use std::pin::Pin;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::task::{Context, Poll};
 use std::time::Duration;
 
@@ -24,7 +28,7 @@ use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio::time::Sleep;
-use tonic::transport::server::{Connected, TcpConnectInfo};
+use tonic::transport::server::{Connected, TcpConnectInfo, TlsConnectInfo};
 
 /// A limit that refused or ended something, as the label of
 /// `dialnav_learner_limited_total`.
@@ -71,55 +75,26 @@ pub struct ConnectionLimits {
     pub handshake_timeout: Duration,
 }
 
-/// HTTP/2's client connection preface.
-const PREFACE_LEN: usize = 24;
-/// HTTP/2's frame header: length (24 bits), type, flags, stream id.
-const FRAME_HEADER_LEN: usize = 9;
-/// The HEADERS frame type: a request's start.
-const HEADERS: u8 = 0x1;
-
-/// Reads a connection's first bytes as they arrive, in any pieces: the
-/// 24-byte preface, then frames, until the first complete HEADERS frame.
-#[derive(Debug, Default, Clone)]
-pub struct PrefaceScan {
-    preface: usize,
-    header: [u8; FRAME_HEADER_LEN],
-    header_len: usize,
-    payload_left: usize,
-    in_headers: bool,
-    done: bool,
+/// A connection's info in each request's extensions: its TCP info, and
+/// whether a request has arrived on it.
+#[derive(Debug, Clone)]
+pub struct GuardInfo {
+    /// The TCP connection's addresses.
+    pub tcp: TcpConnectInfo,
+    requested: Arc<AtomicBool>,
 }
 
-impl PrefaceScan {
-    /// Takes the next bytes; true once the preface and a whole HEADERS
-    /// frame have been read (and from then on).
-    pub fn feed(&mut self, mut bytes: &[u8]) -> bool {
-        while !self.done && !bytes.is_empty() {
-            if self.preface < PREFACE_LEN {
-                let n = (PREFACE_LEN - self.preface).min(bytes.len());
-                self.preface += n;
-                bytes = &bytes[n..];
-            } else if self.payload_left > 0 {
-                let n = self.payload_left.min(bytes.len());
-                self.payload_left -= n;
-                bytes = &bytes[n..];
-                self.done = self.payload_left == 0 && self.in_headers;
-            } else {
-                let n = (FRAME_HEADER_LEN - self.header_len).min(bytes.len());
-                self.header[self.header_len..self.header_len + n].copy_from_slice(&bytes[..n]);
-                self.header_len += n;
-                bytes = &bytes[n..];
-                if self.header_len == FRAME_HEADER_LEN {
-                    let h = self.header;
-                    self.header_len = 0;
-                    self.payload_left = u32::from_be_bytes([0, h[0], h[1], h[2]]) as usize;
-                    self.in_headers = h[3] == HEADERS;
-                    self.done = self.payload_left == 0 && self.in_headers;
-                }
-            }
-        }
-        self.done
+/// An interceptor for every service: notes that the request's connection
+/// has completed its handshake and sent a request (plain or TLS).
+pub fn mark_requested(req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+    let ext = req.extensions();
+    let info = ext
+        .get::<GuardInfo>()
+        .or_else(|| ext.get::<TlsConnectInfo<GuardInfo>>().map(|t| t.get_ref()));
+    if let Some(info) = info {
+        info.requested.store(true, Ordering::Release);
     }
+    Ok(req)
 }
 
 /// An accepted connection: it holds a place under the connection cap until
@@ -129,8 +104,9 @@ impl PrefaceScan {
 pub struct Guarded {
     tcp: TcpStream,
     _place: OwnedSemaphorePermit,
-    /// Until the first request: the deadline and the scan.
-    handshake: Option<(Pin<Box<Sleep>>, PrefaceScan)>,
+    /// Until the first request: its deadline.
+    handshake: Option<Pin<Box<Sleep>>>,
+    requested: Arc<AtomicBool>,
     limited: IntCounterVec,
 }
 
@@ -141,7 +117,10 @@ impl AsyncRead for Guarded {
         buf: &mut ReadBuf<'_>,
     ) -> Poll<io::Result<()>> {
         let this = self.get_mut();
-        if let Some((deadline, _)) = &mut this.handshake
+        if this.handshake.is_some() && this.requested.load(Ordering::Acquire) {
+            this.handshake = None;
+        }
+        if let Some(deadline) = &mut this.handshake
             && deadline.as_mut().poll(cx).is_ready()
         {
             this.handshake = None;
@@ -151,17 +130,10 @@ impl AsyncRead for Guarded {
             tracing::warn!(peer = ?this.tcp.peer_addr().ok(), "connection without a complete first request within the handshake timeout; closing it");
             return Poll::Ready(Err(io::Error::new(
                 io::ErrorKind::TimedOut,
-                "no complete HTTP/2 request within the handshake timeout",
+                "no complete request within the handshake timeout",
             )));
         }
-        let before = buf.filled().len();
-        let read = Pin::new(&mut this.tcp).poll_read(cx, buf);
-        if let (Poll::Ready(Ok(())), Some((_, scan))) = (&read, &mut this.handshake)
-            && scan.feed(&buf.filled()[before..])
-        {
-            this.handshake = None;
-        }
-        read
+        Pin::new(&mut this.tcp).poll_read(cx, buf)
     }
 }
 
@@ -196,10 +168,13 @@ impl AsyncWrite for Guarded {
 }
 
 impl Connected for Guarded {
-    type ConnectInfo = TcpConnectInfo;
+    type ConnectInfo = GuardInfo;
 
-    fn connect_info(&self) -> TcpConnectInfo {
-        self.tcp.connect_info()
+    fn connect_info(&self) -> GuardInfo {
+        GuardInfo {
+            tcp: self.tcp.connect_info(),
+            requested: self.requested.clone(),
+        }
     }
 }
 
@@ -224,10 +199,10 @@ pub fn incoming(
                             let guarded = Guarded {
                                 tcp,
                                 _place: place,
-                                handshake: Some((
-                                    Box::pin(tokio::time::sleep(limits.handshake_timeout)),
-                                    PrefaceScan::default(),
-                                )),
+                                handshake: Some(Box::pin(tokio::time::sleep(
+                                    limits.handshake_timeout,
+                                ))),
+                                requested: Arc::new(AtomicBool::new(false)),
                                 limited: limited.clone(),
                             };
                             return Some((Ok(guarded), (listener, places, limited)));
@@ -253,41 +228,6 @@ pub fn incoming(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The client preface, a SETTINGS frame and a HEADERS frame with a
-    /// 5-byte payload.
-    fn opening() -> Vec<u8> {
-        let mut b = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n".to_vec();
-        assert_eq!(b.len(), PREFACE_LEN);
-        b.extend([0, 0, 6, 0x4, 0, 0, 0, 0, 0]); // SETTINGS, 6 bytes
-        b.extend([0, 3, 0, 0, 0, 100]);
-        b.extend([0, 0, 5, HEADERS, 0x4, 0, 0, 0, 1]); // HEADERS, stream 1
-        b.extend([1, 2, 3, 4, 5]);
-        b
-    }
-
-    #[test]
-    fn the_scan_ends_with_the_first_whole_headers_frame_in_any_pieces() {
-        let all = opening();
-        let mut whole = PrefaceScan::default();
-        assert!(whole.feed(&all));
-        for piece in [1, 2, 7, 9, 10] {
-            let mut scan = PrefaceScan::default();
-            let mut done_at = None;
-            for (i, chunk) in all.chunks(piece).enumerate() {
-                if scan.feed(chunk) && done_at.is_none() {
-                    done_at = Some((i + 1) * piece);
-                }
-            }
-            assert!(done_at.unwrap() >= all.len(), "piece {piece}");
-        }
-        // Everything but the last payload byte: not yet a request.
-        let mut scan = PrefaceScan::default();
-        assert!(!scan.feed(&all[..all.len() - 1]));
-        assert!(scan.feed(&all[all.len() - 1..]));
-        // The preface alone, or the preface and SETTINGS: no request.
-        assert!(!PrefaceScan::default().feed(&all[..PREFACE_LEN + 15]));
-    }
 
     #[test]
     fn every_limit_has_a_label() {

@@ -43,6 +43,7 @@ use dialnav_proto::pb::{self, learner_server::LearnerServer};
 use dialnav_proto::trajectory::{ChunkSpec, decoded_chunk_bytes};
 use dialnav_proto::weights::{is_run_complete, run_complete_marker};
 use tokio::sync::{mpsc, watch};
+use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
 
 use crate::LearnerError;
@@ -298,12 +299,14 @@ pub async fn serve(
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<LearnerServer<Service>>().await;
+    let mut bearer = require_bearer(options.token.clone());
     let learner_service = InterceptedService::new(
         LearnerServer::new(Service { hub: hub.clone() })
             .max_decoding_message_size(options.max_message_bytes)
             .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        require_bearer(options.token.clone()),
+        move |req| bearer.call(limits::mark_requested(req)?),
     );
+    let health_service = InterceptedService::new(health_service, limits::mark_requested);
     let incoming = limits::incoming(
         listeners.grpc,
         limits::ConnectionLimits {
