@@ -55,6 +55,8 @@ pub struct ConnectOptions {
     pub seed: Option<u64>,
     /// Bearer token to send.
     pub token: Option<BearerToken>,
+    /// TLS to the learner (for an `https://` URL).
+    pub tls: Option<tonic::transport::ClientTlsConfig>,
     /// A name for the learner's logs.
     pub actor_id: String,
     /// First reconnect delay.
@@ -122,8 +124,7 @@ pub async fn run(
     metrics: Arc<ActorMetrics>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ActorError> {
-    let endpoint = Endpoint::from_shared(opts.url.clone())
-        .map_err(|e| ActorError::Options(format!("--connect {}: {e}", opts.url)))?
+    let endpoint = endpoint(&opts)?
         .connect_timeout(Duration::from_secs(5))
         .http2_keep_alive_interval(Duration::from_secs(10))
         .keep_alive_timeout(Duration::from_secs(10))
@@ -165,6 +166,22 @@ pub async fn run(
             }
         }
     }
+}
+
+/// The learner's endpoint, with TLS where the options ask for it.
+fn endpoint(opts: &ConnectOptions) -> Result<Endpoint, ActorError> {
+    let mut endpoint = Endpoint::from_shared(opts.url.clone())
+        .map_err(|e| ActorError::Options(format!("--connect {}: {e}", opts.url)))?;
+    if let Some(tls) = &opts.tls {
+        endpoint = endpoint.tls_config(tls.clone()).map_err(|e| {
+            ActorError::Options(format!(
+                "--connect {}: {}",
+                opts.url,
+                dialnav_proto::tls::error_chain(&e)
+            ))
+        })?;
+    }
+    Ok(endpoint)
 }
 
 /// Opens the weights stream; the call (up to the response headers) has the
@@ -229,10 +246,13 @@ struct Joined {
 
 /// Connects, joins and builds the simulator the learner's answer describes.
 async fn join_learner(endpoint: &Endpoint, opts: &ConnectOptions) -> Result<Joined, Failure> {
-    let channel: Channel = endpoint
-        .connect()
-        .await
-        .map_err(|e| Failure::Retry(format!("connect to {}: {e}", opts.url)))?;
+    let channel: Channel = endpoint.connect().await.map_err(|e| {
+        Failure::Retry(format!(
+            "connect to {}: {}",
+            opts.url,
+            dialnav_proto::tls::error_chain(&e)
+        ))
+    })?;
     let mut client = LearnerClient::with_interceptor(channel, attach_bearer(opts.token.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -546,8 +566,7 @@ pub async fn bench_push(
     streams: usize,
     seconds: f64,
 ) -> Result<PushBenchReport, ActorError> {
-    let endpoint = Endpoint::from_shared(opts.url.clone())
-        .map_err(|e| ActorError::Options(format!("--connect {}: {e}", opts.url)))?;
+    let endpoint = endpoint(&opts)?;
     let failed = |f: Failure| match f {
         Failure::Fatal(e) => e,
         Failure::Retry(m) => ActorError::Refused(m),

@@ -48,9 +48,47 @@ struct ConnectArgs {
     /// File holding the learner's shared bearer token.
     #[arg(long, value_name = "FILE")]
     token_file: Option<PathBuf>,
+    #[command(flatten)]
+    tls: TlsArgs,
     /// A name for the learner's logs (default: host name and pid).
     #[arg(long)]
     id: Option<String>,
+}
+
+/// TLS to the learner (an `https://` URL).
+#[derive(Debug, Clone, Args)]
+struct TlsArgs {
+    /// The CA that signed the learner's certificate (PEM; default: the
+    /// system's roots).
+    #[arg(long, value_name = "FILE")]
+    tls_ca: Option<PathBuf>,
+    /// This actor's certificate, for a learner that requires one (mutual
+    /// TLS; PEM, with --tls-key).
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+}
+
+impl TlsArgs {
+    /// The client TLS configuration for `url`: `None` for `http://`, an
+    /// error for TLS flags with an `http://` URL.
+    fn config(&self, url: &str) -> Result<Option<tonic::transport::ClientTlsConfig>, ActorError> {
+        let flags = self.tls_ca.is_some() || self.tls_cert.is_some();
+        if !url.starts_with("https://") {
+            if flags {
+                return Err(usage(format!(
+                    "--tls-ca/--tls-cert need an https:// URL, not {url}"
+                )));
+            }
+            return Ok(None);
+        }
+        let identity = self.tls_cert.as_deref().zip(self.tls_key.as_deref());
+        dialnav_proto::tls::client_tls(url, self.tls_ca.as_deref(), identity)
+            .map(Some)
+            .map_err(|e| usage(e.to_string()))
+    }
 }
 
 #[derive(Debug, Subcommand)]
@@ -87,6 +125,8 @@ enum Command {
         /// File holding the learner's shared bearer token.
         #[arg(long, value_name = "FILE")]
         token_file: Option<PathBuf>,
+        #[command(flatten)]
+        tls: TlsArgs,
     },
 }
 
@@ -112,7 +152,8 @@ fn main() -> ExitCode {
             streams,
             seconds,
             token_file,
-        }) => bench_push(connect, envs, streams, seconds, token_file),
+            tls,
+        }) => bench_push(connect, envs, streams, seconds, token_file, tls),
         None => connect(cli.connect),
     };
     match result {
@@ -145,8 +186,14 @@ fn token(path: Option<&PathBuf>) -> Result<Option<BearerToken>, ActorError> {
     }
 }
 
-fn options(url: String, envs: Option<usize>, token: Option<BearerToken>) -> ConnectOptions {
-    ConnectOptions {
+fn options(
+    url: String,
+    envs: Option<usize>,
+    token: Option<BearerToken>,
+    tls: &TlsArgs,
+) -> Result<ConnectOptions, ActorError> {
+    Ok(ConnectOptions {
+        tls: tls.config(&url)?,
         url,
         envs,
         seed: None,
@@ -155,7 +202,7 @@ fn options(url: String, envs: Option<usize>, token: Option<BearerToken>) -> Conn
             + &format!("-{}", std::process::id()),
         backoff_base: Duration::from_millis(200),
         backoff_max: Duration::from_secs(10),
-    }
+    })
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime, ActorError> {
@@ -175,6 +222,7 @@ fn bench_push(
     streams: usize,
     seconds: f64,
     token_file: Option<PathBuf>,
+    tls: TlsArgs,
 ) -> Result<(), ActorError> {
     // At most a day: a duration must be finite (infinity would panic).
     if envs == Some(0) || streams == 0 || !(seconds > 0.0 && seconds <= 86_400.0) {
@@ -182,7 +230,7 @@ fn bench_push(
             "--envs and --streams must be positive, --seconds in (0, 86400]",
         ));
     }
-    let opts = options(url, envs, token(token_file.as_ref())?);
+    let opts = options(url, envs, token(token_file.as_ref())?, &tls)?;
     let report = runtime()?.block_on(dialnav_actor::connect::bench_push(opts, streams, seconds))?;
     println!(
         "{}",
@@ -198,7 +246,7 @@ fn connect(args: ConnectArgs) -> Result<(), ActorError> {
     if args.envs == Some(0) {
         return Err(usage("--envs must be at least 1"));
     }
-    let mut opts = options(url, args.envs, token(args.token_file.as_ref())?);
+    let mut opts = options(url, args.envs, token(args.token_file.as_ref())?, &args.tls)?;
     opts.seed = args.seed;
     if let Some(id) = args.id {
         opts.actor_id = id;

@@ -208,14 +208,25 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
             "needs --mode async (in sync mode each env slot delivers one chunk per policy version, and the benchmark never publishes another)".into(),
         ));
     }
+    let tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(cert), Some(key)) => Some(dialnav_proto::tls::server_tls(
+            cert,
+            key,
+            args.tls_client_ca.as_deref(),
+            handshake_timeout,
+        )?),
+        _ => None,
+    };
     let token = match &args.token_file {
         Some(path) => {
             Some(BearerToken::from_file(path).map_err(|e| option("--token-file", e.to_string()))?)
         }
         None => None,
     };
+    let open_to_all = tls.is_none() && token.is_none();
     let options = ServeOptions {
         token,
+        tls,
         staleness: match args.mode {
             ModeName::Sync => StalenessPolicy::Sync,
             ModeName::Async => StalenessPolicy::Async {
@@ -248,6 +259,9 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
                 })
         };
         let grpc = bind("--listen", args.listen.clone()).await?;
+        if open_to_all && grpc.local_addr().is_ok_and(|a| !a.ip().is_loopback()) {
+            tracing::warn!(listen = %args.listen, "serving a non-loopback address with neither TLS (--tls-cert) nor a token (--token-file): anyone who reaches it can join and push");
+        }
         let metrics = match &args.metrics_listen {
             Some(addr) => Some(bind("--metrics-listen", addr.clone()).await?),
             None => None,

@@ -54,6 +54,10 @@ pub enum LearnerError {
     /// `--device` names a device this machine does not have.
     #[error("option --device: {0}")]
     Device(#[from] device::DeviceError),
+    /// A TLS file (`--tls-cert`, `--tls-key`, `--tls-client-ca`) cannot be
+    /// used.
+    #[error(transparent)]
+    Tls(#[from] dialnav_proto::tls::TlsError),
     /// An option's value is out of range.
     #[error("option {option}: {message}")]
     Option {
@@ -101,6 +105,7 @@ impl LearnerError {
             LearnerError::Domain(_)
             | LearnerError::Config(_)
             | LearnerError::Device(_)
+            | LearnerError::Tls(_)
             | LearnerError::Option { .. } => 2,
             LearnerError::Checkpoint(
                 checkpoint::CheckpointError::Invalid { .. }

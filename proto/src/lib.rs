@@ -1,8 +1,8 @@
 //! dialnav's wire boundary: the `dialnav.v1` gRPC contract (compiled from
 //! `dialnav/v1/dialnav.proto` by protox and tonic-prost-build), every
 //! conversion between wire and domain types, the shared-token check, the
-//! Prometheus `/metrics` endpoint both binaries serve, and the stop signal
-//! both obey.
+//! Prometheus `/metrics` endpoint both binaries serve, TLS for both, and the
+//! stop signal both obey.
 //!
 //! Nothing outside this crate builds or reads a wire message field by
 //! field: learner and actor call [`join`] (the handshake), [`weights`] (the
@@ -16,6 +16,7 @@ pub mod join;
 pub mod metrics_http;
 pub mod shutdown;
 pub mod slots;
+pub mod tls;
 pub mod trajectory;
 pub mod weights;
 

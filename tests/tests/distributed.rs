@@ -12,6 +12,9 @@ use std::sync::mpsc::{Receiver, channel};
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+#[path = "support/certs.rs"]
+mod certs;
+
 use dialnav_common::agent::policy::FlatWeights;
 use dialnav_learner::learned::load_policy;
 
@@ -650,4 +653,98 @@ fn an_actor_with_the_wrong_token_exits_non_zero_without_retrying() {
     let serve_log = std::fs::read_to_string(temp_dir("token-serve.log")).unwrap();
     assert!(!serve_log.contains("s3cret") && !serve_log.contains("guess"));
     let _ = ok.wait(Duration::ZERO);
+}
+
+/// Training over mutual TLS with a token: `learner serve --tls-cert
+/// --tls-key --tls-client-ca` and an actor `--connect https://…` with the
+/// CA and its own certificate; a bad TLS file is exit 2 naming its flag.
+#[test]
+fn training_runs_over_mutual_tls() {
+    let _one = serialized();
+    let dir = temp_dir("tls");
+    let c = certs::make(&dir.join("certs"), "run");
+    let token = temp_dir("tls-token.txt");
+    std::fs::write(&token, "s3cret\n").unwrap();
+    let p = |x: &Path| x.display().to_string();
+    let (cert, key, ca, tok) = (p(&c.server_cert), p(&c.server_key), p(&c.ca), p(&token));
+    let mut learner = serve(
+        &dir.join("run"),
+        &[
+            "--total-steps",
+            "100000000",
+            "--tls-cert",
+            &cert,
+            "--tls-key",
+            &key,
+            "--tls-client-ca",
+            &ca,
+            "--token-file",
+            &tok,
+        ],
+        &temp_dir("tls-serve.log"),
+    );
+    let url = learner.grpc.replace("http://", "https://");
+    let (ccert, ckey) = (p(&c.client_cert), p(&c.client_key));
+    let _a = actor(
+        &url,
+        &[
+            "--tls-ca",
+            &ca,
+            "--tls-cert",
+            &ccert,
+            "--tls-key",
+            &ckey,
+            "--token-file",
+            &tok,
+        ],
+        &temp_dir("tls-actor.log"),
+    );
+    let m = learner.metrics.clone();
+    wait_for(Duration::from_secs(90), "updates over TLS", || {
+        (metric(&m, "dialnav_learner_updates_total")? >= 3.0).then_some(())
+    });
+    learner.proc.signal("TERM");
+    assert!(
+        learner
+            .proc
+            .wait(Duration::from_secs(30))
+            .is_some_and(|s| s.success())
+    );
+
+    let missing = dir.join("missing.pem");
+    let out = Command::new(bin("learner"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--tls-cert"])
+        .arg(&missing)
+        .arg("--tls-key")
+        .arg(&c.server_key)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("--tls-cert") && err.contains("missing.pem"),
+        "{err}"
+    );
+    let out = Command::new(bin("learner"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--tls-cert"])
+        .arg(&c.server_cert)
+        .arg("--tls-key")
+        .arg(&c.ca)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "a certificate as the key: {err}"
+    );
+    assert!(err.contains("--tls-key"), "{err}");
+    let out = Command::new(bin("actor"))
+        .args(["--connect", "http://127.0.0.1:9", "--tls-ca"])
+        .arg(&c.ca)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("https://"), "{err}");
 }

@@ -29,6 +29,9 @@ use tonic::transport::Channel;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
+#[path = "support/certs.rs"]
+mod certs;
+
 type Client = LearnerClient<InterceptedService<Channel, AttachBearer>>;
 
 /// One test at a time: the compression test reads the process's resident
@@ -708,4 +711,124 @@ async fn a_silent_push_ends_and_a_full_queue_sheds_load() {
     );
     running.stop.take().unwrap().send(()).unwrap();
     let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
+}
+
+/// A join over TLS to `url`: trusting `ca`, presenting `identity`,
+/// carrying `token`; the error as text (a transport error or a status).
+async fn tls_join(
+    url: &str,
+    ca: &std::path::Path,
+    identity: Option<(&std::path::Path, &std::path::Path)>,
+    token: Option<&str>,
+    run_id: u64,
+) -> Result<(Client, pb::JoinResponse), String> {
+    let config = dialnav_proto::tls::client_tls(url, Some(ca), identity).unwrap();
+    let channel = Channel::from_shared(url.to_owned())
+        .unwrap()
+        .tls_config(config)
+        .unwrap()
+        .connect()
+        .await
+        .map_err(|e| dialnav_proto::tls::error_chain(&e))?;
+    let mut c = LearnerClient::with_interceptor(
+        channel,
+        attach_bearer(token.map(|t| BearerToken::new(t).unwrap())),
+    );
+    let r = c
+        .join(join_request(run_id))
+        .await
+        .map_err(|s| format!("{:?}: {}", s.code(), s.message()))?;
+    Ok((c, r.into_inner()))
+}
+
+/// Mutual TLS: a client that trusts the learner's CA and presents a
+/// certificate it signed joins and pushes (the token still required); a
+/// plaintext client, one that trusts another CA, and one without a
+/// certificate are turned away.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_serves_only_clients_that_trust_it_and_present_a_certificate() {
+    let _serial = ONE_AT_A_TIME.lock().await;
+    let dir = std::env::temp_dir().join(format!("dialnav-wire-certs-{}", std::process::id()));
+    let good = certs::make(&dir, "good");
+    let other = certs::make(&dir, "other");
+    let tls = dialnav_proto::tls::server_tls(
+        &good.server_cert,
+        &good.server_key,
+        Some(&good.ca),
+        Duration::from_secs(5),
+    )
+    .unwrap();
+    let options = ServeOptions {
+        token: Some(BearerToken::new("s3cret").unwrap()),
+        tls: Some(tls),
+        min_actors: 0,
+        ..ServeOptions::default()
+    };
+    let mut running = start_with(options, "tls").await;
+    let https = running.url.replace("http://", "https://");
+    let me = Some((good.client_cert.as_path(), good.client_key.as_path()));
+
+    let (mut c, r) = tls_join(&https, &good.ca, me, Some("s3cret"), 21)
+        .await
+        .expect("a trusted client with a certificate joins");
+    let (chunk, _following) = valid_chunk(&mut c, &r, 21).await;
+    assert_eq!(push(&mut c, vec![chunk]).await.unwrap().accepted, 1);
+
+    let e = tls_join(&https, &good.ca, me, None, 22).await.unwrap_err();
+    assert!(
+        e.starts_with("Unauthenticated"),
+        "the token is still required: {e}"
+    );
+    let e = tls_join(&https, &other.ca, me, Some("s3cret"), 23)
+        .await
+        .unwrap_err();
+    assert!(!e.is_empty(), "a client trusting another CA: {e}");
+    let e = tls_join(&https, &good.ca, None, Some("s3cret"), 24)
+        .await
+        .unwrap_err();
+    assert!(!e.is_empty(), "a client without a certificate: {e}");
+    let plain = async {
+        let channel = Channel::from_shared(running.url.clone())
+            .unwrap()
+            .connect()
+            .await
+            .map_err(|e| e.to_string())?;
+        LearnerClient::new(channel)
+            .join(join_request(25))
+            .await
+            .map_err(|s| s.to_string())
+    };
+    let plain = tokio::time::timeout(Duration::from_secs(20), plain)
+        .await
+        .expect("a plaintext client is answered or dropped in bounded time");
+    assert!(plain.is_err(), "a plaintext client to a TLS learner");
+    assert!(
+        healthy_tls(&https, &good).await,
+        "the learner keeps serving"
+    );
+
+    running.stop.take().unwrap().send(()).unwrap();
+    let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+async fn healthy_tls(url: &str, c: &certs::Certs) -> bool {
+    let config =
+        dialnav_proto::tls::client_tls(url, Some(&c.ca), Some((&c.client_cert, &c.client_key)))
+            .unwrap();
+    let channel = Channel::from_shared(url.to_owned())
+        .unwrap()
+        .tls_config(config)
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let r = HealthClient::new(channel)
+        .check(HealthCheckRequest {
+            service: "dialnav.v1.Learner".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    r.status == ServingStatus::Serving as i32
 }

@@ -79,6 +79,8 @@ fn max_actor_envs(config: &RunConfig, shape: RunShape) -> usize {
 pub struct ServeOptions {
     /// Require this bearer token on every call.
     pub token: Option<BearerToken>,
+    /// Serve over TLS (`dialnav_proto::tls::server_tls`).
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
     /// Which chunks an update may use.
     pub staleness: StalenessPolicy,
     /// Actors to wait for before the first update.
@@ -125,6 +127,7 @@ impl Default for ServeOptions {
     fn default() -> Self {
         ServeOptions {
             token: None,
+            tls: None,
             staleness: StalenessPolicy::Sync,
             min_actors: 1,
             queue_chunks: 8,
@@ -315,12 +318,21 @@ pub async fn serve(
         },
         metrics.limited.clone(),
     );
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &options.tls {
+        builder = builder
+            .tls_config(tls.clone())
+            .map_err(|e| LearnerError::Option {
+                option: "--tls-cert",
+                message: dialnav_proto::tls::error_chain(&e),
+            })?;
+    }
     let grpc = tokio::spawn(
         // Memory stays bounded: at most max_connections connections of at
         // most max_streams_per_connection calls, each holding at most one
         // decoded frame (max_message_bytes), besides the queue's
         // queue_chunks chunks.
-        tonic::transport::Server::builder()
+        builder
             .max_concurrent_streams(Some(options.max_streams_per_connection))
             .concurrency_limit_per_connection(options.max_streams_per_connection as usize)
             .http2_keepalive_interval(Some(Duration::from_secs(10)))
