@@ -261,6 +261,63 @@ fn expect(result: Result<impl std::fmt::Debug, tonic::Status>, code: Code, needl
     );
 }
 
+/// The learner's refusal and acceptance counters: every
+/// `rejected_chunks_total{reason=…}` and `accepted_chunks_total`.
+async fn chunk_counts(addr: &str) -> std::collections::BTreeMap<String, f64> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    s.write_all(format!("GET /metrics HTTP/1.0\r\nHost: {addr}\r\n\r\n").as_bytes())
+        .await
+        .unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).await.unwrap();
+    text.lines()
+        .filter(|l| {
+            l.starts_with("dialnav_learner_rejected_chunks_total{")
+                || l.starts_with("dialnav_learner_accepted_chunks_total ")
+        })
+        .filter_map(|l| {
+            let (k, v) = l.rsplit_once(' ')?;
+            Some((k.to_owned(), v.parse().ok()?))
+        })
+        .collect()
+}
+
+/// The counters that moved between two readings, by how much.
+fn moved(
+    before: &std::collections::BTreeMap<String, f64>,
+    after: &std::collections::BTreeMap<String, f64>,
+) -> Vec<(String, f64)> {
+    after
+        .iter()
+        .filter_map(|(k, v)| {
+            let d = v - before.get(k).copied().unwrap_or(0.0);
+            (d != 0.0).then(|| (k.clone(), d))
+        })
+        .collect()
+}
+
+/// `call` is refused with `code`, its message naming `needle`, and counted
+/// once under `reason` — nothing else moves (nothing accepted).
+async fn refused_and_counted<T: std::fmt::Debug>(
+    metrics: &str,
+    call: impl std::future::Future<Output = Result<T, tonic::Status>>,
+    code: Code,
+    needle: &str,
+    reason: &str,
+) {
+    let before = chunk_counts(metrics).await;
+    expect(call.await, code, needle);
+    assert_eq!(
+        moved(&before, &chunk_counts(metrics).await),
+        vec![(
+            format!("dialnav_learner_rejected_chunks_total{{reason=\"{reason}\"}}"),
+            1.0
+        )],
+        "{needle}: counted once under {reason}, nothing accepted"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_is_lost() {
     let _serial = ONE_AT_A_TIME.lock().await;
@@ -295,77 +352,128 @@ async fn tokens_handshakes_and_bad_chunks_get_their_status_and_nothing_accepted_
     let r = c.join(join_request(run_id)).await.unwrap().into_inner();
     assert_eq!((r.num_envs, r.n_steps), (16, 32));
     let (good, mut following) = valid_chunk(&mut c, &r, run_id).await;
+    let m = &running.metrics.clone();
 
     let mut wrong = good.clone();
     wrong.obs.as_mut().unwrap().ones.pop();
-    expect(
-        push(&mut c, vec![wrong]).await,
+    refused_and_counted(
+        m,
+        push(&mut c, vec![wrong]),
         Code::InvalidArgument,
         "Trajectory.obs.ones",
-    );
+        "shape",
+    )
+    .await;
     let mut wrong = good.clone();
     wrong.episode_starts.pop();
-    expect(
-        push(&mut c, vec![wrong]).await,
+    refused_and_counted(
+        m,
+        push(&mut c, vec![wrong]),
         Code::InvalidArgument,
         "Trajectory.episode_starts",
-    );
+        "shape",
+    )
+    .await;
     let mut wrong = good.clone();
     wrong.obs.as_mut().unwrap().gaps.push(0);
-    expect(
-        push(&mut c, vec![wrong]).await,
+    refused_and_counted(
+        m,
+        push(&mut c, vec![wrong]),
         Code::InvalidArgument,
         "Trajectory.obs.others",
-    );
+        "shape",
+    )
+    .await;
     let mut wrong = good.clone();
     let past = wrong.obs.as_ref().unwrap().ones.len() as u32 * 8;
     wrong.obs.as_mut().unwrap().gaps[0] = past;
-    expect(
-        push(&mut c, vec![wrong]).await,
+    refused_and_counted(
+        m,
+        push(&mut c, vec![wrong]),
         Code::InvalidArgument,
         "Trajectory.obs.gaps[0]",
-    );
+        "shape",
+    )
+    .await;
     let mut nan = good.clone();
     nan.obs.as_mut().unwrap().others[0] = f32::NAN;
-    expect(
-        push(&mut c, vec![nan]).await,
+    refused_and_counted(
+        m,
+        push(&mut c, vec![nan]),
         Code::InvalidArgument,
         "Trajectory.obs.others[0]",
-    );
+        "non_finite",
+    )
+    .await;
     let mut nan = good.clone();
     nan.values[5] = f32::NAN;
-    expect(
-        push(&mut c, vec![nan]).await,
+    refused_and_counted(
+        m,
+        push(&mut c, vec![nan]),
         Code::InvalidArgument,
         "Trajectory.values[5]",
-    );
+        "non_finite",
+    )
+    .await;
     let mut action = good.clone();
     action.actions[0] = r.num_actions;
-    expect(
-        push(&mut c, vec![action]).await,
+    refused_and_counted(
+        m,
+        push(&mut c, vec![action]),
         Code::OutOfRange,
         "Trajectory.actions[0]",
-    );
+        "out_of_range",
+    )
+    .await;
     let mut stranger = good.clone();
     stranger.run_id = 999;
-    expect(
-        push(&mut c, vec![stranger]).await,
+    refused_and_counted(
+        m,
+        push(&mut c, vec![stranger]),
         Code::InvalidArgument,
         "run_id",
-    );
+        "unknown_run",
+    )
+    .await;
     let mut huge = good.clone();
     huge.obs.as_mut().unwrap().others = vec![0.5; 2 * 1024 * 1024];
-    expect(
-        push(&mut c, vec![huge]).await,
+    refused_and_counted(
+        m,
+        push(&mut c, vec![huge]),
         Code::OutOfRange,
         "too large",
-    );
+        "oversized",
+    )
+    .await;
 
-    expect(
-        push_undecodable(&url, "s3cret").await,
+    refused_and_counted(
+        m,
+        push_undecodable(&url, "s3cret"),
         Code::InvalidArgument,
         "Trajectory: the frame does not decode",
-    );
+        "undecodable",
+    )
+    .await;
+    let mut future = good.clone();
+    future.policy_version = 5;
+    refused_and_counted(
+        m,
+        push(&mut c, vec![future]),
+        Code::InvalidArgument,
+        "Trajectory.policy_version",
+        "future_version",
+    )
+    .await;
+    let mut unslotted = good.clone();
+    unslotted.slots = None;
+    refused_and_counted(
+        m,
+        push(&mut c, vec![unslotted]),
+        Code::FailedPrecondition,
+        "Trajectory.slots",
+        "slots",
+    )
+    .await;
 
     // A good chunk, then a bad one in the same call: the call fails, the
     // good chunk still trains (16 envs: one whole batch, so an update).
@@ -831,4 +939,92 @@ async fn healthy_tls(url: &str, c: &certs::Certs) -> bool {
         .unwrap()
         .into_inner();
     r.status == ServingStatus::Serving as i32
+}
+
+/// Pushes `frame`, as it is, as the one message of a call.
+async fn push_frame(
+    url: &str,
+    token: &str,
+    frame: Vec<u8>,
+) -> Result<pb::PushReply, tonic::Status> {
+    let mut grpc = tonic::client::Grpc::new(connect(url).await);
+    grpc.ready().await.unwrap();
+    let mut request = tonic::Request::new(tokio_stream::once(frame));
+    request
+        .metadata_mut()
+        .insert("authorization", format!("Bearer {token}").parse().unwrap());
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static(
+        "/dialnav.v1.Learner/PushTrajectories",
+    );
+    grpc.client_streaming(request, path, RawFrame)
+        .await
+        .map(|r| r.into_inner())
+}
+
+/// Random bytes, truncated chunks and chunks with a byte flipped, as
+/// `PushTrajectories` frames: each gets an answer in bounded time — a
+/// status, counted once as a refusal, or (a flipped byte that still makes
+/// a valid chunk) a reply — and the learner keeps serving.
+#[test]
+fn random_and_truncated_frames_always_get_a_status() {
+    use proptest::prelude::*;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let _serial = rt.block_on(ONE_AT_A_TIME.lock());
+    let (running, good, _following) = rt.block_on(async {
+        let running = start(Some("s3cret"), 4 * 1024 * 1024).await;
+        let mut c = client(&running.url, Some("s3cret")).await;
+        let r = c.join(join_request(31)).await.unwrap().into_inner();
+        let (good, following) = valid_chunk(&mut c, &r, 31).await;
+        (running, prost::Message::encode_to_vec(&good), following)
+    });
+    let (url, m) = (running.url.clone(), running.metrics.clone());
+    let refusals = |counts: &std::collections::BTreeMap<String, f64>| -> f64 {
+        counts
+            .iter()
+            .filter(|(k, _)| k.starts_with("dialnav_learner_rejected_chunks_total"))
+            .map(|(_, v)| v)
+            .sum()
+    };
+    let len = good.len();
+    proptest!(ProptestConfig::with_cases(48), |(
+        kind in 0u8..3,
+        cut in 0usize..len,
+        noise in proptest::collection::vec(any::<u8>(), 1..512),
+    )| {
+        let frame = match kind {
+            0 => good[..cut].to_vec(),
+            1 => noise,
+            _ => {
+                let mut f = good.clone();
+                f[cut] ^= noise[0] | 1;
+                f
+            }
+        };
+        let (answer, before, after) = rt.block_on(async {
+            let before = chunk_counts(&m).await;
+            let answer = tokio::time::timeout(Duration::from_secs(10), push_frame(&url, "s3cret", frame)).await;
+            (answer, before, chunk_counts(&m).await)
+        });
+        let answer = answer.expect("an answer in bounded time");
+        match answer {
+            Err(status) => {
+                prop_assert!(
+                    matches!(status.code(), Code::InvalidArgument | Code::OutOfRange | Code::FailedPrecondition),
+                    "{status:?}"
+                );
+                prop_assert_eq!(refusals(&after) - refusals(&before), 1.0, "counted once: {}", status.message());
+            }
+            Ok(_) => prop_assert!(kind == 2, "only a flipped byte can still be a valid chunk"),
+        }
+    });
+    rt.block_on(async {
+        assert!(healthy(&url).await, "the learner keeps serving");
+        let mut running = running;
+        running.stop.take().unwrap().send(()).unwrap();
+        let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
+    });
 }
