@@ -33,7 +33,7 @@ pub enum Command {
     Local(RunArgs),
     /// Train behind gRPC: remote `actor --connect` processes run the
     /// simulator and stream trajectories; weights are broadcast back.
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Plot learning curves (evaluation success against env steps) of run
     /// directories as SVG.
     Plot(PlotArgs),

@@ -5,6 +5,7 @@
 //! compressed frame (a small zstd frame that inflates far past the decoding
 //! limit) is refused without being inflated.
 
+use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -301,7 +302,7 @@ fn moved(
 /// once under `reason` — nothing else moves (nothing accepted).
 async fn refused_and_counted<T: std::fmt::Debug>(
     metrics: &str,
-    call: impl std::future::Future<Output = Result<T, tonic::Status>>,
+    call: impl Future<Output = Result<T, tonic::Status>>,
     code: Code,
     needle: &str,
     reason: &str,
