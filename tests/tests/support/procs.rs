@@ -1,0 +1,227 @@
+//! Learner and actor processes for the process tests (`distributed.rs`,
+//! `faults.rs`): spawned from the built binaries, their stdout lines on a
+//! channel, `/metrics` scraped; every wait polls a condition up to a
+//! deadline.
+#![allow(dead_code)]
+
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::{Receiver, channel};
+use std::sync::{Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use dialnav_common::agent::policy::FlatWeights;
+use dialnav_learner::learned::load_policy;
+
+/// The process tests run one at a time: each starts a learner and actors,
+/// and on a 2-core machine two at once would starve each other's deadlines.
+pub static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+pub fn serialized() -> MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable");
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>");
+    let path = dir.join(name);
+    assert!(
+        path.exists(),
+        "{} is missing: build the binaries first (cargo build --workspace --bins; scripts/test does)",
+        path.display()
+    );
+    path
+}
+
+pub fn data(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../learner/tests/data")
+        .join(name)
+}
+
+pub fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dialnav-dist-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// A child process, killed when dropped; its stdout lines arrive on a channel.
+pub struct Proc {
+    pub child: Child,
+    pub lines: Receiver<String>,
+}
+
+impl Proc {
+    pub fn spawn(program: &Path, args: &[String], log: &Path) -> Proc {
+        let mut child = Command::new(program)
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(log).expect("log file"))
+            .spawn()
+            .expect("spawn");
+        let stdout = child.stdout.take().expect("piped stdout");
+        let (tx, lines) = channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    return;
+                }
+            }
+        });
+        Proc { child, lines }
+    }
+
+    /// The first stdout line starting with `prefix`, within `timeout`.
+    pub fn line(&self, prefix: &str, timeout: Duration) -> String {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(l) if l.starts_with(prefix) => return l,
+                Ok(_) => {}
+                Err(e) => panic!("no line starting with {prefix:?}: {e}"),
+            }
+        }
+    }
+
+    pub fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([format!("-{sig}"), self.child.id().to_string()])
+            .status()
+            .expect("kill")
+            .success();
+        assert!(ok, "kill -{sig} failed");
+    }
+
+    /// Waits for the exit, up to `timeout`.
+    pub fn wait(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(s) = self.child.try_wait().expect("try_wait") {
+                return Some(s);
+            }
+            if Instant::now() > deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub struct Learner {
+    pub proc: Proc,
+    pub grpc: String,
+    pub metrics: String,
+}
+
+pub fn serve(run_dir: &Path, extra: &[&str], log: &Path) -> Learner {
+    let mut args: Vec<String> = [
+        "serve",
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--metrics-listen",
+        "127.0.0.1:0",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    if !extra.contains(&"--resume") {
+        // A resumed run keeps its own config and domain.
+        for (flag, file) in [("--config", "easy.toml"), ("--domain", "two_rooms.toml")] {
+            args.extend([flag.to_owned(), data(file).display().to_string()]);
+        }
+    }
+    if !extra.contains(&"--listen") {
+        args.extend(["--listen".into(), "127.0.0.1:0".into()]);
+    }
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let proc = Proc::spawn(&bin("learner"), &args, log);
+    let grpc =
+        proc.line("listening on ", Duration::from_secs(60))["listening on ".len()..].to_owned();
+    let metrics = proc.line("metrics on http://", Duration::from_secs(10))
+        ["metrics on http://".len()..]
+        .trim_end_matches("/metrics")
+        .to_owned();
+    Learner {
+        proc,
+        grpc: format!("http://{grpc}"),
+        metrics,
+    }
+}
+
+pub fn actor(url: &str, extra: &[&str], log: &Path) -> Proc {
+    let mut args = vec!["--connect".to_string(), url.to_string()];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    Proc::spawn(&bin("actor"), &args, log)
+}
+
+/// One scrape of `/metrics`, as `name{labels} -> value`; `None` when the
+/// endpoint does not answer. Panics on a line that is not the text format.
+pub fn scrape(addr: &str) -> Option<HashMap<String, f64>> {
+    let mut s = TcpStream::connect(addr).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    write!(s, "GET /metrics HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    let (head, body) = text.split_once("\r\n\r\n")?;
+    assert!(
+        head.starts_with("HTTP/1.0 200") || head.starts_with("HTTP/1.1 200"),
+        "{head}"
+    );
+    let mut out = HashMap::new();
+    for line in body
+        .lines()
+        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+    {
+        let (name, value) = line
+            .rsplit_once(' ')
+            .unwrap_or_else(|| panic!("bad line {line:?}"));
+        let value: f64 = value
+            .parse()
+            .unwrap_or_else(|_| panic!("bad value in {line:?}"));
+        out.insert(name.to_owned(), value);
+    }
+    Some(out)
+}
+
+pub fn metric(addr: &str, name: &str) -> Option<f64> {
+    scrape(addr)?.get(name).copied()
+}
+
+/// Polls `f` until it gives `Some`, up to `timeout`.
+pub fn wait_for<T>(timeout: Duration, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+pub fn weights(checkpoint: &Path) -> FlatWeights {
+    load_policy(checkpoint)
+        .expect("checkpoint loads")
+        .2
+        .to_flat()
+}
+
+pub fn checkpoint_steps(run_dir: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(run_dir.join("last/state.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v["env_steps"].as_u64()
+}
