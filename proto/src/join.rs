@@ -21,6 +21,13 @@ use crate::{PROTO_VERSION, WireCode, WireError, pb};
 /// Longest actor id the learner keeps (characters); longer ones are cut.
 pub const MAX_ACTOR_ID_CHARS: usize = 64;
 
+/// Most environments one actor runs (one chunk's `num_envs`): the learner
+/// grants no more, and an actor refuses a grant of more.
+pub const MAX_GRANT_ENVS: usize = 4096;
+
+/// Most steps per environment in a chunk an actor accepts (`n_steps`).
+pub const MAX_GRANT_STEPS: usize = 65_536;
+
 /// What an actor asks for when it joins.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct JoinAsk {
@@ -134,6 +141,16 @@ pub enum JoinError {
     /// The answer has no environments or no steps per chunk.
     #[error("JoinResponse.num_envs/n_steps: zero")]
     NoWork,
+    /// A grant larger than an actor runs (it would allocate without bound).
+    #[error("JoinResponse.{field}: {given}, at most {max}")]
+    TooLarge {
+        /// `num_envs` or `n_steps`.
+        field: &'static str,
+        /// The grant's.
+        given: usize,
+        /// The most an actor accepts.
+        max: usize,
+    },
     /// Env slots in async mode, or none in sync mode.
     #[error("JoinResponse.env_slots: {env_slots} in {mode} mode")]
     Slots {
@@ -158,9 +175,10 @@ impl JoinError {
                 WireCode::FailedPrecondition
             }
             JoinError::TooManyEnvs { .. } => WireCode::OutOfRange,
-            JoinError::Missing(_) | JoinError::NoWork | JoinError::Slots { .. } => {
-                WireCode::InvalidArgument
-            }
+            JoinError::Missing(_)
+            | JoinError::NoWork
+            | JoinError::Slots { .. }
+            | JoinError::TooLarge { .. } => WireCode::InvalidArgument,
             JoinError::Field(e) => e.code,
         }
     }
@@ -175,6 +193,7 @@ impl JoinError {
             JoinError::Missing(field) => format!("JoinResponse.{field}"),
             JoinError::NoWork => "JoinResponse.num_envs/n_steps".into(),
             JoinError::Slots { .. } => "JoinResponse.env_slots".into(),
+            JoinError::TooLarge { field, .. } => format!("JoinResponse.{field}"),
             JoinError::Field(e) => e.field.clone(),
         }
     }
@@ -290,6 +309,14 @@ pub fn grant_from_wire(r: pb::JoinResponse) -> Result<JoinGrant, JoinError> {
     let staleness = staleness_from_wire(r.mode, r.max_policy_lag)?;
     if r.num_envs == 0 || r.n_steps == 0 {
         return Err(JoinError::NoWork);
+    }
+    for (field, given, max) in [
+        ("num_envs", r.num_envs as usize, MAX_GRANT_ENVS),
+        ("n_steps", r.n_steps as usize, MAX_GRANT_STEPS),
+    ] {
+        if given > max {
+            return Err(JoinError::TooLarge { field, given, max });
+        }
     }
     let slots = match (staleness, r.env_slots) {
         (StalenessPolicy::Sync, 0) => {
@@ -519,7 +546,17 @@ mod tests {
 
     #[test]
     fn every_unusable_grant_names_its_field() {
-        let cases: [(Edit<pb::JoinResponse>, &str, &str); 9] = [
+        let cases: [(Edit<pb::JoinResponse>, &str, &str); 11] = [
+            (
+                Box::new(|r| r.num_envs = 5000),
+                "JoinResponse.num_envs",
+                "JoinResponse.num_envs: 5000, at most 4096",
+            ),
+            (
+                Box::new(|r| r.n_steps = 1 << 20),
+                "JoinResponse.n_steps",
+                "JoinResponse.n_steps: 1048576, at most 65536",
+            ),
             (
                 Box::new(|r| r.env_slots = 8),
                 "JoinResponse.env_slots",

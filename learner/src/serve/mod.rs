@@ -56,7 +56,7 @@ use service::Service;
 use transport::GrpcTransport;
 
 /// Most environments one actor may run (one chunk's `num_envs`).
-pub const MAX_ACTOR_ENVS: usize = 4096;
+pub const MAX_ACTOR_ENVS: usize = dialnav_proto::join::MAX_GRANT_ENVS;
 
 /// The most environments one actor of this run may run: [`MAX_ACTOR_ENVS`],
 /// or fewer where a chunk that wide would decode past the message limit
