@@ -344,9 +344,13 @@ mod tests {
 
     use super::*;
 
-    /// One update of a small learner on `device`, from the same seed and
-    /// rollout: the weights after it, and the learner.
-    fn one_update(device: Device) -> (Learner, Vec<f32>) {
+    /// A small learner of `ppo` on `device` seeded `seed`, and a chunk its
+    /// current weights collected (`ppo.num_envs` × `ppo.n_steps`).
+    fn learner_and_chunk_with(
+        ppo: PpoConfig,
+        device: Device,
+        seed: u64,
+    ) -> (Learner, TrajectoryChunk) {
         let sim = Arc::new(Sim::paper());
         let shape = RunShape::new(InputKind::Joint, &sim);
         let policy = PolicyConfig {
@@ -354,6 +358,32 @@ mod tests {
             mlp_hidden: 8,
             ..PolicyConfig::default()
         };
+        let learner = Learner::new(
+            &policy,
+            &ppo,
+            shape.input_dim,
+            shape.num_actions,
+            seed,
+            device,
+        );
+        let mut worker = RolloutWorker::new(
+            sim,
+            InputKind::Joint,
+            &policy,
+            ppo.num_envs,
+            ppo.n_steps,
+            seed,
+        );
+        worker
+            .set_weights(learner.version(), &learner.model().to_flat())
+            .unwrap();
+        let chunk = worker.collect();
+        (learner, chunk)
+    }
+
+    /// One update of a small learner on `device`, from the same seed and
+    /// rollout: the weights after it, and the learner.
+    fn one_update(device: Device) -> (Learner, Vec<f32>) {
         let ppo = PpoConfig {
             num_envs: 4,
             n_steps: 16,
@@ -361,13 +391,8 @@ mod tests {
             n_epochs: 2,
             ..PpoConfig::default()
         };
-        let mut learner =
-            Learner::new(&policy, &ppo, shape.input_dim, shape.num_actions, 3, device);
-        let mut worker = RolloutWorker::new(sim, InputKind::Joint, &policy, 4, 16, 3);
-        worker
-            .set_weights(learner.version(), &learner.model().to_flat())
-            .unwrap();
-        let stats = learner.update(&worker.collect());
+        let (mut learner, chunk) = learner_and_chunk_with(ppo, device, 3);
+        let stats = learner.update(&chunk);
         assert!(
             stats.policy_loss.is_finite() && stats.grad_norm > 0.0,
             "{stats:?}"
@@ -380,13 +405,6 @@ mod tests {
     /// A small learner with `advantages`, and a chunk its current weights
     /// collected.
     fn learner_and_chunk(advantages: AdvantageEstimator) -> (Learner, TrajectoryChunk) {
-        let sim = Arc::new(Sim::paper());
-        let shape = RunShape::new(InputKind::Joint, &sim);
-        let policy = PolicyConfig {
-            lstm_hidden: 16,
-            mlp_hidden: 8,
-            ..PolicyConfig::default()
-        };
         let ppo = PpoConfig {
             num_envs: 4,
             n_steps: 32,
@@ -395,20 +413,7 @@ mod tests {
             advantages,
             ..PpoConfig::default()
         };
-        let learner = Learner::new(
-            &policy,
-            &ppo,
-            shape.input_dim,
-            shape.num_actions,
-            5,
-            Device::Cpu,
-        );
-        let mut worker = RolloutWorker::new(sim, InputKind::Joint, &policy, 4, 32, 5);
-        worker
-            .set_weights(learner.version(), &learner.model().to_flat())
-            .unwrap();
-        let chunk = worker.collect();
-        (learner, chunk)
+        learner_and_chunk_with(ppo, Device::Cpu, 5)
     }
 
     fn estimate(learner: &Learner, chunk: &TrajectoryChunk) -> (Vec<f32>, Vec<f32>, Vec<f32>) {

@@ -107,13 +107,7 @@ fn sync_actors_drop_nothing(k: usize) {
         accepted >= updates * k && accepted <= (updates + 1.0) * k,
         "{accepted} chunks accepted for {updates} updates of {k} groups"
     );
-    learner.proc.signal("TERM");
-    assert!(
-        learner
-            .proc
-            .wait(Duration::from_secs(30))
-            .is_some_and(|s| s.success())
-    );
+    stop_cleanly(&mut learner);
 }
 
 #[test]
@@ -224,13 +218,7 @@ fn an_idle_actor_takes_over_the_slots_of_one_that_leaves() {
         s["dialnav_learner_rejected_chunks_total{reason=\"slots\"}"],
         0.0
     );
-    learner.proc.signal("TERM");
-    assert!(
-        learner
-            .proc
-            .wait(Duration::from_secs(30))
-            .is_some_and(|s| s.success())
-    );
+    stop_cleanly(&mut learner);
 }
 
 #[test]
@@ -385,13 +373,7 @@ fn async_mode_trains_on_lagging_chunks_within_the_bound() {
     );
     // Two actors that never wait for new weights: some chunks lag.
     assert!(lagged >= 1.0, "no lagging chunk was used: {s:?}");
-    learner.proc.signal("TERM");
-    assert!(
-        learner
-            .proc
-            .wait(Duration::from_secs(30))
-            .is_some_and(|s| s.success())
-    );
+    stop_cleanly(&mut learner);
 }
 
 #[test]
@@ -489,13 +471,7 @@ fn training_runs_over_mutual_tls() {
     wait_for(Duration::from_secs(90), "updates over TLS", || {
         (metric(&m, "dialnav_learner_updates_total")? >= 3.0).then_some(())
     });
-    learner.proc.signal("TERM");
-    assert!(
-        learner
-            .proc
-            .wait(Duration::from_secs(30))
-            .is_some_and(|s| s.success())
-    );
+    stop_cleanly(&mut learner);
 
     let missing = dir.join("missing.pem");
     let out = Command::new(bin("learner"))

@@ -225,3 +225,13 @@ pub fn checkpoint_steps(run_dir: &Path) -> Option<u64> {
     let v: serde_json::Value = serde_json::from_str(&text).ok()?;
     v["env_steps"].as_u64()
 }
+
+/// SIGTERM, then a successful exit within 30 s.
+pub fn stop_cleanly(learner: &mut Learner) {
+    learner.proc.signal("TERM");
+    let status = learner.proc.wait(Duration::from_secs(30));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "exit after SIGTERM: {status:?}"
+    );
+}
