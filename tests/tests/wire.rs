@@ -57,6 +57,16 @@ struct Running {
     >,
 }
 
+impl Running {
+    /// Asks the learner to stop and waits (at most 30 s) for it.
+    async fn stop_and_wait(mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        let _ = tokio::time::timeout(Duration::from_secs(30), self.task).await;
+    }
+}
+
 async fn start(token: Option<&str>, max_message_bytes: usize) -> Running {
     let options = ServeOptions {
         token: token.map(|t| BearerToken::new(t).unwrap()),
@@ -691,7 +701,7 @@ async fn connections_past_the_cap_or_without_a_request_in_time_are_closed() {
         handshake_timeout: Duration::from_secs(1),
         ..ServeOptions::default()
     };
-    let mut running = start_with(options, "conns").await;
+    let running = start_with(options, "conns").await;
     let addr = running.url.trim_start_matches("http://").to_owned();
     let mut idle = Vec::new();
     for _ in 0..4 {
@@ -737,8 +747,7 @@ async fn connections_past_the_cap_or_without_a_request_in_time_are_closed() {
     let m = &running.metrics;
     assert!(metric(m, "dialnav_learner_limited_total{limit=\"connections\"}").await >= 1.0);
     assert!(metric(m, "dialnav_learner_limited_total{limit=\"handshake\"}").await >= 5.0);
-    running.stop.take().unwrap().send(()).unwrap();
-    let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
+    running.stop_and_wait().await;
 }
 
 /// A connection may hold `--max-streams-per-connection` calls: the next one
@@ -752,7 +761,7 @@ async fn calls_past_the_stream_limit_wait_for_a_free_stream() {
         max_streams_per_connection: 3,
         ..ServeOptions::default()
     };
-    let mut running = start_with(options, "streams").await;
+    let running = start_with(options, "streams").await;
     let mut c = client(&running.url, None).await;
     c.join(join_request(7)).await.unwrap();
     let mut open = Vec::new();
@@ -772,8 +781,7 @@ async fn calls_past_the_stream_limit_wait_for_a_free_stream() {
         .expect("served once a stream ended")
         .unwrap();
     assert!(served.is_ok());
-    running.stop.take().unwrap().send(()).unwrap();
-    let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
+    running.stop_and_wait().await;
 }
 
 /// A push stream that sends nothing ends with DEADLINE_EXCEEDED after
@@ -791,7 +799,7 @@ async fn a_silent_push_ends_and_a_full_queue_sheds_load() {
         push_queue_wait: Duration::from_millis(500),
         ..ServeOptions::default()
     };
-    let mut running = start_with(options, "shed").await;
+    let running = start_with(options, "shed").await;
     let mut c = client(&running.url, None).await;
     let run_id = 11;
     let r = c.join(join_request(run_id)).await.unwrap().into_inner();
@@ -818,8 +826,7 @@ async fn a_silent_push_ends_and_a_full_queue_sheds_load() {
         metric(m, "dialnav_learner_limited_total{limit=\"push_idle\"}").await,
         1.0
     );
-    running.stop.take().unwrap().send(()).unwrap();
-    let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
+    running.stop_and_wait().await;
 }
 
 /// A join over TLS to `url`: trusting `ca`, presenting `identity`,
@@ -873,7 +880,7 @@ async fn tls_serves_only_clients_that_trust_it_and_present_a_certificate() {
         min_actors: 0,
         ..ServeOptions::default()
     };
-    let mut running = start_with(options, "tls").await;
+    let running = start_with(options, "tls").await;
     let https = running.url.replace("http://", "https://");
     let me = Some((good.client_cert.as_path(), good.client_key.as_path()));
 
@@ -916,8 +923,7 @@ async fn tls_serves_only_clients_that_trust_it_and_present_a_certificate() {
         "the learner keeps serving"
     );
 
-    running.stop.take().unwrap().send(()).unwrap();
-    let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
+    running.stop_and_wait().await;
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -1024,8 +1030,7 @@ fn random_and_truncated_frames_always_get_a_status() {
     });
     rt.block_on(async {
         assert!(healthy(&url).await, "the learner keeps serving");
-        let mut running = running;
-        running.stop.take().unwrap().send(()).unwrap();
-        let _ = tokio::time::timeout(Duration::from_secs(30), running.task).await;
+        let running = running;
+        running.stop_and_wait().await;
     });
 }
