@@ -13,13 +13,6 @@
 //! - `Bucketed`: the segments grouped by length into buckets, each padded to
 //!   its longest and run in one fused call (little padding, few calls).
 //!
-//! The padded runs give each bucket a shape from a small recurring set: its
-//! length rounded up [`BUCKET_LENGTHS`] (at most `T`) and its row count up to
-//! a multiple of [`BUCKET_ROWS`], the extra rows zero input from a zero state,
-//! their outputs never read. So a long run asks oneDNN for the same few
-//! shapes over and over instead of new ones at every update (whose kernels
-//! and workspaces fragmented the heap without bound), and stays exact.
-//!
 //! All four return outputs `[T, B, H]` in the input's order; the step loop
 //! and the packed run also return the state after the last step.
 
@@ -212,28 +205,6 @@ pub fn run_lstm(
 /// so padding is at most a third of its steps.
 pub const BUCKET_MIN_RATIO: f64 = 0.75;
 
-/// The lengths a padded bucket takes: its longest segment rounded up to the
-/// next (about 1.19 × the one before), or to the rollout's length.
-pub const BUCKET_LENGTHS: [usize; 32] = [
-    1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 14, 16, 19, 23, 27, 32, 38, 45, 54, 64, 76, 91, 108, 128, 152,
-    181, 215, 256, 304, 362, 431, 512,
-];
-
-/// A padded bucket's rows are a multiple of this.
-pub const BUCKET_ROWS: usize = 8;
-
-/// The padded length of a bucket whose longest segment is `longest` steps,
-/// in a rollout of `t_len` steps.
-pub fn bucket_length(longest: usize, t_len: usize) -> usize {
-    BUCKET_LENGTHS
-        .iter()
-        .copied()
-        .find(|&l| l >= longest)
-        .unwrap_or(t_len)
-        .min(t_len)
-        .max(longest)
-}
-
 /// Segments sorted by length, grouped into buckets (a new bucket starts when
 /// a segment is shorter than `min_ratio` of the bucket's longest), each
 /// bucket padded and run through the fused LSTM in one call; the outputs are
@@ -269,11 +240,7 @@ fn padded_buckets(
             .iter()
             .position(|s| (s.2 as f64) < min_ratio * longest as f64)
             .map_or(plan.segments.len(), |k| first + k);
-        let segments = (end - first) as i64;
-        // The bucket's shape from the recurring set: extra steps and rows
-        // read the zero row, and extra rows start from a zero state.
-        let l = bucket_length(longest, t_len as usize) as i64;
-        let count = (segments as usize).next_multiple_of(BUCKET_ROWS) as i64;
+        let (l, count) = (longest as i64, (end - first) as i64);
         // Bucket input [L, S_b, in]: row t*B+b of the flat input, or the zero row n.
         let mut gather = vec![n; (l * count) as usize];
         for (k, &(env, start, len, _)) in plan.segments[first..end].iter().enumerate() {
@@ -287,15 +254,8 @@ fn padded_buckets(
         let x = flat
             .index_select(0, &Tensor::from_slice(&gather).to_device(z.device()))
             .view([l, count, input]);
-        let pad_state = |s: &Tensor| {
-            let held = s.narrow(1, first as i64, segments);
-            if count == segments {
-                return held;
-            }
-            let zeros = Tensor::zeros([1, count - segments, hidden], (s.kind(), s.device()));
-            Tensor::cat(&[held, zeros], 1)
-        };
-        let (h, c) = (pad_state(&hs), pad_state(&cs));
+        let h = hs.narrow(1, first as i64, count);
+        let c = cs.narrow(1, first as i64, count);
         let (out, _, _) = x.lstm(&[&h, &c], params, true, 1, 0.0, true, false, false);
         outputs.push(out.reshape([l * count, hidden]));
         offset += l * count;
@@ -357,20 +317,6 @@ mod tests {
             u(&[4 * hidden]),
             u(&[4 * hidden]),
         ]
-    }
-
-    #[test]
-    fn bucket_lengths_come_from_the_ladder_within_the_rollout() {
-        assert_eq!(bucket_length(1, 128), 1);
-        assert_eq!(bucket_length(9, 128), 10);
-        assert_eq!(bucket_length(100, 128), 108);
-        assert_eq!(bucket_length(110, 128), 128);
-        assert_eq!(bucket_length(30, 32), 32);
-        assert_eq!(bucket_length(33, 33), 33, "never shorter than the segment");
-        assert!(BUCKET_LENGTHS.windows(2).all(|w| w[0] < w[1]));
-        for w in BUCKET_LENGTHS[8..].windows(2) {
-            assert!((w[1] as f64) / (w[0] as f64) <= 1.25, "{w:?}");
-        }
     }
 
     #[test]
