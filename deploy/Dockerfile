@@ -20,6 +20,9 @@ RUN apt-get update && apt-get install -y --no-install-recommends libgomp1 ca-cer
  && useradd --uid 10001 --create-home dialnav
 COPY --from=build /torchlib/ /
 COPY --from=build /src/target/release/learner /src/target/release/actor /usr/local/bin/
+# Reproducible runs (see scripts/bootstrap): MKL's thread count and code path
+# fixed rather than chosen by load and alignment.
+ENV MKL_CBWR=AUTO MKL_DYNAMIC=FALSE
 USER 10001
 WORKDIR /home/dialnav
 ENTRYPOINT ["/usr/local/bin/learner"]
