@@ -361,6 +361,20 @@ async fn session(
 /// The learner's client, with the token attached to every call.
 type Client = LearnerClient<InterceptedService<Channel, AttachBearer>>;
 
+/// The rollout worker the grant describes for `group`: its env slots in sync
+/// mode, or (async mode) `SlotGroup::first_run(num_envs)` of the actor's own
+/// seed.
+fn grant_worker(sim: &Arc<Sim>, grant: &JoinGrant, group: SlotGroup) -> RolloutWorker {
+    RolloutWorker::for_slots(
+        sim.clone(),
+        grant.shape.kind,
+        &grant.policy,
+        group,
+        grant.n_steps,
+        grant.seed,
+    )
+}
+
 /// A rollout worker with the policy version it has loaded.
 struct Loaded {
     worker: RolloutWorker,
@@ -434,14 +448,7 @@ impl Session<'_> {
                 pushed_version = Some(version);
             }
             let loaded = workers.remove(&group).unwrap_or_else(|| Loaded {
-                worker: RolloutWorker::for_slots(
-                    self.sim.clone(),
-                    self.grant.shape.kind,
-                    &self.grant.policy,
-                    group,
-                    self.grant.n_steps,
-                    self.grant.seed,
-                ),
+                worker: grant_worker(&self.sim, &self.grant, group),
                 version: None,
             });
             let (loaded, chunk, seconds) = self.collect(loaded, version, &weights).await?;
@@ -454,13 +461,10 @@ impl Session<'_> {
     /// Async mode: chunk after chunk with the newest weights.
     async fn collect_async(&mut self, feed: &mut watch::Receiver<Feed>) -> Result<(), Failure> {
         let mut loaded = Loaded {
-            worker: RolloutWorker::new(
-                self.sim.clone(),
-                self.grant.shape.kind,
-                &self.grant.policy,
-                self.grant.num_envs,
-                self.grant.n_steps,
-                self.grant.seed,
+            worker: grant_worker(
+                &self.sim,
+                &self.grant,
+                SlotGroup::first_run(self.grant.num_envs),
             ),
             version: None,
         };
@@ -582,14 +586,7 @@ pub async fn bench_push(
             "bench-push needs a learner in async mode (learner serve --ingest-only --mode async): in sync mode each env slot delivers one chunk per version".into(),
         ));
     }
-    let mut worker = RolloutWorker::new(
-        sim,
-        grant.shape.kind,
-        &grant.policy,
-        grant.num_envs,
-        grant.n_steps,
-        grant.seed,
-    );
+    let mut worker = grant_worker(&sim, &grant, SlotGroup::first_run(grant.num_envs));
     let stream = open_weights(&mut client, run_id)
         .await
         .map_err(|s| ActorError::Refused(s.message().to_owned()))?;

@@ -238,22 +238,23 @@ fn sync_file(path: &Path) -> Result<(), CheckpointError> {
     step("fsync")
 }
 
-/// The temporary directory a save of `dir` writes into first.
-fn tmp_dir(dir: &Path) -> PathBuf {
+/// `dir`'s sibling named `<prefix><dir's name><suffix>`.
+fn sibling(dir: &Path, prefix: &str, suffix: &str) -> PathBuf {
     let name = dir
         .file_name()
         .and_then(|n| n.to_str())
         .unwrap_or("checkpoint");
-    dir.with_file_name(format!(".{name}.tmp"))
+    dir.with_file_name(format!("{prefix}{name}{suffix}"))
+}
+
+/// The temporary directory a save of `dir` writes into first.
+fn tmp_dir(dir: &Path) -> PathBuf {
+    sibling(dir, ".", ".tmp")
 }
 
 /// The previous checkpoint a save of `dir` keeps.
 fn prev_dir(dir: &Path) -> PathBuf {
-    let name = dir
-        .file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or("checkpoint");
-    dir.with_file_name(format!("{name}.prev"))
+    sibling(dir, "", ".prev")
 }
 
 /// Removes what an interrupted save of `dir` left behind (its temporary

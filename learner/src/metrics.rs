@@ -273,6 +273,11 @@ impl LearnerMetrics {
         }
     }
 
+    /// Counts a connection or call a limit refused or ended.
+    pub fn limited(&self, limit: crate::serve::limits::Limit) {
+        self.limited.with_label_values(&[limit.as_str()]).inc();
+    }
+
     /// Counts a refused chunk.
     pub fn rejected(&self, reason: Rejection) {
         self.rejected_chunks

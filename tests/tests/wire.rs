@@ -9,7 +9,7 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
-use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
+use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, StalenessPolicy};
 use dialnav_common::env::domain::Domain;
 use dialnav_common::env::input::InputKind;
 use dialnav_common::env::seeds::SlotGroup;
@@ -114,8 +114,8 @@ async fn start_with(options: ServeOptions, tag: &str) -> Running {
     }
 }
 
-/// One value of the learner's `/metrics` (the line `name value`).
-async fn metric(addr: &str, name: &str) -> f64 {
+/// The learner's `/metrics` page, as text.
+async fn scrape_text(addr: &str) -> String {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
     s.write_all(format!("GET /metrics HTTP/1.0\r\nHost: {addr}\r\n\r\n").as_bytes())
@@ -123,7 +123,14 @@ async fn metric(addr: &str, name: &str) -> f64 {
         .unwrap();
     let mut text = String::new();
     s.read_to_string(&mut text).await.unwrap();
-    text.lines()
+    text
+}
+
+/// One value of the learner's `/metrics` (the line `name value`).
+async fn metric(addr: &str, name: &str) -> f64 {
+    scrape_text(addr)
+        .await
+        .lines()
         .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
         .unwrap_or_else(|| panic!("no {name} in /metrics"))
 }
@@ -275,14 +282,9 @@ fn expect(result: Result<impl std::fmt::Debug, tonic::Status>, code: Code, needl
 /// The learner's refusal and acceptance counters: every
 /// `rejected_chunks_total{reason=…}` and `accepted_chunks_total`.
 async fn chunk_counts(addr: &str) -> std::collections::BTreeMap<String, f64> {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    s.write_all(format!("GET /metrics HTTP/1.0\r\nHost: {addr}\r\n\r\n").as_bytes())
+    scrape_text(addr)
         .await
-        .unwrap();
-    let mut text = String::new();
-    s.read_to_string(&mut text).await.unwrap();
-    text.lines()
+        .lines()
         .filter(|l| {
             l.starts_with("dialnav_learner_rejected_chunks_total{")
                 || l.starts_with("dialnav_learner_accepted_chunks_total ")
@@ -757,7 +759,7 @@ async fn calls_past_the_stream_limit_wait_for_a_free_stream() {
     let _serial = ONE_AT_A_TIME.lock().await;
     let options = ServeOptions {
         min_actors: 0,
-        staleness: dialnav_common::agent::rollout::StalenessPolicy::Async { max_policy_lag: 1 },
+        staleness: StalenessPolicy::Async { max_policy_lag: 1 },
         max_streams_per_connection: 3,
         ..ServeOptions::default()
     };
@@ -793,7 +795,7 @@ async fn a_silent_push_ends_and_a_full_queue_sheds_load() {
     let _serial = ONE_AT_A_TIME.lock().await;
     let options = ServeOptions {
         min_actors: 5,
-        staleness: dialnav_common::agent::rollout::StalenessPolicy::Async { max_policy_lag: 1 },
+        staleness: StalenessPolicy::Async { max_policy_lag: 1 },
         queue_chunks: 1,
         push_idle_timeout: Duration::from_secs(1),
         push_queue_wait: Duration::from_millis(500),

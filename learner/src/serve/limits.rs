@@ -23,12 +23,13 @@ use std::task::{Context, Poll};
 use std::time::Duration;
 
 use futures_util::Stream;
-use prometheus::IntCounterVec;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio::time::Sleep;
 use tonic::transport::server::{Connected, TcpConnectInfo, TlsConnectInfo};
+
+use crate::metrics::LearnerMetrics;
 
 /// A limit that refused or ended something, as the label of
 /// `dialnav_learner_limited_total`.
@@ -107,7 +108,7 @@ pub struct Guarded {
     /// Until the first request: its deadline.
     handshake: Option<Pin<Box<Sleep>>>,
     requested: Arc<AtomicBool>,
-    limited: IntCounterVec,
+    metrics: Arc<LearnerMetrics>,
 }
 
 impl AsyncRead for Guarded {
@@ -124,9 +125,7 @@ impl AsyncRead for Guarded {
             && deadline.as_mut().poll(cx).is_ready()
         {
             this.handshake = None;
-            this.limited
-                .with_label_values(&[Limit::Handshake.as_str()])
-                .inc();
+            this.metrics.limited(Limit::Handshake);
             tracing::warn!(peer = ?this.tcp.peer_addr().ok(), "connection without a complete first request within the handshake timeout; closing it");
             return Poll::Ready(Err(io::Error::new(
                 io::ErrorKind::TimedOut,
@@ -185,12 +184,12 @@ impl Connected for Guarded {
 pub fn incoming(
     listener: TcpListener,
     limits: ConnectionLimits,
-    limited: IntCounterVec,
+    metrics: Arc<LearnerMetrics>,
 ) -> impl Stream<Item = io::Result<Guarded>> {
     let places = Arc::new(Semaphore::new(limits.max_connections.max(1)));
     futures_util::stream::unfold(
-        (listener, places, limited),
-        move |(listener, places, limited)| async move {
+        (listener, places, metrics),
+        move |(listener, places, metrics)| async move {
             loop {
                 match listener.accept().await {
                     Ok((tcp, peer)) => match places.clone().try_acquire_owned() {
@@ -203,14 +202,12 @@ pub fn incoming(
                                     limits.handshake_timeout,
                                 ))),
                                 requested: Arc::new(AtomicBool::new(false)),
-                                limited: limited.clone(),
+                                metrics: metrics.clone(),
                             };
-                            return Some((Ok(guarded), (listener, places, limited)));
+                            return Some((Ok(guarded), (listener, places, metrics)));
                         }
                         Err(_) => {
-                            limited
-                                .with_label_values(&[Limit::Connections.as_str()])
-                                .inc();
+                            metrics.limited(Limit::Connections);
                             tracing::warn!(%peer, max = limits.max_connections, "connection past --max-connections; closed");
                             drop(tcp);
                         }

@@ -316,16 +316,17 @@ pub async fn serve(
             max_connections: options.max_connections,
             handshake_timeout: options.handshake_timeout,
         },
-        metrics.limited.clone(),
+        metrics.clone(),
     );
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = &options.tls {
-        builder = builder
-            .tls_config(tls.clone())
-            .map_err(|e| LearnerError::Option {
-                option: "--tls-cert",
-                message: dialnav_proto::tls::error_chain(&e),
-            })?;
+        builder =
+            builder
+                .tls_config(tls.clone())
+                .map_err(|e| dialnav_proto::tls::TlsError::Config {
+                    flags: "--tls-cert/--tls-key/--tls-client-ca",
+                    message: dialnav_proto::tls::error_chain(&e),
+                })?;
     }
     let grpc = tokio::spawn(
         // Memory stays bounded: at most max_connections connections of at

@@ -8,7 +8,7 @@ use std::collections::VecDeque;
 use std::pin::Pin;
 use std::sync::Arc;
 
-use dialnav_common::agent::rollout::{HeldGroup, PolicyVersion};
+use dialnav_common::agent::rollout::{HeldGroup, PolicyVersion, StalenessPolicy};
 use dialnav_common::env::seeds::mix64;
 use dialnav_proto::Rejection;
 use dialnav_proto::join::{JoinGrant, JoinTerms, SlotGrant, check_join, grant_to_wire};
@@ -152,10 +152,8 @@ impl LearnerRpc for Service {
         // (check_join refused a named width beyond it).
         let num_envs = ask.num_envs.unwrap_or_else(|| {
             let share = match hub.options.staleness {
-                dialnav_common::agent::rollout::StalenessPolicy::Sync => {
-                    batch.div_ceil(hub.options.min_actors.max(1))
-                }
-                dialnav_common::agent::rollout::StalenessPolicy::Async { .. } => batch,
+                StalenessPolicy::Sync => batch.div_ceil(hub.options.min_actors.max(1)),
+                StalenessPolicy::Async { .. } => batch,
             };
             share.min(hub.spec.max_envs)
         });
@@ -300,10 +298,7 @@ impl LearnerRpc for Service {
             let next = match tokio::time::timeout(idle, stream.message()).await {
                 Ok(next) => next,
                 Err(_) => {
-                    hub.metrics
-                        .limited
-                        .with_label_values(&[Limit::PushIdle.as_str()])
-                        .inc();
+                    hub.metrics.limited(Limit::PushIdle);
                     return Err(Status::deadline_exceeded(format!(
                         "PushTrajectories: no complete frame for {} s (--push-idle-timeout)",
                         idle.as_secs_f64()
@@ -342,7 +337,7 @@ impl LearnerRpc for Service {
                 p = tokio::time::timeout(wait, hub.queue.reserve()) => match p {
                     Ok(p) => p.map_err(|_| stopping())?,
                     Err(_) => {
-                        hub.metrics.limited.with_label_values(&[Limit::QueueFull.as_str()]).inc();
+                        hub.metrics.limited(Limit::QueueFull);
                         return Err(Status::resource_exhausted(format!(
                             "PushTrajectories: the learner's queue stayed full for {} s (--push-queue-wait); retry later",
                             wait.as_secs_f64()
