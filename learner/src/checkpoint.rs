@@ -473,7 +473,11 @@ pub fn load_model(dir: &Path, model: &mut ActorCritic) -> Result<(), CheckpointE
 
 /// The run state alone (counters, generators), without the optimiser.
 pub fn read_state(dir: &Path) -> Result<RunState, CheckpointError> {
-    let dir = &resolve(dir)?;
+    read_state_in(&resolve(dir)?)
+}
+
+/// The run state of the checkpoint directory `dir`, already resolved.
+fn read_state_in(dir: &Path) -> Result<RunState, CheckpointError> {
     let state_path = dir.join("state.json");
     let text = fs::read(&state_path).map_err(io(&state_path))?;
     let FormatOnly { format } =
@@ -486,8 +490,9 @@ pub fn read_state(dir: &Path) -> Result<RunState, CheckpointError> {
 
 /// Loads Adam's moments (onto their parameters' device) and the run state.
 pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointError> {
-    let state = read_state(dir)?;
+    // Resolved once: the state and the moments come from one checkpoint.
     let dir = &resolve(dir)?;
+    let state = read_state_in(dir)?;
     let opt_path = dir.join("optimizer.safetensors");
     let tensors =
         Tensor::read_safetensors(&opt_path).map_err(|e| invalid(&opt_path, e.to_string()))?;
