@@ -1,7 +1,9 @@
 //! One RecurrentPPO update (the paper's hyperparameters: 10 epochs over a
 //! 32 × 128 rollout, minibatch 4096) for each exact way of running the LSTM
 //! over sequences cut by episode starts, on a rollout of the untrained joint
-//! policy (short episodes: the hardest case for segment-based methods).
+//! policy (short episodes: the hardest case for segment-based methods),
+//! each update on a rollout it has not seen (collected untimed), as in
+//! training: the bucket shapes change from update to update.
 //! Torch runs on one thread, as `learner local` does by default
 //! (`DIALNAV_BENCH_THREADS=2` for two).
 //!
@@ -9,7 +11,7 @@
 
 use std::sync::Arc;
 
-use criterion::{Criterion, criterion_group, criterion_main};
+use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use dialnav_common::agent::policy::PolicyConfig;
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
 use dialnav_common::agent::sequence::SequenceMethod;
@@ -40,8 +42,7 @@ fn update(c: &mut Criterion) {
     worker
         .set_weights(PolicyVersion(0), &probe.model().to_flat())
         .unwrap();
-    let chunk = worker.collect();
-    let episodes = chunk.episodes.len();
+    let episodes = worker.collect().episodes.len();
     let mut group = c.benchmark_group("ppo_update_32x128_10_epochs");
     group.sample_size(10);
     let variants = [
@@ -60,8 +61,14 @@ fn update(c: &mut Criterion) {
         let mut learner = Learner::new(&policy, &ppo, 79, 20, 0, Device::Cpu);
         let precision = if bf16 { "bf16" } else { "f32" };
         group.bench_function(
-            format!("{method:?} {precision} ({episodes} episodes ended in the rollout)"),
-            |b| b.iter(|| learner.update(&chunk)),
+            format!("{method:?} {precision} (about {episodes} episodes end in a rollout)"),
+            |b| {
+                b.iter_batched(
+                    || worker.collect(),
+                    |chunk| learner.update(&chunk),
+                    BatchSize::PerIteration,
+                )
+            },
         );
     }
     group.finish();

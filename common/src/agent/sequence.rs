@@ -193,29 +193,119 @@ pub fn run_lstm(
             let out = out.index_select(0, &unpack).view([t_len, b, hidden]);
             (out, Some(final_state(&plan, &h, &c)))
         }
-        SequenceMethod::Padded => (padded_buckets(&params, z, starts, h0, c0, 0.0), None),
+        SequenceMethod::Padded => (
+            padded_buckets(&params, z, starts, h0, c0, Buckets::One),
+            None,
+        ),
         SequenceMethod::Bucketed => (
-            padded_buckets(&params, z, starts, h0, c0, BUCKET_MIN_RATIO),
+            padded_buckets(&params, z, starts, h0, c0, Buckets::Ladder),
             None,
         ),
     }
 }
 
-/// A bucket holds segments at least this fraction of its longest one long,
-/// so padding is at most a third of its steps.
-pub const BUCKET_MIN_RATIO: f64 = 0.75;
+/// `x` rounded up to a coarse grid: multiples of `min_step` first, then
+/// four values per octave (a bucket is padded by at most a quarter).
+pub fn coarse(x: usize, min_step: usize) -> usize {
+    x.next_multiple_of((x.next_power_of_two() / 8).max(min_step))
+}
 
-/// Segments sorted by length, grouped into buckets (a new bucket starts when
-/// a segment is shorter than `min_ratio` of the bucket's longest), each
-/// bucket padded and run through the fused LSTM in one call; the outputs are
-/// gathered back to `[T, B, H]`.
+/// The padded length of a bucket whose longest segment is `len` steps, in a
+/// rollout of `t_len`: exact up to 8, then 10, 12, 14, 16, 20, 24, … (at
+/// most `t_len`).
+pub fn bucket_length(len: usize, t_len: usize) -> usize {
+    coarse(len, 1).min(t_len)
+}
+
+/// The padded row count of a bucket of `segments` segments: 8, 16, …, 64,
+/// 80, 96, 112, 128, 160, …
+pub fn bucket_rows(segments: usize) -> usize {
+    coarse(segments, 8)
+}
+
+/// What one fused LSTM call (forward and backward) costs beyond its
+/// steps, in row-steps: about 2 ms against 7–12 µs per row-step at hidden
+/// 256 on the 2-core CPU of `cargo bench -p dialnav-learner --bench lstm_call`.
+pub const BUCKET_CALL_COST: usize = 200;
+
+/// A bucket: sorted segments `start..end`, padded to `len` steps × `rows`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Bucket {
+    /// First sorted segment.
+    pub start: usize,
+    /// One past the last.
+    pub end: usize,
+    /// Padded length.
+    pub len: usize,
+    /// Padded rows.
+    pub rows: usize,
+}
+
+/// The buckets for segment lengths sorted longest first that cost least
+/// (each [`BUCKET_CALL_COST`] plus its padded `len × rows`), their shapes
+/// from [`bucket_length`] and [`bucket_rows`]; segments of one length stay
+/// in one bucket. Dynamic programming over the distinct lengths.
+pub fn plan_buckets(sorted_lengths: &[usize], t_len: usize) -> Vec<Bucket> {
+    // Where a new length begins, and the end.
+    let mut cuts: Vec<usize> = (0..sorted_lengths.len())
+        .filter(|&i| i == 0 || sorted_lengths[i] != sorted_lengths[i - 1])
+        .collect();
+    cuts.push(sorted_lengths.len());
+    let shape = |i: usize, j: usize| {
+        let (start, end) = (cuts[i], cuts[j]);
+        Bucket {
+            start,
+            end,
+            len: bucket_length(sorted_lengths[start], t_len),
+            rows: bucket_rows(end - start),
+        }
+    };
+    // best[j]: (least cost of the segments before cut j, the cut its last bucket starts at).
+    let mut best = vec![(0usize, 0usize); cuts.len()];
+    for j in 1..cuts.len() {
+        best[j] = (0..j)
+            .map(|i| {
+                let b = shape(i, j);
+                (best[i].0 + BUCKET_CALL_COST + b.len * b.rows, i)
+            })
+            .min()
+            .expect("j > 0");
+    }
+    let mut buckets = Vec::new();
+    let mut j = cuts.len() - 1;
+    while j > 0 {
+        let i = best[j].1;
+        buckets.push(shape(i, j));
+        j = i;
+    }
+    buckets.reverse();
+    buckets
+}
+
+/// How [`padded_buckets`] groups the segments.
+#[derive(Clone, Copy)]
+enum Buckets {
+    /// One bucket, padded to the longest segment.
+    One,
+    /// The least-cost buckets of [`plan_buckets`], shapes from a small set.
+    Ladder,
+}
+
+/// Segments sorted by length, grouped into buckets, each bucket padded and
+/// run through the fused LSTM in one call; the outputs are gathered back to
+/// `[T, B, H]`. Padding steps read a zero input row, padding rows start from
+/// a zero state, and their outputs are never read, so the result is exact.
+///
+/// With [`Buckets::Ladder`] every bucket's shape comes from a small set that
+/// recurs from update to update, so a long run asks oneDNN for the same few
+/// shapes (kernels and workspaces) instead of new ones at every update.
 fn padded_buckets(
     params: &[&Tensor],
     z: &Tensor,
     starts: &[bool],
     h0: &Tensor,
     c0: &Tensor,
-    min_ratio: f64,
+    buckets: Buckets,
 ) -> Tensor {
     let size = z.size();
     let (t_len, b, input) = (size[0], size[1], size[2]);
@@ -230,18 +320,26 @@ fn padded_buckets(
         0,
     );
     let (hs, cs) = state_per_segment(&plan, h0, c0);
+    let buckets = match buckets {
+        Buckets::One => vec![Bucket {
+            start: 0,
+            end: plan.segments.len(),
+            len: plan.max_len,
+            rows: plan.segments.len(),
+        }],
+        Buckets::Ladder => {
+            let lengths: Vec<usize> = plan.segments.iter().map(|s| s.2).collect();
+            plan_buckets(&lengths, t_len as usize)
+        }
+    };
     let mut outputs = Vec::new();
     let mut back = vec![0i64; n as usize];
     let mut offset = 0i64;
-    let mut first = 0;
-    while first < plan.segments.len() {
-        let longest = plan.segments[first].2;
-        let end = plan.segments[first..]
-            .iter()
-            .position(|s| (s.2 as f64) < min_ratio * longest as f64)
-            .map_or(plan.segments.len(), |k| first + k);
-        let (l, count) = (longest as i64, (end - first) as i64);
-        // Bucket input [L, S_b, in]: row t*B+b of the flat input, or the zero row n.
+    for bucket in buckets {
+        let (first, end) = (bucket.start, bucket.end);
+        let segments = (end - first) as i64;
+        let (l, count) = (bucket.len as i64, bucket.rows as i64);
+        // Bucket input [L, rows, in]: row t*B+b of the flat input, or the zero row n.
         let mut gather = vec![n; (l * count) as usize];
         for (k, &(env, start, len, _)) in plan.segments[first..end].iter().enumerate() {
             for step in 0..len {
@@ -254,12 +352,18 @@ fn padded_buckets(
         let x = flat
             .index_select(0, &Tensor::from_slice(&gather).to_device(z.device()))
             .view([l, count, input]);
-        let h = hs.narrow(1, first as i64, count);
-        let c = cs.narrow(1, first as i64, count);
+        let state = |s: &Tensor| {
+            let held = s.narrow(1, first as i64, segments);
+            if count == segments {
+                return held;
+            }
+            let zeros = Tensor::zeros([1, count - segments, hidden], (s.kind(), s.device()));
+            Tensor::cat(&[held, zeros], 1)
+        };
+        let (h, c) = (state(&hs), state(&cs));
         let (out, _, _) = x.lstm(&[&h, &c], params, true, 1, 0.0, true, false, false);
         outputs.push(out.reshape([l * count, hidden]));
         offset += l * count;
-        first = end;
     }
     Tensor::cat(&outputs, 0)
         .index_select(0, &Tensor::from_slice(&back).to_device(z.device()))
@@ -317,6 +421,55 @@ mod tests {
             u(&[4 * hidden]),
             u(&[4 * hidden]),
         ]
+    }
+
+    #[test]
+    fn bucket_shapes_come_from_a_coarse_grid() {
+        let lengths: Vec<usize> = (1..=20).map(|l| bucket_length(l, 128)).collect();
+        assert_eq!(
+            lengths,
+            [
+                1, 2, 3, 4, 5, 6, 7, 8, 10, 10, 12, 12, 14, 14, 16, 16, 20, 20, 20, 20
+            ]
+        );
+        assert_eq!(bucket_length(65, 128), 80);
+        assert_eq!(bucket_length(113, 128), 128);
+        assert_eq!(bucket_length(97, 100), 100, "never past the rollout");
+        let rows: Vec<usize> = [1, 8, 9, 64, 65, 81, 129, 4000]
+            .iter()
+            .map(|&r| bucket_rows(r))
+            .collect();
+        assert_eq!(rows, [8, 8, 16, 64, 80, 96, 160, 4096]);
+        // Up to 4,096 rows and 128 steps, 32 row counts and 24 lengths.
+        let mut r: Vec<usize> = (1..=4096).map(bucket_rows).collect();
+        r.dedup();
+        let mut l: Vec<usize> = (1..=128).map(|x| bucket_length(x, 128)).collect();
+        l.dedup();
+        assert_eq!((r.len(), l.len()), (32, 24));
+    }
+
+    #[test]
+    fn plan_buckets_splits_and_merges_by_cost() {
+        let b = |start, end, len, rows| Bucket {
+            start,
+            end,
+            len,
+            rows,
+        };
+        // 8 × 64 steps and 8 × 1: one bucket costs 200 + 64·16 = 1224, two
+        // cost 200 + 64·8 + 200 + 1·8 = 920.
+        let mut lengths = vec![64; 8];
+        lengths.extend([1; 8]);
+        assert_eq!(
+            plan_buckets(&lengths, 128),
+            [b(0, 8, 64, 8), b(8, 16, 1, 8)]
+        );
+        // 8 × 3 and 8 × 2: one bucket 200 + 3·16 = 248 against 440.
+        let lengths = [3, 3, 3, 3, 3, 3, 3, 3, 2, 2, 2, 2, 2, 2, 2, 2];
+        assert_eq!(plan_buckets(&lengths, 128), [b(0, 16, 3, 16)]);
+        // Lengths 9 round up to 10; 3 segments take 8 rows.
+        assert_eq!(plan_buckets(&[9, 9, 9], 128), [b(0, 3, 10, 8)]);
+        assert!(plan_buckets(&[], 128).is_empty());
     }
 
     #[test]
