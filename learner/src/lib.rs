@@ -2,6 +2,7 @@
 //! function that takes parsed, validated options; `main` only parses
 //! arguments and maps errors to exit codes.
 //!
+//! - [`allocator`]: jemalloc as the process's malloc, and its options;
 //! - [`cli`]: the command-line types (clap);
 //! - [`config`]: the run config (`[env]`, `[ppo]`, `[policy]`, `[train]`);
 //! - [`device`]: `--device`, resolved to the device the update runs on;
@@ -20,6 +21,8 @@
 //! - [`plot`]: learning curves as SVG;
 //! - [`report`]: tables, JSON and CSV of evaluation reports.
 
+#[cfg(feature = "jemalloc")]
+pub mod allocator;
 pub mod checkpoint;
 pub mod cli;
 pub mod commands;

@@ -424,3 +424,28 @@ fn device_cpu_trains_and_auto_without_a_gpu_trains_the_same_run() {
         let _ = std::fs::remove_dir_all(dir);
     }
 }
+
+/// The binary runs on jemalloc with its compiled-in options
+/// (learner/src/allocator.rs); an operator's `MALLOC_CONF` adds to them.
+#[cfg(feature = "jemalloc")]
+#[test]
+fn learner_runs_on_jemalloc_with_purging_off() {
+    let o = Command::new(env!("CARGO_BIN_EXE_learner"))
+        .arg("info")
+        .env("MALLOC_CONF", "stats_print:true")
+        .output()
+        .expect("learner runs");
+    assert!(o.status.success(), "{}", stderr(&o));
+    // jemalloc prints its statistics, options included, at exit.
+    let stats = format!("{}{}", stdout(&o), stderr(&o));
+    for option in [
+        "opt.oversize_threshold: 0",
+        "opt.dirty_decay_ms: -1",
+        "opt.muzzy_decay_ms: -1",
+    ] {
+        assert!(
+            stats.contains(option),
+            "no {option:?} in jemalloc's statistics"
+        );
+    }
+}

@@ -11,7 +11,11 @@
 //! - `Padded`: the same segments padded to the longest and run through the
 //!   fused LSTM in one call; padding outputs are never read back;
 //! - `Bucketed`: the segments grouped by length into buckets, each padded to
-//!   its longest and run in one fused call (little padding, few calls).
+//!   a shape from a small set and run in one fused call: the grouping that
+//!   costs least, a call weighed against its padding ([`plan_buckets`]).
+//!   Since the shapes recur from update to update, a long run asks oneDNN
+//!   for the same few kernels and workspace sizes instead of new ones at
+//!   every update (which grew the heap without bound).
 //!
 //! All four return outputs `[T, B, H]` in the input's order; the step loop
 //! and the packed run also return the state after the last step.
