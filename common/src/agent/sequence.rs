@@ -202,14 +202,14 @@ pub fn run_lstm(
             None,
         ),
         SequenceMethod::Bucketed => (
-            padded_buckets(&params, z, starts, h0, c0, Buckets::Ladder),
+            padded_buckets(&params, z, starts, h0, c0, Buckets::LeastCost),
             None,
         ),
     }
 }
 
 /// `x` rounded up to a coarse grid: multiples of `min_step` first, then
-/// four values per octave (a bucket is padded by at most a quarter).
+/// four values per octave (past `8 × min_step`, less than a quarter more).
 pub fn coarse(x: usize, min_step: usize) -> usize {
     x.next_multiple_of((x.next_power_of_two() / 8).max(min_step))
 }
@@ -292,7 +292,7 @@ enum Buckets {
     /// One bucket, padded to the longest segment.
     One,
     /// The least-cost buckets of [`plan_buckets`], shapes from a small set.
-    Ladder,
+    LeastCost,
 }
 
 /// Segments sorted by length, grouped into buckets, each bucket padded and
@@ -300,7 +300,7 @@ enum Buckets {
 /// `[T, B, H]`. Padding steps read a zero input row, padding rows start from
 /// a zero state, and their outputs are never read, so the result is exact.
 ///
-/// With [`Buckets::Ladder`] every bucket's shape comes from a small set that
+/// With [`Buckets::LeastCost`] every bucket's shape comes from a small set that
 /// recurs from update to update, so a long run asks oneDNN for the same few
 /// shapes (kernels and workspaces) instead of new ones at every update.
 fn padded_buckets(
@@ -331,7 +331,7 @@ fn padded_buckets(
             len: plan.max_len,
             rows: plan.segments.len(),
         }],
-        Buckets::Ladder => {
+        Buckets::LeastCost => {
             let lengths: Vec<usize> = plan.segments.iter().map(|s| s.2).collect();
             plan_buckets(&lengths, t_len as usize)
         }
