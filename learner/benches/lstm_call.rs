@@ -5,15 +5,13 @@
 //!
 //! `DIALNAV_BENCH_THREADS=2 cargo bench -p dialnav-learner --bench lstm_call`
 
+mod support;
+
 use criterion::{Criterion, criterion_group, criterion_main};
 use tch::{Device, Kind, Tensor};
 
 fn lstm_call(c: &mut Criterion) {
-    let threads = std::env::var("DIALNAV_BENCH_THREADS")
-        .ok()
-        .and_then(|t| t.parse().ok())
-        .unwrap_or(1);
-    tch::set_num_threads(threads);
+    support::set_torch_threads();
     tch::manual_seed(0);
     let (input, hidden) = (64, 256);
     let k = 1.0 / (hidden as f64).sqrt();

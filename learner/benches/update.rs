@@ -9,6 +9,8 @@
 //!
 //! `cargo bench -p dialnav-learner --bench update`
 
+mod support;
+
 use std::sync::Arc;
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
@@ -22,11 +24,7 @@ use dialnav_learner::train::Learner;
 use tch::Device;
 
 fn update(c: &mut Criterion) {
-    let threads = std::env::var("DIALNAV_BENCH_THREADS")
-        .ok()
-        .and_then(|t| t.parse().ok())
-        .unwrap_or(1);
-    tch::set_num_threads(threads);
+    support::set_torch_threads();
     let sim = Arc::new(Sim::paper());
     let policy = PolicyConfig::default();
     let base = PpoConfig::default();
