@@ -1,6 +1,6 @@
 //! RecurrentPPO's configuration and its pure pieces: `compute_gae`,
-//! `compute_vtrace` (the off-policy correction for chunks of older policy
-//! versions), the clipped surrogate, the value and entropy losses,
+//! `compute_vtrace` and `proximal_advantages` (the off-policy corrections for
+//! chunks of older policy versions), the clipped surrogate, the value and entropy losses,
 //! per-minibatch advantage normalisation. Every loss takes a mask so padding
 //! never counts.
 
@@ -59,10 +59,17 @@ pub struct PpoConfig {
     /// the current critic's values, with truncated importance weights of the
     /// current policy against the behaviour policy; for async mode's
     /// lagging chunks). The PPO ratio is against the behaviour
-    /// log-probabilities either way.
+    /// log-probabilities unless `ratio = "decoupled"`.
     pub advantages: AdvantageEstimator,
+    /// The policy PPO's ratio is taken against and clipped around:
+    /// `behaviour` (π / μ, the policy that collected the chunk: sb3) or
+    /// `decoupled` (π / π_prox, π_prox the learner's policy when the update
+    /// starts, the advantages those of π_prox: decoupled PPO, Hilton et al.
+    /// 2021, APPO's form). The same update on an on-policy chunk.
+    pub ratio: PpoRatio,
     /// V-trace's ρ̄, the truncation of the importance weights in the
-    /// temporal differences and the advantages (IMPALA: 1).
+    /// temporal differences and the advantages (IMPALA: 1); with `ratio =
+    /// "decoupled"` and GAE, the truncation of π_prox / μ.
     pub vtrace_rho_bar: f64,
     /// V-trace's c̄, the truncation of the trace coefficients (IMPALA: 1).
     pub vtrace_c_bar: f64,
@@ -76,6 +83,19 @@ pub enum AdvantageEstimator {
     Gae,
     /// V-trace on the current critic's values (off-policy corrected).
     Vtrace,
+}
+
+/// Which policy the PPO ratio is taken against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PpoRatio {
+    /// π / μ: the behaviour policy that collected the chunk.
+    Behaviour,
+    /// π / π_prox: the learner's own policy at the start of the update; the
+    /// advantages are π_prox's, estimated from μ's samples (V-trace's carry
+    /// their truncated weight already, GAE's get it from
+    /// [`proximal_advantages`]).
+    Decoupled,
 }
 
 impl Default for PpoConfig {
@@ -100,6 +120,7 @@ impl Default for PpoConfig {
             sequence: SequenceMethod::Bucketed,
             bf16: false,
             advantages: AdvantageEstimator::Gae,
+            ratio: PpoRatio::Behaviour,
             vtrace_rho_bar: 1.0,
             vtrace_c_bar: 1.0,
         }
@@ -323,6 +344,32 @@ pub fn compute_vtrace(
     (advantages, targets)
 }
 
+/// Decoupled PPO's advantages from GAE's: `A_t` of the behaviour policy μ's
+/// sample weighted by the truncated importance weight of the proximal policy,
+/// `min(ρ̄, π_prox(a_t | x_t) / μ(a_t | x_t))`, as V-trace weights its own
+/// (`ρ_t`). `log_prox` and `log_behaviour` are the two log-probabilities of
+/// the chunk's actions. With π_prox = μ (an on-policy chunk, ρ̄ ≥ 1) the
+/// advantages come back unchanged.
+pub fn proximal_advantages(
+    advantages: &[f32],
+    log_prox: &[f32],
+    log_behaviour: &[f32],
+    rho_bar: f32,
+) -> Vec<f32> {
+    assert!(
+        advantages.len() == log_prox.len() && log_prox.len() == log_behaviour.len(),
+        "arrays of {}, {} and {}",
+        advantages.len(),
+        log_prox.len(),
+        log_behaviour.len()
+    );
+    advantages
+        .iter()
+        .zip(log_prox.iter().zip(log_behaviour))
+        .map(|(a, (p, b))| a * (p - b).exp().min(rho_bar))
+        .collect()
+}
+
 /// The mean of `x` over the positions where `mask` is 1.
 pub fn masked_mean(x: &Tensor, mask: &Tensor) -> Tensor {
     (x * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
@@ -466,6 +513,29 @@ mod tests {
         assert_eq!(v.advantages, AdvantageEstimator::Vtrace);
         let e = toml::from_str::<PpoConfig>("advantages = \"retrace\"").unwrap_err();
         assert!(e.to_string().contains("retrace"), "{e}");
+        assert_eq!(c.ratio, PpoRatio::Behaviour);
+        let d: PpoConfig = toml::from_str("ratio = \"decoupled\"").unwrap();
+        assert_eq!(d.ratio, PpoRatio::Decoupled);
+        let e = toml::from_str::<PpoConfig>("ratio = \"proximal\"").unwrap_err();
+        assert!(e.to_string().contains("proximal"), "{e}");
+    }
+
+    /// A = [2, −1, 4]; π_prox / μ = [1.5, 0.5, 1]; ρ̄ = 1 truncates the
+    /// first weight to 1: [2, −0.5, 4]; ρ̄ = 2 leaves it: [3, −0.5, 4].
+    #[test]
+    fn proximal_advantages_by_hand() {
+        let adv = [2.0, -1.0, 4.0];
+        let prox = [1.5f32.ln(), 0.5f32.ln(), -0.7];
+        let behaviour = [0.0, 0.0, -0.7];
+        assert_close(
+            &proximal_advantages(&adv, &prox, &behaviour, 1.0),
+            &[2.0, -0.5, 4.0],
+        );
+        assert_close(
+            &proximal_advantages(&adv, &prox, &behaviour, 2.0),
+            &[3.0, -0.5, 4.0],
+        );
+        assert_eq!(proximal_advantages(&adv, &behaviour, &behaviour, 1.0), adv);
     }
 
     #[test]

@@ -24,8 +24,9 @@ use tch::{Device, Kind, Tensor};
 
 use crate::optim::Adam;
 use crate::ppo::{
-    AdvantageEstimator, PpoConfig, clip_fraction_and_kl, clipped_surrogate_loss, compute_gae,
-    compute_vtrace, entropy, explained_variance, normalize_advantages, value_loss,
+    AdvantageEstimator, PpoConfig, PpoRatio, clip_fraction_and_kl, clipped_surrogate_loss,
+    compute_gae, compute_vtrace, entropy, explained_variance, normalize_advantages,
+    proximal_advantages, value_loss,
 };
 
 /// A chunk's observations `[T, B, dim]`, actions `[T, B]` and initial
@@ -64,6 +65,20 @@ impl ChunkTensors {
             },
         }
     }
+}
+
+/// What an update trains a chunk towards, each `[T, B]` time-major.
+struct Estimate {
+    /// The advantages of the policy the ratio is taken against.
+    advantages: Vec<f32>,
+    /// The critic's targets.
+    targets: Vec<f32>,
+    /// The values the targets are measured against (explained variance).
+    baseline: Vec<f32>,
+    /// The log-probabilities of the chunk's actions that the PPO ratio is
+    /// taken against: the behaviour policy's or, decoupled, the learner's at
+    /// the start of the update.
+    ratio_log_probs: Vec<f32>,
 }
 
 /// A `[T, B]` tensor's values, as f32 on the CPU, time-major.
@@ -186,20 +201,67 @@ impl Learner {
         self.rng = rng;
     }
 
-    /// `ppo.advantages`' estimate for `chunk` (its observations, actions and
-    /// initial state already on the device): the advantages, the value
-    /// targets, and the values they are measured against (the behaviour
-    /// critic's for GAE, the current critic's for V-trace), each `[T, B]`.
-    fn advantages_and_targets(
+    /// The current policy's log-probabilities of the chunk's actions and
+    /// its values, `[T, B]`, over the whole chunk (one no-grad forward).
+    fn current_policy_on(
         &self,
         chunk: &TrajectoryChunk,
         obs: &Tensor,
         actions: &Tensor,
         init: &RecurrentState,
-    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    ) -> (Vec<f32>, Vec<f32>) {
+        tch::no_grad(|| {
+            let (out, _) =
+                self.model
+                    .forward_with(obs, &chunk.episode_starts, init, self.ppo.sequence);
+            let log_p = out
+                .logits
+                .log_softmax(-1, Kind::Float)
+                .gather(-1, &actions.unsqueeze(-1), false)
+                .squeeze_dim(-1);
+            (to_vec(&log_p), to_vec(&out.values))
+        })
+    }
+
+    /// What an update trains `chunk` towards (its observations, actions and
+    /// initial state already on the device): `ppo.advantages`' advantages and
+    /// value targets, the values they are measured against (the behaviour
+    /// critic's for GAE, the current critic's for V-trace), and the
+    /// log-probabilities `ppo.ratio` takes the PPO ratio against.
+    fn estimate(
+        &self,
+        chunk: &TrajectoryChunk,
+        obs: &Tensor,
+        actions: &Tensor,
+        init: &RecurrentState,
+    ) -> Estimate {
         let p = &self.ppo;
-        match p.advantages {
-            AdvantageEstimator::Gae => {
+        let current = match (p.advantages, p.ratio) {
+            (AdvantageEstimator::Gae, PpoRatio::Behaviour) => None,
+            _ => Some(self.current_policy_on(chunk, obs, actions, init)),
+        };
+        let (advantages, targets, baseline) = match (p.advantages, &current) {
+            (AdvantageEstimator::Vtrace, Some((log_p, values))) => {
+                let log_rhos: Vec<f32> = log_p
+                    .iter()
+                    .zip(&chunk.log_probs)
+                    .map(|(a, b)| a - b)
+                    .collect();
+                let (adv, targets) = compute_vtrace(
+                    &chunk.rewards,
+                    values,
+                    &chunk.episode_ends(),
+                    &chunk.truncation_values,
+                    &chunk.last_values,
+                    &log_rhos,
+                    p.gamma as f32,
+                    p.gae_lambda as f32,
+                    p.vtrace_rho_bar as f32,
+                    p.vtrace_c_bar as f32,
+                );
+                (adv, targets, values.clone())
+            }
+            _ => {
                 let (adv, returns) = compute_gae(
                     &chunk.rewards,
                     &chunk.values,
@@ -211,39 +273,30 @@ impl Learner {
                 );
                 (adv, returns, chunk.values.clone())
             }
-            AdvantageEstimator::Vtrace => {
-                // The current policy's log-probabilities and values of the
-                // behaviour's actions, over the whole chunk.
-                let (log_p, values) = tch::no_grad(|| {
-                    let (out, _) =
-                        self.model
-                            .forward_with(obs, &chunk.episode_starts, init, p.sequence);
-                    let log_p = out
-                        .logits
-                        .log_softmax(-1, Kind::Float)
-                        .gather(-1, &actions.unsqueeze(-1), false)
-                        .squeeze_dim(-1);
-                    (to_vec(&log_p), to_vec(&out.values))
-                });
-                let log_rhos: Vec<f32> = log_p
-                    .iter()
-                    .zip(&chunk.log_probs)
-                    .map(|(a, b)| a - b)
-                    .collect();
-                let (adv, targets) = compute_vtrace(
-                    &chunk.rewards,
-                    &values,
-                    &chunk.episode_ends(),
-                    &chunk.truncation_values,
-                    &chunk.last_values,
-                    &log_rhos,
-                    p.gamma as f32,
-                    p.gae_lambda as f32,
-                    p.vtrace_rho_bar as f32,
-                    p.vtrace_c_bar as f32,
-                );
-                (adv, targets, values)
-            }
+        };
+        match (p.ratio, current) {
+            (PpoRatio::Decoupled, Some((log_prox, _))) => Estimate {
+                // V-trace's advantages carry π_prox / μ's truncated weight
+                // already; GAE's get it here.
+                advantages: match p.advantages {
+                    AdvantageEstimator::Gae => proximal_advantages(
+                        &advantages,
+                        &log_prox,
+                        &chunk.log_probs,
+                        p.vtrace_rho_bar as f32,
+                    ),
+                    AdvantageEstimator::Vtrace => advantages,
+                },
+                targets,
+                baseline,
+                ratio_log_probs: log_prox,
+            },
+            _ => Estimate {
+                advantages,
+                targets,
+                baseline,
+                ratio_log_probs: chunk.log_probs.clone(),
+            },
         }
     }
 
@@ -257,11 +310,11 @@ impl Learner {
         let device = self.device();
         let tb = |v: &[f32]| Tensor::from_slice(v).view([t_len, b]).to_device(device);
         let ChunkTensors { obs, actions, init } = ChunkTensors::new(chunk, device);
-        let (adv, returns, baseline) = self.advantages_and_targets(chunk, &obs, &actions, &init);
-        let ev = explained_variance(&baseline, &returns);
-        let old_log_probs = tb(&chunk.log_probs);
-        let adv = tb(&adv);
-        let returns = tb(&returns);
+        let e = self.estimate(chunk, &obs, &actions, &init);
+        let ev = explained_variance(&e.baseline, &e.targets);
+        let old_log_probs = tb(&e.ratio_log_probs);
+        let adv = tb(&e.advantages);
+        let returns = tb(&e.targets);
         let envs_per_mb = (p.minibatch_size / chunk.n_steps).clamp(1, chunk.num_envs);
 
         let mut sums = [0.0f64; 6];
@@ -417,8 +470,13 @@ mod tests {
     }
 
     fn estimate(learner: &Learner, chunk: &TrajectoryChunk) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let e = estimate_all(learner, chunk);
+        (e.advantages, e.targets, e.baseline)
+    }
+
+    fn estimate_all(learner: &Learner, chunk: &TrajectoryChunk) -> Estimate {
         let t = ChunkTensors::new(chunk, Device::Cpu);
-        learner.advantages_and_targets(chunk, &t.obs, &t.actions, &t.init)
+        learner.estimate(chunk, &t.obs, &t.actions, &t.init)
     }
 
     fn max_gap(a: &[f32], b: &[f32]) -> f32 {
@@ -474,6 +532,78 @@ mod tests {
         assert!(
             stats.value_loss.is_finite() && stats.policy_loss.is_finite(),
             "{stats:?}"
+        );
+    }
+
+    /// The weights of `learner`'s model, flattened.
+    fn weights_of(learner: &Learner) -> Vec<f32> {
+        let flat = learner.model().to_flat();
+        flat.tensors.into_iter().flat_map(|(_, _, v)| v).collect()
+    }
+
+    /// On a chunk its own weights collected, π_prox is the behaviour policy:
+    /// the decoupled ratio's log-probabilities and advantages are the
+    /// behaviour's, and the update lands where PPO's does, with either
+    /// estimator.
+    #[test]
+    fn decoupled_ppo_on_an_on_policy_chunk_is_ppo() {
+        for advantages in [AdvantageEstimator::Gae, AdvantageEstimator::Vtrace] {
+            let (mut ppo, chunk) = learner_and_chunk(advantages);
+            let (mut decoupled, _) = learner_and_chunk(advantages);
+            decoupled.ppo.ratio = PpoRatio::Decoupled;
+            let (p, d) = (estimate_all(&ppo, &chunk), estimate_all(&decoupled, &chunk));
+            assert_eq!(p.ratio_log_probs, chunk.log_probs);
+            let gap = max_gap(&d.ratio_log_probs, &chunk.log_probs);
+            assert!(gap < 1e-5, "{advantages:?}: log π_prox vs log μ: {gap}");
+            let gap = max_gap(&d.advantages, &p.advantages);
+            assert!(gap < 1e-4, "{advantages:?}: advantages: {gap}");
+            ppo.update(&chunk);
+            decoupled.update(&chunk);
+            let gap = max_gap(&weights_of(&decoupled), &weights_of(&ppo));
+            assert!(gap < 1e-5, "{advantages:?}: max |Δw| = {gap}");
+        }
+    }
+
+    /// On a chunk one update old, PPO's ratio against the behaviour policy
+    /// starts the next update away from 1 and clips from its first step; the
+    /// decoupled ratio starts at 1 (one epoch, one minibatch: nothing
+    /// clipped, no KL), with GAE's advantages weighted by π_prox / μ.
+    #[test]
+    fn decoupled_ppo_clips_around_the_policy_at_the_start_of_the_update() {
+        let mut stats = Vec::new();
+        for ratio in [PpoRatio::Behaviour, PpoRatio::Decoupled] {
+            let (mut learner, chunk) = learner_and_chunk(AdvantageEstimator::Gae);
+            // Long enough an update that the policy moves past the clip range.
+            learner.ppo.n_epochs = 40;
+            learner.update(&chunk);
+            learner.ppo.ratio = ratio;
+            learner.ppo.n_epochs = 1;
+            learner.ppo.minibatch_size = chunk.num_envs * chunk.n_steps;
+            let e = estimate_all(&learner, &chunk);
+            if ratio == PpoRatio::Decoupled {
+                assert!(max_gap(&e.ratio_log_probs, &chunk.log_probs) > 1e-3);
+                let (gae, _) = compute_gae(
+                    &chunk.rewards,
+                    &chunk.values,
+                    &chunk.episode_ends(),
+                    &chunk.truncation_values,
+                    &chunk.last_values,
+                    0.99,
+                    0.95,
+                );
+                let weighted = proximal_advantages(&gae, &e.ratio_log_probs, &chunk.log_probs, 1.0);
+                assert_eq!(e.advantages, weighted);
+            }
+            stats.push(learner.update(&chunk));
+        }
+        let (behaviour, decoupled) = (&stats[0], &stats[1]);
+        assert!(
+            behaviour.clip_fraction > 0.0 && behaviour.approx_kl > 1e-4,
+            "{behaviour:?}"
+        );
+        assert!(
+            decoupled.clip_fraction == 0.0 && decoupled.approx_kl.abs() < 1e-6,
+            "{decoupled:?}"
         );
     }
 
