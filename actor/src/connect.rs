@@ -494,13 +494,16 @@ impl Session<'_> {
             loaded.version = Some(version);
             self.metrics.policy_version.set(version.0 as i64);
         }
-        let (loaded, chunk, seconds) = tokio::task::spawn_blocking(move || {
+        self.metrics.rollout_watchdog.busy();
+        let collected = tokio::task::spawn_blocking(move || {
             let start = Instant::now();
             let chunk = tch::no_grad(|| loaded.worker.collect());
             (loaded, chunk, start.elapsed().as_secs_f64())
         })
-        .await
-        .map_err(|e| Failure::Retry(format!("rollout task: {e}")))?;
+        .await;
+        self.metrics.rollout_watchdog.idle();
+        let (loaded, chunk, seconds) =
+            collected.map_err(|e| Failure::Retry(format!("rollout task: {e}")))?;
         self.metrics.rollout_duration.observe(seconds);
         self.metrics.env_steps.inc_by(chunk.env_steps);
         self.metrics.episodes.inc_by(chunk.episodes.len() as u64);

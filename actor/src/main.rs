@@ -18,7 +18,12 @@ use dialnav_proto::shutdown::shutdown_signal;
 /// Runs simulator batches for dialnav: with --connect, a stateless actor
 /// streaming trajectories to `learner serve`.
 #[derive(Debug, Parser)]
-#[command(name = "actor", version, about, args_conflicts_with_subcommands = true)]
+#[command(
+    name = "actor",
+    version = dialnav_proto::build_info::LONG_VERSION,
+    about,
+    args_conflicts_with_subcommands = true
+)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
@@ -53,6 +58,10 @@ struct ConnectArgs {
     /// A name for the learner's logs (default: host name and pid).
     #[arg(long)]
     id: Option<String>,
+    /// Seconds one rollout may run before `/healthz` (on --metrics-listen)
+    /// answers 503, so a liveness probe restarts a hung actor.
+    #[arg(long, default_value_t = 300.0, value_name = "SECONDS")]
+    stall_timeout: f64,
 }
 
 /// TLS to the learner (an `https://` URL).
@@ -133,6 +142,17 @@ enum Command {
 /// Bad input: exit 2.
 fn usage(message: impl Into<String>) -> ActorError {
     ActorError::Options(message.into())
+}
+
+/// A flag's number of seconds, from 1 s to a day.
+fn seconds(flag: &str, value: f64) -> Result<Duration, ActorError> {
+    if value.is_finite() && (1.0..=86_400.0).contains(&value) {
+        Ok(Duration::from_secs_f64(value))
+    } else {
+        Err(usage(format!(
+            "{flag} {value}: must be a number of seconds from 1 to 86400"
+        )))
+    }
 }
 
 fn main() -> ExitCode {
@@ -251,9 +271,10 @@ fn connect(args: ConnectArgs) -> Result<(), ActorError> {
     if let Some(id) = args.id {
         opts.actor_id = id;
     }
+    let stall_timeout = seconds("--stall-timeout", args.stall_timeout)?;
     let runtime = runtime()?;
     runtime.block_on(async move {
-        let metrics = Arc::new(ActorMetrics::new());
+        let metrics = Arc::new(ActorMetrics::with_stall_timeout(stall_timeout));
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let metrics_task = match &args.metrics_listen {
             Some(addr) => {
@@ -270,6 +291,7 @@ fn connect(args: ConnectArgs) -> Result<(), ActorError> {
                     listener,
                     metrics.registry.clone(),
                     None,
+                    Some(metrics.rollout_watchdog.clone()),
                     async move {
                         let _ = rx.wait_for(|v| *v).await;
                     },

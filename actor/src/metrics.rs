@@ -1,7 +1,16 @@
 //! The actor's Prometheus metrics: one field per metric (the README's table
-//! documents each), in their own registry.
+//! documents each), in their own registry; and the rollout watchdog that
+//! the same endpoint's `/healthz` answers by.
 
+use std::sync::Arc;
+use std::time::Duration;
+
+use dialnav_proto::metrics_http::Watchdog;
 use prometheus::{Histogram, HistogramOpts, IntCounter, IntGauge, Registry};
+
+/// How long one rollout may run before `/healthz` calls the actor stalled
+/// (`--stall-timeout`; a chunk of the paper's size takes about 0.25 s).
+pub const DEFAULT_STALL_TIMEOUT: Duration = Duration::from_secs(300);
 
 /// Every actor metric.
 #[derive(Debug)]
@@ -26,6 +35,8 @@ pub struct ActorMetrics {
     pub connected: IntGauge,
     /// Sessions that ended in a failure and were retried.
     pub reconnects: IntCounter,
+    /// Busy while a rollout runs (`/healthz`).
+    pub rollout_watchdog: Arc<Watchdog>,
 }
 
 fn counter(r: &Registry, name: &str, help: &str) -> IntCounter {
@@ -47,8 +58,14 @@ impl Default for ActorMetrics {
 }
 
 impl ActorMetrics {
-    /// Every metric, registered in a fresh registry.
+    /// Every metric, registered in a fresh registry; the watchdog's limit
+    /// [`DEFAULT_STALL_TIMEOUT`].
     pub fn new() -> ActorMetrics {
+        ActorMetrics::with_stall_timeout(DEFAULT_STALL_TIMEOUT)
+    }
+
+    /// Every metric, and a watchdog that calls a rollout past `limit` stalled.
+    pub fn with_stall_timeout(limit: Duration) -> ActorMetrics {
         let r = dialnav_proto::metrics_http::registry_with_process_metrics();
         let rollout = Histogram::with_opts(
             HistogramOpts::new(
@@ -98,6 +115,7 @@ impl ActorMetrics {
                 "dialnav_actor_reconnects_total",
                 "Sessions that failed and were retried.",
             ),
+            rollout_watchdog: Arc::new(Watchdog::new(limit)),
             registry: r,
         }
     }

@@ -423,6 +423,13 @@ pub fn resolve(dir: &Path) -> Result<PathBuf, CheckpointError> {
     }
 }
 
+/// When the checkpoint [`resolve`] reads from `dir` was written (its
+/// manifest's modification time); `None` when there is none.
+pub fn written_at(dir: &Path) -> Option<std::time::SystemTime> {
+    let dir = resolve(dir).ok()?;
+    fs::metadata(dir.join(MANIFEST)).ok()?.modified().ok()
+}
+
 /// The run config and domain text a checkpoint was trained with.
 pub fn read_config(dir: &Path) -> Result<(RunConfig, String), CheckpointError> {
     let dir = &resolve(dir)?;

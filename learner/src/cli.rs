@@ -7,11 +7,12 @@ use dialnav_common::env::eval::RulePolicy;
 
 use crate::config::{Method, Preset};
 use crate::device::DeviceChoice;
+use crate::serve::WhenDone;
 
 /// Learns and evaluates joint dialog-and-navigation policies on the paper's
 /// real-estate agent domain.
 #[derive(Debug, Parser)]
-#[command(name = "learner", version, about)]
+#[command(name = "learner", version = dialnav_proto::build_info::LONG_VERSION, about)]
 pub struct Cli {
     /// What to do.
     #[command(subcommand)]
@@ -178,9 +179,21 @@ pub struct RunArgs {
     /// The run directory; default `runs/<local|serve>-<method>-seed<S>`.
     #[arg(long, value_name = "DIR")]
     pub run_dir: Option<PathBuf>,
-    /// Continue the run in --run-dir from its last checkpoint.
-    #[arg(long)]
-    pub resume: bool,
+    /// Continue the run in --run-dir from its last checkpoint (`last/`, or
+    /// `last.prev/` where a save stopped between its renames). `--resume
+    /// auto`: continue where the directory holds a checkpoint, start fresh
+    /// (from --config or --preset) where it is empty or absent, and refuse
+    /// one that holds a run's files but no checkpoint (for restarts by a
+    /// supervisor such as Kubernetes).
+    #[arg(
+        long,
+        value_enum,
+        value_name = "auto",
+        num_args = 0..=1,
+        require_equals = false,
+        default_missing_value = "always"
+    )]
+    pub resume: Option<Resume>,
     /// Start a fresh run in a non-empty --run-dir: its old checkpoints
     /// (`best/`, `last/`, `*.prev/`) and `summary.json` are removed and the
     /// logs start empty (without it such a directory is refused).
@@ -195,6 +208,16 @@ pub struct RunArgs {
     /// device. Evaluation, rollout workers and actors run on the CPU.
     #[arg(long, value_name = "DEVICE", default_value_t = DeviceChoice::Auto)]
     pub device: DeviceChoice,
+}
+
+/// When `--resume` continues a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Resume {
+    /// Always (`--resume` alone): the run directory must hold a checkpoint.
+    #[value(hide = true)]
+    Always,
+    /// Where the run directory holds a checkpoint; fresh where it is empty.
+    Auto,
 }
 
 /// How updates treat chunks of older policy versions.
@@ -273,6 +296,18 @@ pub struct ServeArgs {
     /// is refused (RESOURCE_EXHAUSTED: load shedding).
     #[arg(long, default_value_t = 30.0, value_name = "SECONDS")]
     pub push_queue_wait: f64,
+    /// When the run reaches its total: `exit` (after telling the actors), or
+    /// `hold` — keep `/metrics` (the final values) and the health service
+    /// up, `dialnav.v1.Learner` NOT_SERVING, until SIGTERM or Ctrl-C (for a
+    /// supervisor that would restart an exited learner).
+    #[arg(long, value_enum, default_value_t = WhenDone::Exit)]
+    pub when_done: WhenDone,
+    /// Seconds the engine may spend on one update (with its evaluation and
+    /// checkpoint) before it counts as hung: `/healthz` on --metrics-listen
+    /// answers 503 and `dialnav.v1.Learner`'s health NOT_SERVING. Waiting
+    /// for actors never counts.
+    #[arg(long, default_value_t = 300.0, value_name = "SECONDS")]
+    pub stall_timeout: f64,
 }
 
 /// `learner plot`.
@@ -329,10 +364,38 @@ mod tests {
                 Command::Serve(serve) => serve.run,
                 other => panic!("not a run: {other:?}"),
             };
-            assert!(run.overwrite && !run.resume, "{sub}");
+            assert!(run.overwrite && run.resume.is_none(), "{sub}");
             let e = Cli::try_parse_from(["learner", sub, "--overwrite", "--resume"]).unwrap_err();
             assert_eq!(e.kind(), clap::error::ErrorKind::ArgumentConflict, "{sub}");
             assert_eq!(e.exit_code(), 2, "{sub}");
+        }
+    }
+
+    #[test]
+    fn resume_alone_always_resumes_and_takes_auto() {
+        let resume_of = |args: &[&str]| -> Result<Option<Resume>, clap::Error> {
+            let cli = Cli::try_parse_from(std::iter::once("learner").chain(args.iter().copied()))?;
+            match cli.command {
+                Command::Local(run) => Ok(run.resume),
+                Command::Serve(serve) => Ok(serve.run.resume),
+                other => panic!("not a run: {other:?}"),
+            }
+        };
+        for sub in ["local", "serve"] {
+            assert_eq!(resume_of(&[sub]).unwrap(), None);
+            assert_eq!(resume_of(&[sub, "--resume"]).unwrap(), Some(Resume::Always));
+            assert_eq!(
+                resume_of(&[sub, "--resume", "--seed", "3"]).unwrap(),
+                Some(Resume::Always)
+            );
+            assert_eq!(
+                resume_of(&[sub, "--resume", "auto"]).unwrap(),
+                Some(Resume::Auto)
+            );
+            assert_eq!(resume_of(&[sub, "--resume=auto"]).unwrap(), Some(Resume::Auto));
+            let e = resume_of(&[sub, "--resume", "sometimes"]).unwrap_err();
+            assert_eq!(e.exit_code(), 2);
+            assert!(e.to_string().contains("sometimes"), "{e}");
         }
     }
 

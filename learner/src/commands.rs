@@ -20,7 +20,7 @@ use dialnav_proto::auth::BearerToken;
 
 use crate::LearnerError;
 use crate::cli::{
-    BaselinesArgs, Command, EnvArgs, EvalArgs, ModeName, PolicyKind, RunArgs, ServeArgs,
+    BaselinesArgs, Command, EnvArgs, EvalArgs, ModeName, PolicyKind, Resume, RunArgs, ServeArgs,
     TranscriptArgs,
 };
 use crate::config::{Method, RunConfig};
@@ -29,7 +29,7 @@ use crate::engine::RunOptions;
 use crate::learned::{evaluate_model, load_policy};
 use crate::local::run_local;
 use crate::report;
-use crate::run_dir::Summary;
+use crate::run_dir::{self, RunDirContents, Summary};
 use crate::serve::{Listeners, ServeOptions};
 
 /// Runs one subcommand.
@@ -193,6 +193,7 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
     let handshake_timeout = seconds("--handshake-timeout", args.handshake_timeout, 0.1)?;
     let push_idle_timeout = seconds("--push-idle-timeout", args.push_idle_timeout, 0.1)?;
     let push_queue_wait = seconds("--push-queue-wait", args.push_queue_wait, 0.0)?;
+    let stall_timeout = seconds("--stall-timeout", args.stall_timeout, 1.0)?;
     if args.max_connections == 0 {
         return Err(option("--max-connections", "must be at least 1".into()));
     }
@@ -243,6 +244,8 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
         handshake_timeout,
         push_idle_timeout,
         push_queue_wait,
+        when_done: args.when_done,
+        stall_timeout,
         ..ServeOptions::default()
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -284,69 +287,56 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
 
 /// The run a `local` or `serve` command line describes: a resumed run's own
 /// config and domain, or the given (default: the paper's) with overrides;
-/// the run directory defaults to `runs/<mode>-<method>-seed<S>`.
+/// the run directory defaults to `runs/<mode>-<method>-seed<S>`. `--resume
+/// auto` resumes where the directory holds a checkpoint, starts the given
+/// run where it is empty, and refuses anything else.
 pub fn resolve_run(args: &RunArgs, mode: &str) -> Result<(RunConfig, RunOptions), LearnerError> {
     let default_dir = |method: Method, seed: u64| {
         PathBuf::from(format!("runs/{mode}-{}-seed{seed}", method.name()))
     };
-    let (mut config, domain_toml, run_dir) = if args.resume {
-        let run_dir = args.run_dir.clone().unwrap_or_else(|| {
-            default_dir(args.method.unwrap_or(Method::Joint), args.seed.unwrap_or(0))
-        });
-        if args.config.is_some() || args.preset.is_some() || args.domain.is_some() {
-            return Err(LearnerError::Option {
-                option: "--resume",
-                message:
-                    "a resumed run keeps its own config and domain; drop --config, --preset and --domain"
-                        .into(),
-            });
+    let (mut config, domain_toml, run_dir, resume) = match args.resume {
+        None => {
+            let (config, domain, run_dir) = given_run(args, default_dir)?;
+            (config, domain, run_dir, false)
         }
-        let (config, domain) = crate::checkpoint::read_config(&run_dir.join("last"))?;
-        for (option, differs) in [
-            (
-                "--method",
-                args.method.is_some_and(|m| m != config.train.method),
-            ),
-            ("--seed", args.seed.is_some_and(|s| s != config.train.seed)),
-        ] {
-            if differs {
+        Some(Resume::Always) => {
+            if args.config.is_some() || args.preset.is_some() || args.domain.is_some() {
                 return Err(LearnerError::Option {
-                    option,
-                    message: "differs from the run being resumed".into(),
+                    option: "--resume",
+                    message:
+                        "a resumed run keeps its own config and domain; drop --config, --preset and --domain (or use --resume auto)"
+                            .into(),
                 });
             }
+            let run_dir = args.run_dir.clone().unwrap_or_else(|| {
+                default_dir(args.method.unwrap_or(Method::Joint), args.seed.unwrap_or(0))
+            });
+            let (config, domain) = resumed_run(args, &run_dir)?;
+            (config, domain, run_dir, true)
         }
-        (config, domain, run_dir)
-    } else {
-        let mut config = match (&args.config, args.preset) {
-            (Some(path), _) => RunConfig::load(path)?,
-            (None, Some(preset)) => preset.config(),
-            (None, None) => RunConfig::default(),
-        };
-        if let Some(m) = args.method {
-            config.train.method = m;
-        }
-        if let Some(s) = args.seed {
-            config.train.seed = s;
-        }
-        let domain = match &args.domain {
-            Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|source| {
-                    LearnerError::Domain(DomainError::Read {
-                        file: path.clone(),
-                        source,
-                    })
-                })?;
-                Domain::from_toml_str(&text, &path.display().to_string())?;
-                text
+        Some(Resume::Auto) => {
+            let (given, given_domain, run_dir) = given_run(args, default_dir)?;
+            match run_dir::contents(&run_dir)? {
+                RunDirContents::Empty => (given, given_domain, run_dir, false),
+                RunDirContents::Checkpoint => {
+                    let (config, domain) = resumed_run(args, &run_dir)?;
+                    if config != given || domain != given_domain {
+                        tracing::warn!(run_dir = %run_dir.display(), "continuing the run with its own config and domain; the ones given for a fresh start differ and are not used");
+                    }
+                    (config, domain, run_dir, true)
+                }
+                RunDirContents::NoCheckpoint(names) => {
+                    return Err(LearnerError::Option {
+                        option: "--resume",
+                        message: format!(
+                            "auto: {} holds {} but no checkpoint (last/ or last.prev/) to continue from; pass --overwrite to start over there, or choose another --run-dir",
+                            run_dir.display(),
+                            names.join(", ")
+                        ),
+                    });
+                }
             }
-            None => PAPER_DOMAIN_TOML.to_owned(),
-        };
-        let run_dir = args
-            .run_dir
-            .clone()
-            .unwrap_or_else(|| default_dir(config.train.method, config.train.seed));
-        (config, domain, run_dir)
+        }
     };
     if let Some(n) = args.total_steps {
         config.train.total_steps = n;
@@ -357,12 +347,70 @@ pub fn resolve_run(args: &RunArgs, mode: &str) -> Result<(RunConfig, RunOptions)
         config,
         RunOptions {
             run_dir,
-            resume: args.resume,
+            resume,
             overwrite: args.overwrite,
             domain_toml,
             device,
         },
     ))
+}
+
+/// The run in `run_dir`'s checkpoint: its config and domain, checked
+/// against --method and --seed.
+fn resumed_run(args: &RunArgs, run_dir: &Path) -> Result<(RunConfig, String), LearnerError> {
+    let (config, domain) = crate::checkpoint::read_config(&run_dir.join("last"))?;
+    for (option, differs) in [
+        (
+            "--method",
+            args.method.is_some_and(|m| m != config.train.method),
+        ),
+        ("--seed", args.seed.is_some_and(|s| s != config.train.seed)),
+    ] {
+        if differs {
+            return Err(LearnerError::Option {
+                option,
+                message: "differs from the run being resumed".into(),
+            });
+        }
+    }
+    Ok((config, domain))
+}
+
+/// The run the command line gives (--config or --preset, --method, --seed,
+/// --domain; the paper's by default) and its run directory.
+fn given_run(
+    args: &RunArgs,
+    default_dir: impl Fn(Method, u64) -> PathBuf,
+) -> Result<(RunConfig, String, PathBuf), LearnerError> {
+    let mut config = match (&args.config, args.preset) {
+        (Some(path), _) => RunConfig::load(path)?,
+        (None, Some(preset)) => preset.config(),
+        (None, None) => RunConfig::default(),
+    };
+    if let Some(m) = args.method {
+        config.train.method = m;
+    }
+    if let Some(s) = args.seed {
+        config.train.seed = s;
+    }
+    let domain = match &args.domain {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).map_err(|source| {
+                LearnerError::Domain(DomainError::Read {
+                    file: path.clone(),
+                    source,
+                })
+            })?;
+            Domain::from_toml_str(&text, &path.display().to_string())?;
+            text
+        }
+        None => PAPER_DOMAIN_TOML.to_owned(),
+    };
+    let run_dir = args
+        .run_dir
+        .clone()
+        .unwrap_or_else(|| default_dir(config.train.method, config.train.seed));
+    Ok((config, domain, run_dir))
 }
 
 /// Every rule-based policy.

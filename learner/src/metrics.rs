@@ -1,10 +1,12 @@
 //! The learner's Prometheus metrics: one struct, one field per metric (the
 //! closed set of names the README's table documents), registered in their
 //! own registry. The engine reports through [`EngineObserver`]; the gRPC
-//! service counts chunks, bytes, actors and rejections.
+//! service counts chunks, bytes, actors and rejections. The evaluation
+//! gauges and the checkpoint time are absent until there is a value (an
+//! evaluation, a checkpoint): a 0 would read as a result.
 
-use std::sync::Mutex;
-use std::time::Instant;
+use std::sync::Once;
+use std::time::SystemTime;
 
 use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk};
 use dialnav_common::env::stats::EvalReport;
@@ -74,9 +76,12 @@ pub struct LearnerMetrics {
     pub approx_kl: Gauge,
     /// Last update's clip fraction.
     pub clip_fraction: Gauge,
-    /// Seconds since `RUN_DIR/last` was written (refreshed at each scrape).
-    pub seconds_since_checkpoint: Gauge,
-    last_checkpoint: Mutex<Instant>,
+    /// When `RUN_DIR/last` was last written (Unix seconds).
+    pub last_checkpoint_timestamp: Gauge,
+    /// How often `RUN_DIR/last` is written at least (`--checkpoint-seconds`).
+    pub checkpoint_interval: Gauge,
+    eval_registered: Once,
+    checkpoint_registered: Once,
 }
 
 fn counter(r: &Registry, name: &str, help: &str) -> IntCounter {
@@ -89,6 +94,11 @@ fn gauge(r: &Registry, name: &str, help: &str) -> Gauge {
     let g = Gauge::new(name, help).expect("valid metric");
     r.register(Box::new(g.clone())).expect("unique metric");
     g
+}
+
+/// A gauge registered only once it has a value ([`LearnerMetrics`]).
+fn unregistered_gauge(name: &str, help: &str) -> Gauge {
+    Gauge::new(name, help).expect("valid metric")
 }
 
 fn int_gauge(r: &Registry, name: &str, help: &str) -> IntGauge {
@@ -183,18 +193,15 @@ impl LearnerMetrics {
                 "dialnav_learner_slot_reassignments_total",
                 "Sync mode: slot groups given to another actor after their first assignment.",
             ),
-            eval_success_rate: gauge(
-                &r,
+            eval_success_rate: unregistered_gauge(
                 "dialnav_learner_eval_success_rate",
                 "Success rate of the last evaluation.",
             ),
-            eval_episode_length: gauge(
-                &r,
+            eval_episode_length: unregistered_gauge(
                 "dialnav_learner_eval_episode_length_steps",
                 "Mean episode length of the last evaluation.",
             ),
-            eval_proximity_rate: gauge(
-                &r,
+            eval_proximity_rate: unregistered_gauge(
                 "dialnav_learner_eval_proximity_rate",
                 "Proximity rate of the last evaluation.",
             ),
@@ -263,12 +270,17 @@ impl LearnerMetrics {
                 "dialnav_learner_clip_fraction",
                 "Clip fraction of the last update.",
             ),
-            seconds_since_checkpoint: gauge(
-                &r,
-                "dialnav_learner_seconds_since_checkpoint",
-                "Seconds since RUN_DIR/last was written.",
+            last_checkpoint_timestamp: unregistered_gauge(
+                "dialnav_learner_last_checkpoint_timestamp_seconds",
+                "When RUN_DIR/last was last written (Unix time).",
             ),
-            last_checkpoint: Mutex::new(Instant::now()),
+            checkpoint_interval: gauge(
+                &r,
+                "dialnav_learner_checkpoint_interval_seconds",
+                "How often RUN_DIR/last is written at least (besides evaluations).",
+            ),
+            eval_registered: Once::new(),
+            checkpoint_registered: Once::new(),
             registry: r,
         }
     }
@@ -285,14 +297,29 @@ impl LearnerMetrics {
             .inc();
     }
 
-    /// Refreshes the gauges computed at scrape time.
-    pub fn before_scrape(&self) {
-        let since = self
-            .last_checkpoint
-            .lock()
-            .map(|t| t.elapsed().as_secs_f64())
+    /// Registers `gauges` the first time `once` runs.
+    fn register_once(&self, once: &Once, gauges: &[&Gauge]) {
+        once.call_once(|| {
+            for g in gauges {
+                self.registry
+                    .register(Box::new((*g).clone()))
+                    .expect("unique metric");
+            }
+        });
+    }
+
+    /// `RUN_DIR/last` was written at `at` (now, or a resumed checkpoint's
+    /// time).
+    pub fn checkpoint_written(&self, at: SystemTime) {
+        let unix = at
+            .duration_since(SystemTime::UNIX_EPOCH)
+            .map(|d| d.as_secs_f64())
             .unwrap_or(0.0);
-        self.seconds_since_checkpoint.set(since);
+        self.last_checkpoint_timestamp.set(unix);
+        self.register_once(
+            &self.checkpoint_registered,
+            &[&self.last_checkpoint_timestamp],
+        );
     }
 }
 
@@ -326,12 +353,18 @@ impl EngineObserver for LearnerMetrics {
         self.eval_success_rate.set(report.success_rate);
         self.eval_episode_length.set(report.episode_length);
         self.eval_proximity_rate.set(report.proximity_rate);
+        self.register_once(
+            &self.eval_registered,
+            &[
+                &self.eval_success_rate,
+                &self.eval_episode_length,
+                &self.eval_proximity_rate,
+            ],
+        );
     }
 
     fn checkpointed(&self) {
-        if let Ok(mut t) = self.last_checkpoint.lock() {
-            *t = Instant::now();
-        }
+        self.checkpoint_written(SystemTime::now());
     }
 }
 
@@ -369,14 +402,67 @@ mod tests {
         assert_eq!(m.policy_version.get(), 3);
     }
 
+    fn names(m: &LearnerMetrics) -> Vec<String> {
+        m.registry
+            .gather()
+            .iter()
+            .map(|f| f.name().to_owned())
+            .collect()
+    }
+
+    fn report() -> EvalReport {
+        EvalReport {
+            policy: "joint".into(),
+            episodes: 10,
+            success_rate: 0.5,
+            success_se: 0.1,
+            episode_length: 12.0,
+            length_se: 1.0,
+            proximity_rate: 0.75,
+            proximity_se: 0.05,
+        }
+    }
+
+    #[test]
+    fn evaluation_and_checkpoint_gauges_are_absent_until_they_have_a_value() {
+        let m = LearnerMetrics::new();
+        let lazy = [
+            "dialnav_learner_eval_success_rate",
+            "dialnav_learner_eval_episode_length_steps",
+            "dialnav_learner_eval_proximity_rate",
+            "dialnav_learner_last_checkpoint_timestamp_seconds",
+        ];
+        let before = names(&m);
+        for name in lazy {
+            assert!(!before.iter().any(|n| n == name), "{name} before a value");
+        }
+        m.evaluated(&report());
+        m.evaluated(&report());
+        m.checkpointed();
+        let after = names(&m);
+        for name in lazy {
+            assert_eq!(after.iter().filter(|n| *n == name).count(), 1, "{name}");
+        }
+        assert_eq!(m.eval_success_rate.get(), 0.5);
+        let now = SystemTime::now()
+            .duration_since(SystemTime::UNIX_EPOCH)
+            .unwrap()
+            .as_secs_f64();
+        assert!((now - m.last_checkpoint_timestamp.get()).abs() < 60.0);
+    }
+
     #[test]
     fn names_follow_the_conventions_and_the_readme_documents_each() {
         let m = LearnerMetrics::new();
+        m.evaluated(&report());
+        m.checkpointed();
         let readme = include_str!("../../README.md");
         for family in m.registry.gather() {
             let name = family.name();
             assert!(
-                name.starts_with("dialnav_learner_") || name.starts_with("process_"),
+                name.starts_with("dialnav_learner_")
+                    || name.starts_with("process_")
+                    || name == "dialnav_build_info",
                 "{name}"
             );
             if family.get_field_type() == prometheus::proto::MetricType::COUNTER {

@@ -85,6 +85,48 @@ pub fn is_non_empty(run_dir: &Path) -> Result<bool, LearnerError> {
     }
 }
 
+/// What a run directory holds, as `--resume auto` sees it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RunDirContents {
+    /// Absent, or no entries: a fresh run starts there.
+    Empty,
+    /// `last/` or `last.prev/`: a run to continue.
+    Checkpoint,
+    /// Entries (their names, sorted) but no checkpoint: a run that never
+    /// saved one, or someone else's files.
+    NoCheckpoint(Vec<String>),
+}
+
+/// What `run_dir` holds (see [`RunDirContents`]).
+pub fn contents(run_dir: &Path) -> Result<RunDirContents, LearnerError> {
+    let entries = match std::fs::read_dir(run_dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(RunDirContents::Empty),
+        Err(source) => {
+            return Err(LearnerError::Write {
+                path: run_dir.to_path_buf(),
+                source,
+            });
+        }
+    };
+    let mut names = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|source| LearnerError::Write {
+            path: run_dir.to_path_buf(),
+            source,
+        })?;
+        names.push(entry.file_name().to_string_lossy().into_owned());
+    }
+    names.sort();
+    Ok(if names.is_empty() {
+        RunDirContents::Empty
+    } else if names.iter().any(|n| n == "last" || n == "last.prev") {
+        RunDirContents::Checkpoint
+    } else {
+        RunDirContents::NoCheckpoint(names)
+    })
+}
+
 /// What `--overwrite` removes of an old run before a fresh one starts in its
 /// directory: the checkpoints (with their previous and half-written copies)
 /// and the summary, so nothing of the old run is taken for the new one's.

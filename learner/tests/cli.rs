@@ -425,6 +425,71 @@ fn device_cpu_trains_and_auto_without_a_gpu_trains_the_same_run() {
     }
 }
 
+/// `--resume auto`: a fresh run in an empty directory, the run continued
+/// where it holds a checkpoint (also when only `last.prev/` is left, as
+/// after a crash between a save's renames), and a directory with a run's
+/// files but no checkpoint refused (exit 2, naming it and what it holds),
+/// with nothing in it touched.
+#[test]
+fn resume_auto_starts_fresh_continues_and_refuses_logs_without_a_checkpoint() {
+    let (config, domain) = easy_config();
+    let dir = std::env::temp_dir().join(format!("dialnav-cli-auto-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let run = |steps: &str| {
+        learner(&[
+            "local",
+            "--resume",
+            "auto",
+            "--config",
+            config.to_str().unwrap(),
+            "--domain",
+            domain.to_str().unwrap(),
+            "--total-steps",
+            steps,
+            "--run-dir",
+            dir.to_str().unwrap(),
+        ])
+    };
+    let env_steps = |o: &Output| {
+        assert!(o.status.success(), "{}", stderr(o));
+        let summary: serde_json::Value =
+            serde_json::from_str(stdout(o).lines().last().unwrap()).unwrap();
+        summary["env_steps"].as_u64().unwrap()
+    };
+    let logged = || {
+        std::fs::read_to_string(dir.join("updates.jsonl"))
+            .unwrap()
+            .lines()
+            .count()
+    };
+    assert_eq!(env_steps(&run("512")), 512, "fresh in an absent directory");
+    let first = logged();
+    assert_eq!(env_steps(&run("1024")), 1024, "continued from last/");
+    assert_eq!(logged(), 2 * first, "the log goes on, nothing started over");
+    // A crash between the renames of a save: only last.prev/ is left.
+    let _ = std::fs::remove_dir_all(dir.join("last.prev"));
+    std::fs::rename(dir.join("last"), dir.join("last.prev")).unwrap();
+    assert_eq!(env_steps(&run("1536")), 1536, "continued from last.prev/");
+    assert_eq!(logged(), 3 * first);
+
+    // Logs without a checkpoint: refused, untouched.
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("updates.jsonl"), "{\"env_steps\":512}\n").unwrap();
+    let o = run("512");
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let text = stderr(&o);
+    for part in ["--resume", &dir.display().to_string(), "updates.jsonl", "--overwrite"] {
+        assert!(text.contains(part), "no `{part}` in: {text}");
+    }
+    let names: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names, ["updates.jsonl"], "a refused start writes nothing");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// The binary runs on jemalloc with its compiled-in options
 /// (learner/src/allocator.rs); an operator's `MALLOC_CONF` adds to them.
 #[cfg(feature = "jemalloc")]

@@ -1,8 +1,8 @@
 //! dialnav's wire boundary: the `dialnav.v1` gRPC contract (compiled from
 //! `dialnav/v1/dialnav.proto` by protox and tonic-prost-build), every
 //! conversion between wire and domain types, the shared-token check, the
-//! Prometheus `/metrics` endpoint both binaries serve, TLS for both, and the
-//! stop signal both obey.
+//! Prometheus `/metrics` and `/healthz` endpoint both binaries serve, their
+//! build information, TLS for both, and the stop signal both obey.
 //!
 //! Nothing outside this crate builds or reads a wire message field by
 //! field: learner and actor call [`join`] (the handshake), [`weights`] (the
@@ -11,6 +11,7 @@
 //! (`tests/tests/wire_fields.rs` checks their sources for it).
 
 pub mod auth;
+pub mod build_info;
 pub mod convert;
 pub mod join;
 pub mod metrics_http;

@@ -13,6 +13,8 @@ mod certs;
 mod procs;
 
 use procs::*;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
 #[test]
 fn serve_with_one_actor_in_sync_mode_equals_local_mode() {
@@ -167,6 +169,65 @@ fn two_sync_runs_with_two_actors_give_identical_weights() {
     );
     let evals = |d: &Path| std::fs::read_to_string(d.join("evals.csv")).unwrap();
     assert_eq!(evals(&a), evals(&b));
+}
+
+/// `--when-done hold`: once the run is complete its actor exits 0, and the
+/// learner keeps `/metrics` up with the final values (the last evaluation,
+/// the checkpoint time, the build), `/healthz` 200 and `dialnav.v1.Learner`
+/// NOT_SERVING, until SIGTERM ends it with exit 0.
+#[test]
+fn a_finished_run_holds_its_final_metrics_until_the_stop_signal() {
+    let _one = serialized();
+    let dir = temp_dir("hold");
+    let mut learner = serve(
+        &dir,
+        &["--total-steps", "2048", "--when-done", "hold"],
+        &temp_dir("hold-serve.log"),
+    );
+    let mut a = actor(&learner.grpc, &[], &temp_dir("hold-actor.log"));
+    let summary = learner.proc.line("{", Duration::from_secs(120));
+    assert!(summary.contains("\"env_steps\":2048"), "{summary}");
+    assert!(
+        a.wait(Duration::from_secs(20)).is_some_and(|s| s.success()),
+        "the actor exits 0 once the run is complete"
+    );
+    let status = tokio::runtime::Runtime::new()
+        .unwrap()
+        .block_on(learner_health(&learner.grpc));
+    assert_eq!(status, ServingStatus::NotServing);
+    let s = scrape(&learner.metrics).expect("/metrics is still up");
+    assert_eq!(s["dialnav_learner_env_steps_total"], 2048.0);
+    for name in [
+        "dialnav_learner_eval_success_rate",
+        "dialnav_learner_last_checkpoint_timestamp_seconds",
+    ] {
+        assert!(s.contains_key(name), "{name} is not in the final scrape");
+    }
+    assert!(
+        s.iter()
+            .any(|(k, v)| k.starts_with("dialnav_build_info{") && *v == 1.0),
+        "no dialnav_build_info"
+    );
+    assert_eq!(http_get(&learner.metrics, "/healthz").map(|r| r.0), Some(200));
+    assert!(learner.proc.wait(Duration::ZERO).is_none(), "the learner holds");
+    stop_cleanly(&mut learner);
+}
+
+/// `dialnav.v1.Learner`'s health status, as a probe asks for it.
+async fn learner_health(url: &str) -> ServingStatus {
+    let channel = tonic::transport::Endpoint::from_shared(url.to_owned())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    HealthClient::new(channel)
+        .check(HealthCheckRequest {
+            service: "dialnav.v1.Learner".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .status()
 }
 
 /// A third actor finds every slot held and waits idle; when a holder is

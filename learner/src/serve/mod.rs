@@ -39,6 +39,7 @@ use dialnav_common::env::input::RunShape;
 use dialnav_common::env::seeds::{SlotGroup, mix64};
 use dialnav_proto::MAX_MESSAGE_BYTES;
 use dialnav_proto::auth::{BearerToken, require_bearer};
+use dialnav_proto::metrics_http::Watchdog;
 use dialnav_proto::pb::{self, learner_server::LearnerServer};
 use dialnav_proto::trajectory::{ChunkSpec, decoded_chunk_bytes};
 use dialnav_proto::weights::{is_run_complete, run_complete_marker};
@@ -117,6 +118,22 @@ pub struct ServeOptions {
     /// How long a push may wait for a place in the queue before it is
     /// refused with RESOURCE_EXHAUSTED (load shedding).
     pub push_queue_wait: Duration,
+    /// What `serve` does once the run reaches its total.
+    pub when_done: WhenDone,
+    /// How long the engine may work between two batches (an update, its
+    /// evaluation and checkpoint) before it counts as hung.
+    pub stall_timeout: Duration,
+}
+
+/// What `learner serve` does once its run reaches `train.total_steps`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum WhenDone {
+    /// Tell the actors, end the servers, exit 0.
+    Exit,
+    /// Tell the actors, then keep `/metrics` (the final values) and the
+    /// health service up — `dialnav.v1.Learner` NOT_SERVING — until the stop
+    /// signal.
+    Hold,
 }
 
 /// How long a joined actor has to open its weights stream before its env
@@ -142,6 +159,8 @@ impl Default for ServeOptions {
             handshake_timeout: Duration::from_secs(10),
             push_idle_timeout: Duration::from_secs(60),
             push_queue_wait: Duration::from_secs(30),
+            when_done: WhenDone::Exit,
+            stall_timeout: Duration::from_secs(300),
         }
     }
 }
@@ -204,6 +223,8 @@ struct Hub {
     /// Bumped whenever the slot table changes (weights streams then send
     /// their actor's new assignment).
     slot_epoch: watch::Sender<u64>,
+    /// Busy while the engine works between batches (`/healthz`).
+    watchdog: Arc<Watchdog>,
 }
 
 impl Hub {
@@ -247,6 +268,7 @@ impl Hub {
             server_stop: watch::channel(false).0,
             queue,
             slot_epoch: watch::channel(0).0,
+            watchdog: Arc::new(Watchdog::new(options.stall_timeout)),
             options: options.clone(),
             config: config.clone(),
         };
@@ -298,6 +320,14 @@ pub async fn serve(
             dialnav_common::agent::rollout::PolicyVersion(state.updates),
         );
     }
+    metrics
+        .checkpoint_interval
+        .set(options.checkpoint_seconds);
+    if opts.resume
+        && let Some(at) = crate::checkpoint::written_at(&opts.run_dir.join("last"))
+    {
+        metrics.checkpoint_written(at);
+    }
     let (hub, queue_rx) = Hub::new(&config, &opts, &options, shape, metrics.clone());
 
     let (health, health_service) = tonic_health::server::health_reporter();
@@ -343,14 +373,20 @@ pub async fn serve(
             .serve_with_incoming_shutdown(incoming, until_true(hub.server_stop.subscribe())),
     );
     let metrics_task = listeners.metrics.map(|listener| {
-        let m = metrics.clone();
         tokio::spawn(dialnav_proto::metrics_http::serve_metrics(
             listener,
             metrics.registry.clone(),
-            Some(Arc::new(move || m.before_scrape())),
+            None,
+            Some(hub.watchdog.clone()),
             until_true(hub.server_stop.subscribe()),
         ))
     });
+    let (engine_done, engine_done_rx) = watch::channel(false);
+    let monitor = tokio::spawn(follow_the_engine(
+        health.clone(),
+        hub.watchdog.clone(),
+        engine_done_rx,
+    ));
 
     let (done_tx, mut done_rx) = tokio::sync::oneshot::channel();
     let engine = {
@@ -386,8 +422,10 @@ pub async fn serve(
         })
     };
     tokio::pin!(shutdown);
+    let mut stop_requested = false;
     let stuck = tokio::select! {
         _ = &mut shutdown => {
+            stop_requested = true;
             tracing::info!("stop requested: ending the run cooperatively");
             hub.engine_stop.send_replace(true);
             // The engine stops at its next batch boundary (after at most one
@@ -405,15 +443,21 @@ pub async fn serve(
         // the process (it holds nothing the run directory needs: the last
         // checkpoint was written atomically).
         drop(engine);
+        engine_done.send_replace(true);
+        let _ = monitor.await;
         end_servers(&health, &hub, &options, grpc, metrics_task).await;
         return Err(LearnerError::EngineStuck {
             seconds: options.engine_stop_grace.as_secs(),
         });
     }
     let result = engine.join().unwrap_or(Err(LearnerError::EnginePanicked));
-    if let Ok(summary) = &result
-        && summary.env_steps >= config.train.total_steps
-    {
+    hub.watchdog.idle();
+    engine_done.send_replace(true);
+    let _ = monitor.await;
+    let finished = result
+        .as_ref()
+        .is_ok_and(|summary| summary.env_steps >= config.train.total_steps);
+    if finished {
         // Tell actors the run is over; give their streams a moment to drain.
         hub.weights
             .send_replace(Some(Published::new(run_complete_marker(hub.incarnation))));
@@ -423,9 +467,50 @@ pub async fn serve(
             connected.wait_for(|n| *n == 0),
         )
         .await;
+        if options.when_done == WhenDone::Hold && !stop_requested {
+            health.set_not_serving::<LearnerServer<Service>>().await;
+            tracing::info!("run complete: /metrics and health stay up until the stop signal");
+            shutdown.await;
+        }
     }
     end_servers(&health, &hub, &options, grpc, metrics_task).await;
     result
+}
+
+/// While the engine runs: `dialnav.v1.Learner`'s health NOT_SERVING while
+/// the watchdog sees the engine stalled (one update past
+/// `--stall-timeout`), SERVING again when it moves on. Ends when the engine
+/// does.
+async fn follow_the_engine(
+    health: tonic_health::server::HealthReporter,
+    watchdog: Arc<Watchdog>,
+    mut done: watch::Receiver<bool>,
+) {
+    let mut stalled = false;
+    let mut tick = tokio::time::interval(Duration::from_secs(1));
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = done.wait_for(|d| *d) => return,
+        }
+        match (watchdog.stalled(), stalled) {
+            (Some(busy), false) => {
+                tracing::error!(
+                    busy_seconds = busy.as_secs(),
+                    limit_seconds = watchdog.limit().as_secs(),
+                    "the engine is stalled: health NOT_SERVING, /healthz 503"
+                );
+                health.set_not_serving::<LearnerServer<Service>>().await;
+                stalled = true;
+            }
+            (None, true) => {
+                tracing::info!("the engine moved on: health SERVING again");
+                health.set_serving::<LearnerServer<Service>>().await;
+                stalled = false;
+            }
+            _ => {}
+        }
+    }
 }
 
 /// Marks health NOT_SERVING, tells the servers to stop and awaits them,
@@ -470,6 +555,69 @@ mod tests {
     use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
     use super::*;
+
+    /// `dialnav.v1.Learner`'s health follows the engine's watchdog: SERVING,
+    /// NOT_SERVING once an update overruns the stall limit, SERVING again
+    /// when the engine moves on.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn health_turns_not_serving_while_the_engine_is_stalled() {
+        let (health, service) = tonic_health::server::health_reporter();
+        health.set_serving::<LearnerServer<Service>>().await;
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(service)
+                .serve_with_incoming_shutdown(
+                    tokio_stream::wrappers::TcpListenerStream::new(listener),
+                    async {
+                        let _ = stopped.await;
+                    },
+                ),
+        );
+        let watchdog = Arc::new(Watchdog::new(Duration::from_millis(100)));
+        let (done, done_rx) = watch::channel(false);
+        let monitor = tokio::spawn(follow_the_engine(
+            health.clone(),
+            watchdog.clone(),
+            done_rx,
+        ));
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let request = HealthCheckRequest {
+            service: <LearnerServer<Service> as NamedService>::NAME.to_owned(),
+        };
+        let mut statuses = HealthClient::new(channel)
+            .watch(request)
+            .await
+            .unwrap()
+            .into_inner();
+        {
+            let mut next = async || {
+                tokio::time::timeout(Duration::from_secs(10), statuses.message())
+                    .await
+                    .expect("a status change")
+                    .unwrap()
+                    .unwrap()
+                    .status()
+            };
+            assert_eq!(next().await, ServingStatus::Serving);
+            watchdog.busy(); // an update that will not end in time
+            assert_eq!(next().await, ServingStatus::NotServing);
+            watchdog.idle(); // it ended after all
+            assert_eq!(next().await, ServingStatus::Serving);
+        }
+        // The server's graceful stop waits for open streams.
+        drop(statuses);
+        done.send_replace(true);
+        monitor.await.unwrap();
+        stop.send(()).unwrap();
+        server.await.unwrap().unwrap();
+    }
 
     /// An engine that overruns the stop grace (blocked in I/O, as on a hung
     /// disk: its `config.toml` is a FIFO nobody reads) still gets health

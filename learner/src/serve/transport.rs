@@ -86,6 +86,25 @@ impl Transport for GrpcTransport {
     }
 
     fn next_chunk(&mut self) -> Result<Option<TrajectoryChunk>, TransportError> {
+        // Between two calls the engine works (update, evaluation,
+        // checkpoint); here it waits, which is never a stall.
+        self.hub.watchdog.idle();
+        let batch = self.gather();
+        if matches!(batch, Ok(Some(_))) {
+            self.hub.watchdog.busy();
+        }
+        batch
+    }
+
+    fn snapshot(&mut self) -> Result<Option<WorkerSnapshot>, TransportError> {
+        Ok(None)
+    }
+}
+
+impl GrpcTransport {
+    /// The next batch: `ppo.num_envs` environments of accepted chunks (in
+    /// slot order in sync mode), or `None` when the engine should stop.
+    fn gather(&mut self) -> Result<Option<TrajectoryChunk>, TransportError> {
         let hub = self.hub.clone();
         let mut stop = hub.engine_stop.subscribe();
         let need = hub.config.ppo.num_envs;
@@ -139,10 +158,6 @@ impl Transport for GrpcTransport {
                 batch.into_iter().map(|q| q.chunk).collect(),
             )))
         })
-    }
-
-    fn snapshot(&mut self) -> Result<Option<WorkerSnapshot>, TransportError> {
-        Ok(None)
     }
 }
 

@@ -168,6 +168,19 @@ pub fn actor(url: &str, extra: &[&str], log: &Path) -> Proc {
     Proc::spawn(&bin("actor"), &args, log)
 }
 
+/// `GET path` on `addr`: the status code and the body; `None` when the
+/// endpoint does not answer.
+pub fn http_get(addr: &str, path: &str) -> Option<(u16, String)> {
+    let mut s = TcpStream::connect(addr).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    let (head, body) = text.split_once("\r\n\r\n")?;
+    let code = head.split_whitespace().nth(1)?.parse().ok()?;
+    Some((code, body.to_owned()))
+}
+
 /// One scrape of `/metrics`, as `name{labels} -> value`; `None` when the
 /// endpoint does not answer. Panics on a line that is not the text format.
 pub fn scrape(addr: &str) -> Option<HashMap<String, f64>> {
