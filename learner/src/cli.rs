@@ -392,7 +392,10 @@ mod tests {
                 resume_of(&[sub, "--resume", "auto"]).unwrap(),
                 Some(Resume::Auto)
             );
-            assert_eq!(resume_of(&[sub, "--resume=auto"]).unwrap(), Some(Resume::Auto));
+            assert_eq!(
+                resume_of(&[sub, "--resume=auto"]).unwrap(),
+                Some(Resume::Auto)
+            );
             let e = resume_of(&[sub, "--resume", "sometimes"]).unwrap_err();
             assert_eq!(e.exit_code(), 2);
             assert!(e.to_string().contains("sometimes"), "{e}");

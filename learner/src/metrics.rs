@@ -76,6 +76,9 @@ pub struct LearnerMetrics {
     pub approx_kl: Gauge,
     /// Last update's clip fraction.
     pub clip_fraction: Gauge,
+    /// 1 once the run has reached its total (`serve --when-done hold` keeps
+    /// it scrapeable), else 0.
+    pub run_complete: IntGauge,
     /// When `RUN_DIR/last` was last written (Unix seconds).
     pub last_checkpoint_timestamp: Gauge,
     /// How often `RUN_DIR/last` is written at least (`--checkpoint-seconds`).
@@ -269,6 +272,11 @@ impl LearnerMetrics {
                 &r,
                 "dialnav_learner_clip_fraction",
                 "Clip fraction of the last update.",
+            ),
+            run_complete: int_gauge(
+                &r,
+                "dialnav_learner_run_complete",
+                "1 once the run has reached its total env steps.",
             ),
             last_checkpoint_timestamp: unregistered_gauge(
                 "dialnav_learner_last_checkpoint_timestamp_seconds",

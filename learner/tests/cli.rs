@@ -479,7 +479,12 @@ fn resume_auto_starts_fresh_continues_and_refuses_logs_without_a_checkpoint() {
     let o = run("512");
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     let text = stderr(&o);
-    for part in ["--resume", &dir.display().to_string(), "updates.jsonl", "--overwrite"] {
+    for part in [
+        "--resume",
+        &dir.display().to_string(),
+        "updates.jsonl",
+        "--overwrite",
+    ] {
         assert!(text.contains(part), "no `{part}` in: {text}");
     }
     let names: Vec<_> = std::fs::read_dir(&dir)

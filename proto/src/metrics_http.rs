@@ -99,7 +99,11 @@ struct Scrape {
 }
 
 async fn healthz(State(s): State<Scrape>) -> impl IntoResponse {
-    match s.watchdog.as_ref().and_then(|w| w.stalled().map(|d| (d, w.limit()))) {
+    match s
+        .watchdog
+        .as_ref()
+        .and_then(|w| w.stalled().map(|d| (d, w.limit())))
+    {
         None => (StatusCode::OK, "ok\n".to_owned()),
         Some((busy, limit)) => (
             StatusCode::SERVICE_UNAVAILABLE,
@@ -226,7 +230,10 @@ mod tests {
         tokio::time::sleep(Duration::from_millis(40)).await;
         let stalled = get("/healthz").await;
         assert!(stalled.starts_with("HTTP/1.1 503"), "{stalled}");
-        assert!(stalled.contains("stalled") && stalled.contains("limit 0 s"), "{stalled}");
+        assert!(
+            stalled.contains("stalled") && stalled.contains("limit 0 s"),
+            "{stalled}"
+        );
         w.idle();
         assert!(get("/healthz").await.starts_with("HTTP/1.1 200"));
         let metrics = get("/metrics").await;

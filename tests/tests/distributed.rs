@@ -197,6 +197,7 @@ fn a_finished_run_holds_its_final_metrics_until_the_stop_signal() {
     assert_eq!(status, ServingStatus::NotServing);
     let s = scrape(&learner.metrics).expect("/metrics is still up");
     assert_eq!(s["dialnav_learner_env_steps_total"], 2048.0);
+    assert_eq!(s["dialnav_learner_run_complete"], 1.0);
     for name in [
         "dialnav_learner_eval_success_rate",
         "dialnav_learner_last_checkpoint_timestamp_seconds",
@@ -208,9 +209,140 @@ fn a_finished_run_holds_its_final_metrics_until_the_stop_signal() {
             .any(|(k, v)| k.starts_with("dialnav_build_info{") && *v == 1.0),
         "no dialnav_build_info"
     );
-    assert_eq!(http_get(&learner.metrics, "/healthz").map(|r| r.0), Some(200));
-    assert!(learner.proc.wait(Duration::ZERO).is_none(), "the learner holds");
+    assert_eq!(
+        http_get(&learner.metrics, "/healthz").map(|r| r.0),
+        Some(200)
+    );
+    assert!(
+        learner.proc.wait(Duration::ZERO).is_none(),
+        "the learner holds"
+    );
     stop_cleanly(&mut learner);
+}
+
+/// The Grafana dashboard (deploy/monitoring/dashboard.json) asks only for
+/// metrics the binaries export: every `dialnav_*` and `process_*` name in
+/// its queries is in a scrape of a short serve + actor run (after the first
+/// evaluation and checkpoint, so the gauges that wait for a value are
+/// there). Both scrapes pass `promtool check metrics` where promtool is
+/// installed (deploy/install-tools; CI).
+#[test]
+fn every_dashboard_query_names_only_exported_metrics() {
+    let _one = serialized();
+    let dir = temp_dir("dashboard");
+    let mut learner = serve(
+        &dir,
+        &["--total-steps", "100000000"],
+        &temp_dir("dashboard-serve.log"),
+    );
+    let log = temp_dir("dashboard-actor.log");
+    let _a = actor(&learner.grpc, &["--metrics-listen", "127.0.0.1:0"], &log);
+    let actor_metrics = wait_for(
+        Duration::from_secs(60),
+        "the actor's metrics address",
+        || {
+            let text = std::fs::read_to_string(&log).ok()?;
+            let at = text.find("metrics on http://")? + "metrics on http://".len();
+            let addr = text[at..].split_whitespace().next()?;
+            Some(addr.trim_end_matches("/metrics").to_owned())
+        },
+    );
+    wait_for(
+        Duration::from_secs(180),
+        "an evaluation and a checkpoint",
+        || {
+            let s = scrape(&learner.metrics)?;
+            (s.contains_key("dialnav_learner_eval_success_rate")
+                && s.contains_key("dialnav_learner_last_checkpoint_timestamp_seconds"))
+            .then_some(())
+        },
+    );
+    let mut exported = std::collections::HashSet::new();
+    let mut texts = Vec::new();
+    for (who, addr) in [("learner", &learner.metrics), ("actor", &actor_metrics)] {
+        let (code, body) = http_get(addr, "/metrics").expect("a scrape");
+        assert_eq!(code, 200, "{who}");
+        for line in body
+            .lines()
+            .filter(|l| !l.is_empty() && !l.starts_with('#'))
+        {
+            let name = line.split(['{', ' ']).next().unwrap();
+            exported.insert(name.to_owned());
+        }
+        texts.push((who, body));
+    }
+    let path = dialnav_tests::workspace_root().join("deploy/monitoring/dashboard.json");
+    let dashboard: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut queries = Vec::new();
+    collect_queries(&dashboard, &mut queries);
+    let mut asked = std::collections::BTreeSet::new();
+    for q in &queries {
+        for word in q.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_' || c == ':')) {
+            if word.starts_with("dialnav_") || word.starts_with("process_") {
+                asked.insert(word.to_owned());
+            }
+        }
+    }
+    assert!(
+        asked.len() >= 20,
+        "only {} metric names in the dashboard",
+        asked.len()
+    );
+    let missing: Vec<_> = asked.iter().filter(|n| !exported.contains(*n)).collect();
+    assert!(
+        missing.is_empty(),
+        "the dashboard asks for metrics no binary exports: {missing:?}"
+    );
+    match Command::new("promtool").arg("--version").output() {
+        Ok(o) if o.status.success() => {
+            for (who, body) in &texts {
+                let mut child = Command::new("promtool")
+                    .args(["check", "metrics"])
+                    .stdin(Stdio::piped())
+                    .stdout(Stdio::piped())
+                    .stderr(Stdio::piped())
+                    .spawn()
+                    .unwrap();
+                use std::io::Write as _;
+                child
+                    .stdin
+                    .take()
+                    .unwrap()
+                    .write_all(body.as_bytes())
+                    .unwrap();
+                let out = child.wait_with_output().unwrap();
+                assert!(
+                    out.status.success(),
+                    "promtool check metrics on the {who}'s scrape: {}{}",
+                    String::from_utf8_lossy(&out.stdout),
+                    String::from_utf8_lossy(&out.stderr)
+                );
+            }
+        }
+        _ => eprintln!(
+            "skipping `promtool check metrics`: promtool is not installed (deploy/install-tools installs it)"
+        ),
+    }
+    stop_cleanly(&mut learner);
+}
+
+/// Every `expr` and `query` string in a Grafana dashboard, depth first.
+fn collect_queries(v: &serde_json::Value, out: &mut Vec<String>) {
+    match v {
+        serde_json::Value::Object(m) => {
+            for (k, v) in m {
+                match (k.as_str(), v) {
+                    ("expr" | "query" | "definition", serde_json::Value::String(s)) => {
+                        out.push(s.clone())
+                    }
+                    _ => collect_queries(v, out),
+                }
+            }
+        }
+        serde_json::Value::Array(a) => a.iter().for_each(|v| collect_queries(v, out)),
+        _ => {}
+    }
 }
 
 /// `dialnav.v1.Learner`'s health status, as a probe asks for it.

@@ -320,9 +320,7 @@ pub async fn serve(
             dialnav_common::agent::rollout::PolicyVersion(state.updates),
         );
     }
-    metrics
-        .checkpoint_interval
-        .set(options.checkpoint_seconds);
+    metrics.checkpoint_interval.set(options.checkpoint_seconds);
     if opts.resume
         && let Some(at) = crate::checkpoint::written_at(&opts.run_dir.join("last"))
     {
@@ -458,6 +456,7 @@ pub async fn serve(
         .as_ref()
         .is_ok_and(|summary| summary.env_steps >= config.train.total_steps);
     if finished {
+        metrics.run_complete.set(1);
         // Tell actors the run is over; give their streams a moment to drain.
         hub.weights
             .send_replace(Some(Published::new(run_complete_marker(hub.incarnation))));
@@ -578,11 +577,7 @@ mod tests {
         );
         let watchdog = Arc::new(Watchdog::new(Duration::from_millis(100)));
         let (done, done_rx) = watch::channel(false);
-        let monitor = tokio::spawn(follow_the_engine(
-            health.clone(),
-            watchdog.clone(),
-            done_rx,
-        ));
+        let monitor = tokio::spawn(follow_the_engine(health.clone(), watchdog.clone(), done_rx));
         let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
             .unwrap()
             .connect()
