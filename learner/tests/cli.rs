@@ -495,6 +495,30 @@ fn resume_auto_starts_fresh_continues_and_refuses_logs_without_a_checkpoint() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `--version` names the git commit the binary was built from (in a
+/// checkout, when the build was not told another: `proto/build.rs`).
+#[test]
+fn version_names_the_git_revision() {
+    let o = learner(&["--version"]);
+    assert!(o.status.success());
+    let text = stdout(&o);
+    assert!(
+        text.starts_with(&format!("learner {} (revision ", env!("CARGO_PKG_VERSION"))),
+        "{text}"
+    );
+    let head = Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output();
+    match head {
+        Ok(h) if h.status.success() && std::env::var_os("DIALNAV_GIT_REVISION").is_none() => {
+            let head = String::from_utf8_lossy(&h.stdout).trim().to_owned();
+            assert!(text.contains(&format!("(revision {head})")), "{text} vs HEAD {head}");
+        }
+        _ => eprintln!("not in a git checkout (or DIALNAV_GIT_REVISION set): revision not compared"),
+    }
+}
+
 /// The binary runs on jemalloc with its compiled-in options
 /// (learner/src/allocator.rs); an operator's `MALLOC_CONF` adds to them.
 #[cfg(feature = "jemalloc")]
