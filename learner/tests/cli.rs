@@ -513,9 +513,14 @@ fn version_names_the_git_revision() {
     match head {
         Ok(h) if h.status.success() && std::env::var_os("DIALNAV_GIT_REVISION").is_none() => {
             let head = String::from_utf8_lossy(&h.stdout).trim().to_owned();
-            assert!(text.contains(&format!("(revision {head})")), "{text} vs HEAD {head}");
+            assert!(
+                text.contains(&format!("(revision {head})")),
+                "{text} vs HEAD {head}"
+            );
         }
-        _ => eprintln!("not in a git checkout (or DIALNAV_GIT_REVISION set): revision not compared"),
+        _ => {
+            eprintln!("not in a git checkout (or DIALNAV_GIT_REVISION set): revision not compared")
+        }
     }
 }
 
