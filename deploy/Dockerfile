@@ -42,7 +42,8 @@ COPY deploy/runtime-files /usr/share/dialnav/runtime-files
 RUN apt-get update \
  && apt-get install -y --no-install-recommends $(awk '$1 == "deb" { print $2 }' /usr/share/dialnav/runtime-files) \
  && rm -rf /var/lib/apt/lists/* \
- && useradd --uid 10001 --user-group --no-create-home --home-dir /work --shell /usr/sbin/nologin dialnav \
+ && groupadd --gid 10001 dialnav \
+ && useradd --uid 10001 --gid 10001 --no-create-home --home-dir /work --shell /usr/sbin/nologin dialnav \
  && mkdir -p /work && chown 10001:10001 /work
 COPY --from=build /runtime/ /
 # Reproducible runs (see scripts/bootstrap): MKL's thread count and code path
