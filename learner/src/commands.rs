@@ -28,6 +28,7 @@ use crate::device::{DeviceChoice, cuda_device_count, cuda_library_loaded, device
 use crate::engine::RunOptions;
 use crate::learned::{evaluate_model, load_policy};
 use crate::local::run_local;
+use crate::ppo::Chunks;
 use crate::report;
 use crate::run_dir::{self, RunDirContents, Summary};
 use crate::serve::{Listeners, ServeOptions};
@@ -161,14 +162,18 @@ pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
 
 /// `learner local`: trains in local mode; prints progress and the summary.
 pub fn local(args: &RunArgs, out: &mut impl Write) -> Result<Summary, LearnerError> {
-    let (config, opts) = resolve_run(args, "local")?;
+    let (config, opts) = resolve_run(args, "local", Chunks::OnPolicy)?;
     run_local(&config, &opts, out)
 }
 
 /// `learner serve`: binds the listeners, prints their addresses, trains
 /// until the total steps or SIGTERM / Ctrl-C (then a final checkpoint).
 pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerError> {
-    let (config, opts) = resolve_run(&args.run, "serve")?;
+    let chunks = match args.mode {
+        ModeName::Sync => Chunks::OnPolicy,
+        ModeName::Async => Chunks::Lagging,
+    };
+    let (config, opts) = resolve_run(&args.run, "serve", chunks)?;
     let option = |option: &'static str, message: String| LearnerError::Option { option, message };
     if args.queue_chunks == 0 {
         return Err(option("--queue-chunks", "must be at least 1".into()));
@@ -289,8 +294,13 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
 /// config and domain, or the given (default: the paper's) with overrides;
 /// the run directory defaults to `runs/<mode>-<method>-seed<S>`. `--resume
 /// auto` resumes where the directory holds a checkpoint, starts the given
-/// run where it is empty, and refuses anything else.
-pub fn resolve_run(args: &RunArgs, mode: &str) -> Result<(RunConfig, RunOptions), LearnerError> {
+/// run where it is empty, and refuses anything else. What the config leaves
+/// to the mode is set for `chunks` ([`crate::ppo::PpoConfig::resolve_for`]).
+pub fn resolve_run(
+    args: &RunArgs,
+    mode: &str,
+    chunks: Chunks,
+) -> Result<(RunConfig, RunOptions), LearnerError> {
     let default_dir = |method: Method, seed: u64| {
         PathBuf::from(format!("runs/{mode}-{}-seed{seed}", method.name()))
     };
@@ -315,7 +325,8 @@ pub fn resolve_run(args: &RunArgs, mode: &str) -> Result<(RunConfig, RunOptions)
             (config, domain, run_dir, true)
         }
         Some(Resume::Auto) => {
-            let (given, given_domain, run_dir) = given_run(args, default_dir)?;
+            let (mut given, given_domain, run_dir) = given_run(args, default_dir)?;
+            given.ppo.resolve_for(chunks);
             match run_dir::contents(&run_dir)? {
                 RunDirContents::Empty => (given, given_domain, run_dir, false),
                 RunDirContents::Checkpoint => {
@@ -338,6 +349,7 @@ pub fn resolve_run(args: &RunArgs, mode: &str) -> Result<(RunConfig, RunOptions)
             }
         }
     };
+    config.ppo.resolve_for(chunks);
     if let Some(n) = args.total_steps {
         config.train.total_steps = n;
     }

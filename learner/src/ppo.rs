@@ -58,15 +58,17 @@ pub struct PpoConfig {
     /// behaviour critic's values, as sb3) or `vtrace` (IMPALA's V-trace over
     /// the current critic's values, with truncated importance weights of the
     /// current policy against the behaviour policy; for async mode's
-    /// lagging chunks). The PPO ratio is against the behaviour
-    /// log-probabilities unless `ratio = "decoupled"`.
-    pub advantages: AdvantageEstimator,
+    /// lagging chunks). Unset: by the mode ([`PpoConfig::resolve_for`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub advantages: Option<AdvantageEstimator>,
     /// The policy PPO's ratio is taken against and clipped around:
     /// `behaviour` (π / μ, the policy that collected the chunk: sb3) or
     /// `decoupled` (π / π_prox, π_prox the learner's policy when the update
     /// starts, the advantages those of π_prox: decoupled PPO, Hilton et al.
-    /// 2021, APPO's form). The same update on an on-policy chunk.
-    pub ratio: PpoRatio,
+    /// 2021, APPO's form). The same update on an on-policy chunk. Unset: by
+    /// the mode ([`PpoConfig::resolve_for`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ratio: Option<PpoRatio>,
     /// V-trace's ρ̄, the truncation of the importance weights in the
     /// temporal differences and the advantages (IMPALA: 1); with `ratio =
     /// "decoupled"` and GAE, the truncation of π_prox / μ.
@@ -119,8 +121,8 @@ impl Default for PpoConfig {
             torch_threads: 2,
             sequence: SequenceMethod::Bucketed,
             bf16: false,
-            advantages: AdvantageEstimator::Gae,
-            ratio: PpoRatio::Behaviour,
+            advantages: None,
+            ratio: None,
             vtrace_rho_bar: 1.0,
             vtrace_c_bar: 1.0,
         }
@@ -160,7 +162,40 @@ pub struct PpoConfigError {
     pub message: String,
 }
 
+/// Whether a run's chunks can lag the policy being trained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Chunks {
+    /// Every chunk is of the current policy (local mode, sync mode).
+    OnPolicy,
+    /// Chunks may be older versions' (async mode).
+    Lagging,
+}
+
 impl PpoConfig {
+    /// Sets what the config leaves unset by how the run's chunks come: on
+    /// policy, GAE with the behaviour ratio (sb3's PPO, the paper's); lagging,
+    /// V-trace with the decoupled ratio — the pair that learned in async mode
+    /// where the others did not (docs/RESULTS.md, "Async mode"). Runs write
+    /// their config resolved, so a resumed run keeps what it started with.
+    pub fn resolve_for(&mut self, chunks: Chunks) {
+        let (advantages, ratio) = match chunks {
+            Chunks::OnPolicy => (AdvantageEstimator::Gae, PpoRatio::Behaviour),
+            Chunks::Lagging => (AdvantageEstimator::Vtrace, PpoRatio::Decoupled),
+        };
+        self.advantages.get_or_insert(advantages);
+        self.ratio.get_or_insert(ratio);
+    }
+
+    /// The advantage estimator (an unresolved config's: on policy's).
+    pub fn estimator(&self) -> AdvantageEstimator {
+        self.advantages.unwrap_or(AdvantageEstimator::Gae)
+    }
+
+    /// The ratio (an unresolved config's: on policy's).
+    pub fn ppo_ratio(&self) -> PpoRatio {
+        self.ratio.unwrap_or(PpoRatio::Behaviour)
+    }
+
     /// Checks every field; the minibatch must hold whole environment
     /// sequences (a multiple of `n_steps`) that divide the rollout.
     pub fn validate(&self) -> Result<(), PpoConfigError> {
@@ -508,16 +543,57 @@ mod tests {
             ..PpoConfig::default()
         };
         assert_eq!(bad.validate().unwrap_err().field, "vtrace_c_bar");
-        assert_eq!(c.advantages, AdvantageEstimator::Gae);
+        assert_eq!((c.advantages, c.ratio), (None, None));
         let v: PpoConfig = toml::from_str("advantages = \"vtrace\"").unwrap();
-        assert_eq!(v.advantages, AdvantageEstimator::Vtrace);
+        assert_eq!(v.advantages, Some(AdvantageEstimator::Vtrace));
         let e = toml::from_str::<PpoConfig>("advantages = \"retrace\"").unwrap_err();
         assert!(e.to_string().contains("retrace"), "{e}");
-        assert_eq!(c.ratio, PpoRatio::Behaviour);
         let d: PpoConfig = toml::from_str("ratio = \"decoupled\"").unwrap();
-        assert_eq!(d.ratio, PpoRatio::Decoupled);
+        assert_eq!(d.ratio, Some(PpoRatio::Decoupled));
         let e = toml::from_str::<PpoConfig>("ratio = \"proximal\"").unwrap_err();
         assert!(e.to_string().contains("proximal"), "{e}");
+    }
+
+    #[test]
+    fn unset_corrections_follow_the_mode_and_set_ones_stay() {
+        let resolved = |mut c: PpoConfig, chunks| {
+            c.resolve_for(chunks);
+            (
+                c.estimator(),
+                c.ppo_ratio(),
+                c.advantages.is_some() && c.ratio.is_some(),
+            )
+        };
+        let unset = PpoConfig::default();
+        assert_eq!(
+            (unset.estimator(), unset.ppo_ratio()),
+            (AdvantageEstimator::Gae, PpoRatio::Behaviour)
+        );
+        assert_eq!(
+            resolved(unset.clone(), Chunks::OnPolicy),
+            (AdvantageEstimator::Gae, PpoRatio::Behaviour, true)
+        );
+        assert_eq!(
+            resolved(unset, Chunks::Lagging),
+            (AdvantageEstimator::Vtrace, PpoRatio::Decoupled, true)
+        );
+        let set = PpoConfig {
+            advantages: Some(AdvantageEstimator::Gae),
+            ..PpoConfig::default()
+        };
+        assert_eq!(
+            resolved(set, Chunks::Lagging),
+            (AdvantageEstimator::Gae, PpoRatio::Decoupled, true)
+        );
+        // A resolved config is written out whole, and reads back the same.
+        let mut c = PpoConfig::default();
+        c.resolve_for(Chunks::Lagging);
+        let text = toml::to_string(&c).unwrap();
+        assert!(
+            text.contains("advantages = \"vtrace\"") && text.contains("ratio = \"decoupled\""),
+            "{text}"
+        );
+        assert_eq!(toml::from_str::<PpoConfig>(&text).unwrap(), c);
     }
 
     /// A = [2, −1, 4]; π_prox / μ = [1.5, 0.5, 1]; ρ̄ = 1 truncates the

@@ -236,11 +236,11 @@ impl Learner {
         init: &RecurrentState,
     ) -> Estimate {
         let p = &self.ppo;
-        let current = match (p.advantages, p.ratio) {
+        let current = match (p.estimator(), p.ppo_ratio()) {
             (AdvantageEstimator::Gae, PpoRatio::Behaviour) => None,
             _ => Some(self.current_policy_on(chunk, obs, actions, init)),
         };
-        let (advantages, targets, baseline) = match (p.advantages, &current) {
+        let (advantages, targets, baseline) = match (p.estimator(), &current) {
             (AdvantageEstimator::Vtrace, Some((log_p, values))) => {
                 let log_rhos: Vec<f32> = log_p
                     .iter()
@@ -274,11 +274,11 @@ impl Learner {
                 (adv, returns, chunk.values.clone())
             }
         };
-        match (p.ratio, current) {
+        match (p.ppo_ratio(), current) {
             (PpoRatio::Decoupled, Some((log_prox, _))) => Estimate {
                 // V-trace's advantages carry π_prox / μ's truncated weight
                 // already; GAE's get it here.
-                advantages: match p.advantages {
+                advantages: match p.estimator() {
                     AdvantageEstimator::Gae => proximal_advantages(
                         &advantages,
                         &log_prox,
@@ -463,7 +463,7 @@ mod tests {
             n_steps: 32,
             minibatch_size: 64,
             n_epochs: 4,
-            advantages,
+            advantages: Some(advantages),
             ..PpoConfig::default()
         };
         learner_and_chunk_with(ppo, Device::Cpu, 5)
@@ -550,7 +550,7 @@ mod tests {
         for advantages in [AdvantageEstimator::Gae, AdvantageEstimator::Vtrace] {
             let (mut ppo, chunk) = learner_and_chunk(advantages);
             let (mut decoupled, _) = learner_and_chunk(advantages);
-            decoupled.ppo.ratio = PpoRatio::Decoupled;
+            decoupled.ppo.ratio = Some(PpoRatio::Decoupled);
             let (p, d) = (estimate_all(&ppo, &chunk), estimate_all(&decoupled, &chunk));
             assert_eq!(p.ratio_log_probs, chunk.log_probs);
             let gap = max_gap(&d.ratio_log_probs, &chunk.log_probs);
@@ -576,7 +576,7 @@ mod tests {
             // Long enough an update that the policy moves past the clip range.
             learner.ppo.n_epochs = 40;
             learner.update(&chunk);
-            learner.ppo.ratio = ratio;
+            learner.ppo.ratio = Some(ratio);
             learner.ppo.n_epochs = 1;
             learner.ppo.minibatch_size = chunk.num_envs * chunk.n_steps;
             let e = estimate_all(&learner, &chunk);

@@ -566,6 +566,12 @@ fn async_mode_trains_on_lagging_chunks_within_the_bound() {
     );
     // Two actors that never wait for new weights: some chunks lag.
     assert!(lagged >= 1.0, "no lagging chunk was used: {s:?}");
+    // The config leaves the correction to the mode: async mode's, written
+    // into the run so a resume keeps it.
+    let written: toml::Value =
+        toml::from_str(&std::fs::read_to_string(dir.join("config.toml")).unwrap()).unwrap();
+    assert_eq!(written["ppo"]["advantages"].as_str(), Some("vtrace"));
+    assert_eq!(written["ppo"]["ratio"].as_str(), Some("decoupled"));
     stop_cleanly(&mut learner);
 }
 
