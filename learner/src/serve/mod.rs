@@ -9,8 +9,8 @@
 //! ([`slots`]) that actors hold in groups; for each policy version the
 //! intake takes exactly one chunk per group, and the batch is the groups'
 //! chunks in slot order. Async mode: chunks up to `max_policy_lag` versions
-//! old are accepted and the PPO ratio is taken against their behaviour
-//! log-probabilities.
+//! old are accepted, and the update corrects for their lag (by default
+//! V-trace with the decoupled PPO ratio: `PpoConfig::resolve_for`).
 //!
 //! - [`service`]: the tonic handlers;
 //! - [`intake`]: accept / stale / refuse, as a pure decision;
