@@ -133,7 +133,9 @@ mod tests {
         for family in m.registry.gather() {
             let name = family.name();
             assert!(
-                name.starts_with("dialnav_actor_") || name.starts_with("process_"),
+                name.starts_with("dialnav_actor_")
+                    || name.starts_with("process_")
+                    || name == "dialnav_build_info",
                 "{name}"
             );
             assert!(
