@@ -78,7 +78,7 @@ pub struct LearnerMetrics {
     pub clip_fraction: Gauge,
     /// 1 once the run has reached its total (`serve --when-done hold` keeps
     /// it scrapeable), else 0.
-    pub run_complete: IntGauge,
+    pub run_done: IntGauge,
     /// When `RUN_DIR/last` was last written (Unix seconds).
     pub last_checkpoint_timestamp: Gauge,
     /// How often `RUN_DIR/last` is written at least (`--checkpoint-seconds`).
@@ -273,7 +273,7 @@ impl LearnerMetrics {
                 "dialnav_learner_clip_fraction",
                 "Clip fraction of the last update.",
             ),
-            run_complete: int_gauge(
+            run_done: int_gauge(
                 &r,
                 "dialnav_learner_run_complete",
                 "1 once the run has reached its total env steps.",

@@ -456,7 +456,7 @@ pub async fn serve(
         .as_ref()
         .is_ok_and(|summary| summary.env_steps >= config.train.total_steps);
     if finished {
-        metrics.run_complete.set(1);
+        metrics.run_done.set(1);
         // Tell actors the run is over; give their streams a moment to drain.
         hub.weights
             .send_replace(Some(Published::new(run_complete_marker(hub.incarnation))));
