@@ -479,6 +479,19 @@ mod tests {
         learner.estimate(chunk, &t.obs, &t.actions, &t.init)
     }
 
+    /// GAE's advantages and returns of `chunk` at the paper's γ and sb3's λ.
+    fn paper_gae(chunk: &TrajectoryChunk) -> (Vec<f32>, Vec<f32>) {
+        compute_gae(
+            &chunk.rewards,
+            &chunk.values,
+            &chunk.episode_ends(),
+            &chunk.truncation_values,
+            &chunk.last_values,
+            0.99,
+            0.95,
+        )
+    }
+
     fn max_gap(a: &[f32], b: &[f32]) -> f32 {
         assert_eq!(a.len(), b.len());
         a.iter()
@@ -517,15 +530,7 @@ mod tests {
         learner.update(&chunk);
         let (adv, targets, values) = estimate(&learner, &chunk);
         assert!(max_gap(&values, &chunk.values) > 1e-3, "the critic moved");
-        let (_, gae_returns) = compute_gae(
-            &chunk.rewards,
-            &chunk.values,
-            &chunk.episode_ends(),
-            &chunk.truncation_values,
-            &chunk.last_values,
-            0.99,
-            0.95,
-        );
+        let (_, gae_returns) = paper_gae(&chunk);
         assert!(max_gap(&targets, &gae_returns) > 1e-3);
         assert!(adv.iter().chain(&targets).all(|x| x.is_finite()));
         let stats = learner.update(&chunk);
@@ -582,15 +587,7 @@ mod tests {
             let e = estimate_all(&learner, &chunk);
             if ratio == PpoRatio::Decoupled {
                 assert!(max_gap(&e.ratio_log_probs, &chunk.log_probs) > 1e-3);
-                let (gae, _) = compute_gae(
-                    &chunk.rewards,
-                    &chunk.values,
-                    &chunk.episode_ends(),
-                    &chunk.truncation_values,
-                    &chunk.last_values,
-                    0.99,
-                    0.95,
-                );
+                let (gae, _) = paper_gae(&chunk);
                 let weighted = proximal_advantages(&gae, &e.ratio_log_probs, &chunk.log_probs, 1.0);
                 assert_eq!(e.advantages, weighted);
             }

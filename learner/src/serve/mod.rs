@@ -555,6 +555,25 @@ mod tests {
 
     use super::*;
 
+    /// The status stream of `dialnav.v1.Learner`'s health on `addr`.
+    async fn watch_learner_health(
+        addr: std::net::SocketAddr,
+    ) -> tonic::Streaming<tonic_health::pb::HealthCheckResponse> {
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let request = HealthCheckRequest {
+            service: <LearnerServer<Service> as NamedService>::NAME.to_owned(),
+        };
+        HealthClient::new(channel)
+            .watch(request)
+            .await
+            .unwrap()
+            .into_inner()
+    }
+
     /// `dialnav.v1.Learner`'s health follows the engine's watchdog: SERVING,
     /// NOT_SERVING once an update overruns the stall limit, SERVING again
     /// when the engine moves on.
@@ -578,19 +597,7 @@ mod tests {
         let watchdog = Arc::new(Watchdog::new(Duration::from_millis(100)));
         let (done, done_rx) = watch::channel(false);
         let monitor = tokio::spawn(follow_the_engine(health.clone(), watchdog.clone(), done_rx));
-        let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
-        let request = HealthCheckRequest {
-            service: <LearnerServer<Service> as NamedService>::NAME.to_owned(),
-        };
-        let mut statuses = HealthClient::new(channel)
-            .watch(request)
-            .await
-            .unwrap()
-            .into_inner();
+        let mut statuses = watch_learner_health(addr).await;
         {
             let mut next = async || {
                 tokio::time::timeout(Duration::from_secs(10), statuses.message())
@@ -655,19 +662,7 @@ mod tests {
             },
         ));
 
-        let channel = tonic::transport::Endpoint::from_shared(format!("http://{grpc_addr}"))
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
-        let request = HealthCheckRequest {
-            service: <LearnerServer<Service> as NamedService>::NAME.to_owned(),
-        };
-        let mut statuses = HealthClient::new(channel)
-            .watch(request)
-            .await
-            .unwrap()
-            .into_inner();
+        let mut statuses = watch_learner_health(grpc_addr).await;
         let first = statuses.message().await.unwrap().unwrap();
         assert_eq!(first.status(), ServingStatus::Serving);
         let watcher = tokio::spawn(async move {

@@ -184,16 +184,8 @@ pub fn http_get(addr: &str, path: &str) -> Option<(u16, String)> {
 /// One scrape of `/metrics`, as `name{labels} -> value`; `None` when the
 /// endpoint does not answer. Panics on a line that is not the text format.
 pub fn scrape(addr: &str) -> Option<HashMap<String, f64>> {
-    let mut s = TcpStream::connect(addr).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(s, "GET /metrics HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
-    let (head, body) = text.split_once("\r\n\r\n")?;
-    assert!(
-        head.starts_with("HTTP/1.0 200") || head.starts_with("HTTP/1.1 200"),
-        "{head}"
-    );
+    let (code, body) = http_get(addr, "/metrics")?;
+    assert_eq!(code, 200, "/metrics on {addr}: {body}");
     let mut out = HashMap::new();
     for line in body
         .lines()
