@@ -174,7 +174,7 @@ impl<'a, T: Transport> Engine<'a, T> {
         out: &mut impl std::io::Write,
     ) -> Result<Engine<'a, T>, LearnerError> {
         let method = config.train.method;
-        tch::set_num_threads(config.ppo.torch_threads);
+        tch::set_num_threads(config.ppo.threads_per_pass());
         let shape = RunShape::new(method.input_kind(), &sim);
         let run_dir = &opts.run_dir;
         let last_dir = run_dir.join("last");

@@ -8,6 +8,7 @@
 //! - [`device`]: `--device`, resolved to the device the update runs on;
 //! - [`engine`]: the training engine both modes share, its `Transport` and
 //!   observer interfaces, `RunOptions`;
+//! - [`flops`]: the arithmetic of one update, counted (benchmarks);
 //! - [`run_dir`]: the run directory's logs and `summary.json`;
 //! - [`local`]: local mode — the in-process transport and `run_local`;
 //! - [`serve`]: `learner serve`, the engine behind gRPC for remote actors;
@@ -29,6 +30,7 @@ pub mod commands;
 pub mod config;
 pub mod device;
 pub mod engine;
+pub mod flops;
 pub mod learned;
 pub mod local;
 pub mod metrics;

@@ -403,6 +403,7 @@ mod tests {
             update_seconds: 0.0,
             learning_rate: 0.0,
             ent_coef: 0.0,
+            phases: Default::default(),
         };
         m.updated(8192 + 4096, &chunk, &stats, 0.0);
         assert_eq!(m.updates.get(), 3);

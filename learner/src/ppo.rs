@@ -43,16 +43,25 @@ pub struct PpoConfig {
     pub adam_eps: f64,
     /// Normalise advantages per minibatch (sb3: true).
     pub normalize_advantage: bool,
-    /// Torch intra-op threads. Local mode alternates rollouts and updates, so
-    /// both cores of a 2-core machine serve the update (2: 1.35 s an update
-    /// against 2.27 s on 1); use 1 where other processes keep cores busy.
+    /// Torch intra-op threads of the update. Local mode alternates rollouts
+    /// and updates, so both cores of a 2-core machine serve the update (2:
+    /// 1.35 s an update against 2.27 s on 1); use 1 where other processes
+    /// keep cores busy. With `parallel_networks` they are split between the
+    /// two networks' threads ([`PpoConfig::threads_per_pass`]).
     pub torch_threads: i32,
+    /// Run the actor's and the critic's forward and backward passes at the
+    /// same time on two threads (separate networks only; with a shared LSTM
+    /// the update is one pass), each on half of `torch_threads` (at least
+    /// one); gradient clipping and Adam's step follow, over both. The same
+    /// gradients as one after the other, within float rounding.
+    pub parallel_networks: bool,
     /// How training runs the LSTM over sequences with episode starts (all
     /// exact; `bucketed` measured fastest).
     pub sequence: SequenceMethod,
     /// Compute the update's forward and backward passes in bfloat16 (the
-    /// weights, Adam and the losses stay f32). Measured 2.5× slower than f32
-    /// on the 2-core development CPU (`--bench update`), so off.
+    /// weights, Adam and the losses stay f32). Faster on an idle 2-core
+    /// machine (`--bench update`; the 2.5× slower once reported was measured
+    /// beside two training runs); off until it is shown to learn as well.
     pub bf16: bool,
     /// The advantages and value targets of an update: `gae` (GAE over the
     /// behaviour critic's values, as sb3) or `vtrace` (IMPALA's V-trace over
@@ -119,6 +128,7 @@ impl Default for PpoConfig {
             adam_eps: 1e-5,
             normalize_advantage: true,
             torch_threads: 2,
+            parallel_networks: false,
             sequence: SequenceMethod::Bucketed,
             bf16: false,
             advantages: None,
@@ -172,6 +182,16 @@ pub enum Chunks {
 }
 
 impl PpoConfig {
+    /// Torch threads of each pass of the update: all of `torch_threads`, or
+    /// half of them (at least one) when the two networks run at once.
+    pub fn threads_per_pass(&self) -> i32 {
+        if self.parallel_networks {
+            (self.torch_threads / 2).max(1)
+        } else {
+            self.torch_threads
+        }
+    }
+
     /// Sets what the config leaves unset by how the run's chunks come: on
     /// policy, GAE with the behaviour ratio (sb3's PPO, the paper's); lagging,
     /// V-trace with the decoupled ratio — the pair that learned in async mode
@@ -494,6 +514,24 @@ pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn parallel_networks_split_the_torch_threads_between_them() {
+        let threads = |torch_threads, parallel_networks| {
+            PpoConfig {
+                torch_threads,
+                parallel_networks,
+                ..PpoConfig::default()
+            }
+            .threads_per_pass()
+        };
+        assert_eq!(threads(2, false), 2);
+        assert_eq!(threads(2, true), 1);
+        assert_eq!(threads(1, true), 1);
+        assert_eq!(threads(8, true), 4);
+        let parsed: PpoConfig = toml::from_str("parallel_networks = true").unwrap();
+        assert!(parsed.parallel_networks);
+    }
 
     #[test]
     fn linear_schedule_anneals_to_zero_at_the_total() {

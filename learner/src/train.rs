@@ -14,8 +14,11 @@
 
 use std::time::Instant;
 
-use dialnav_common::agent::policy::{ActorCritic, PolicyConfig, RecurrentState};
+use dialnav_common::agent::policy::{
+    ActorCritic, ActorNetwork, CriticNetwork, PolicyConfig, RecurrentState,
+};
 use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk};
+use dialnav_common::agent::sequence::SequenceMethod;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -112,6 +115,41 @@ pub struct UpdateStats {
     pub learning_rate: f64,
     /// The entropy weight the update used.
     pub ent_coef: f64,
+    /// Where the update's time went.
+    #[serde(flatten)]
+    pub phases: UpdatePhases,
+}
+
+/// How long each phase of an update took, in seconds, summed over its
+/// minibatches (on the CPU, where torch's calls return when done). With
+/// `ppo.parallel_networks` the actor's and the critic's passes overlap, so
+/// the phases add up to more than `update_seconds`; with a shared LSTM the
+/// one forward and backward count as the actor's.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct UpdatePhases {
+    /// The chunk onto the device, the no-grad forward of V-trace or the
+    /// decoupled ratio, advantages and targets, and picking each minibatch.
+    pub prepare_seconds: f64,
+    /// The actor's forward pass and its loss.
+    pub actor_forward_seconds: f64,
+    /// The actor's backward pass.
+    pub actor_backward_seconds: f64,
+    /// The critic's forward pass and its loss.
+    pub critic_forward_seconds: f64,
+    /// The critic's backward pass.
+    pub critic_backward_seconds: f64,
+    /// Gradient clipping and Adam's step.
+    pub optimizer_seconds: f64,
+}
+
+impl UpdatePhases {
+    /// Adds one minibatch's passes.
+    fn add(&mut self, actor: &PassSeconds, critic: &PassSeconds) {
+        self.actor_forward_seconds += actor.forward;
+        self.actor_backward_seconds += actor.backward;
+        self.critic_forward_seconds += critic.forward;
+        self.critic_backward_seconds += critic.backward;
+    }
 }
 
 /// The learner's model, optimiser and counters.
@@ -202,7 +240,8 @@ impl Learner {
     }
 
     /// The current policy's log-probabilities of the chunk's actions and
-    /// its values, `[T, B]`, over the whole chunk (one no-grad forward).
+    /// its values, `[T, B]`, over the whole chunk (one no-grad forward of
+    /// each network; at once on two threads with `ppo.parallel_networks`).
     fn current_policy_on(
         &self,
         chunk: &TrajectoryChunk,
@@ -210,17 +249,39 @@ impl Learner {
         actions: &Tensor,
         init: &RecurrentState,
     ) -> (Vec<f32>, Vec<f32>) {
-        tch::no_grad(|| {
-            let (out, _) =
-                self.model
-                    .forward_with(obs, &chunk.episode_starts, init, self.ppo.sequence);
-            let log_p = out
-                .logits
+        let method = self.ppo.sequence;
+        let log_p_of = |logits: &Tensor| {
+            logits
                 .log_softmax(-1, Kind::Float)
                 .gather(-1, &actions.unsqueeze(-1), false)
-                .squeeze_dim(-1);
-            (to_vec(&log_p), to_vec(&out.values))
-        })
+                .squeeze_dim(-1)
+        };
+        let Some((actor, critic)) = self.model.networks() else {
+            return tch::no_grad(|| {
+                let (out, _) = self
+                    .model
+                    .forward_with(obs, &chunk.episode_starts, init, method);
+                (to_vec(&log_p_of(&out.logits)), to_vec(&out.values))
+            });
+        };
+        let starts = chunk.episode_starts.as_slice();
+        let (critic_obs, critic_state) = (obs.shallow_clone(), handle(&init.critic));
+        run_both(
+            self.ppo.parallel_networks,
+            self.ppo.threads_per_pass(),
+            || {
+                tch::no_grad(|| {
+                    let (logits, _) = actor.logits(obs, starts, &init.actor, method);
+                    to_vec(&log_p_of(&logits))
+                })
+            },
+            move || {
+                tch::no_grad(|| {
+                    let (values, _) = critic.values(&critic_obs, starts, &critic_state, method);
+                    to_vec(&values)
+                })
+            },
+        )
     }
 
     /// What an update trains `chunk` towards (its observations, actions and
@@ -300,69 +361,54 @@ impl Learner {
         }
     }
 
+    /// `chunk` ready for its minibatches: its data moved to the device once
+    /// (every minibatch picks from it; a no-op on the CPU) with its
+    /// advantages and targets, and the explained variance of its values.
+    fn prepare(&self, chunk: &TrajectoryChunk) -> (Rollout, f64) {
+        let (t_len, b) = (chunk.n_steps as i64, chunk.num_envs as i64);
+        let device = self.device();
+        let tb = |v: &[f32]| Tensor::from_slice(v).view([t_len, b]).to_device(device);
+        let tensors = ChunkTensors::new(chunk, device);
+        let e = self.estimate(chunk, &tensors.obs, &tensors.actions, &tensors.init);
+        let rollout = Rollout {
+            old_log_probs: tb(&e.ratio_log_probs),
+            advantages: tb(&e.advantages),
+            returns: tb(&e.targets),
+            tensors,
+        };
+        (rollout, explained_variance(&e.baseline, &e.targets))
+    }
+
     /// One PPO update on a rollout chunk; returns its statistics.
     pub fn update(&mut self, chunk: &TrajectoryChunk) -> UpdateStats {
         let start = Instant::now();
-        let (t_len, b) = (chunk.n_steps as i64, chunk.num_envs as i64);
-        let p = &self.ppo;
-        // The chunk's data moves to the device once; every minibatch picks
-        // from these (a no-op on the CPU).
-        let device = self.device();
-        let tb = |v: &[f32]| Tensor::from_slice(v).view([t_len, b]).to_device(device);
-        let ChunkTensors { obs, actions, init } = ChunkTensors::new(chunk, device);
-        let e = self.estimate(chunk, &obs, &actions, &init);
-        let ev = explained_variance(&e.baseline, &e.targets);
-        let old_log_probs = tb(&e.ratio_log_probs);
-        let adv = tb(&e.advantages);
-        let returns = tb(&e.targets);
-        let envs_per_mb = (p.minibatch_size / chunk.n_steps).clamp(1, chunk.num_envs);
+        let mut phases = UpdatePhases::default();
+        let (rollout, ev) = self.prepare(chunk);
+        let envs_per_mb = (self.ppo.minibatch_size / chunk.n_steps).clamp(1, chunk.num_envs);
+        phases.prepare_seconds += start.elapsed().as_secs_f64();
 
         let mut sums = [0.0f64; 6];
         let mut count = 0.0;
-        let mut order: Vec<i64> = (0..b).collect();
-        for _ in 0..p.n_epochs {
+        let mut order: Vec<i64> = (0..chunk.num_envs as i64).collect();
+        for _ in 0..self.ppo.n_epochs {
             order.shuffle(&mut self.rng);
             for mb in order.chunks(envs_per_mb) {
-                let idx = Tensor::from_slice(mb).to_device(device);
-                let pick = |t: &Tensor| t.index_select(1, &idx);
-                let state = RecurrentState {
-                    actor: tch::nn::LSTMState((pick(&init.actor.0.0), pick(&init.actor.0.1))),
-                    critic: tch::nn::LSTMState((pick(&init.critic.0.0), pick(&init.critic.0.1))),
-                };
-                let mb_starts: Vec<bool> = (0..chunk.n_steps)
-                    .flat_map(|t| mb.iter().map(move |&j| (t, j as usize)))
-                    .map(|(t, j)| chunk.episode_starts[t * chunk.num_envs + j])
-                    .collect();
-                let (out, _) = self
-                    .model
-                    .forward_with(&pick(&obs), &mb_starts, &state, p.sequence);
-                let mask = Tensor::ones([t_len, mb.len() as i64], (Kind::Float, device));
-                let log_p = out
-                    .logits
-                    .log_softmax(-1, Kind::Float)
-                    .gather(-1, &pick(&actions).unsqueeze(-1), false)
-                    .squeeze_dim(-1);
-                let old = pick(&old_log_probs);
-                let mut a = pick(&adv);
-                if p.normalize_advantage {
-                    a = normalize_advantages(&a, &mask);
-                }
-                let pg = clipped_surrogate_loss(&log_p, &old, &a, p.clip_range, &mask);
-                let vl = value_loss(&out.values, &pick(&returns), &mask);
-                let ent = entropy(&out.logits, &mask);
-                let loss = &pg + &vl * p.vf_coef - &ent * self.ent_coef;
+                let picked = Instant::now();
+                let batch = rollout.minibatch(chunk, mb, self.ppo.normalize_advantage);
+                phases.prepare_seconds += picked.elapsed().as_secs_f64();
                 self.opt.zero_grad();
-                loss.backward();
-                let grad_norm = self.opt.clip_grad_norm(p.max_grad_norm);
+                let (actor, critic) = self.backward(&batch);
+                let stepped = Instant::now();
+                let grad_norm = self.opt.clip_grad_norm(self.ppo.max_grad_norm);
                 self.opt.step();
-                let (clip_fraction, kl) = clip_fraction_and_kl(&log_p, &old, p.clip_range, &mask);
-                let scalar = |t: &Tensor| f64::try_from(t.detach()).unwrap_or(f64::NAN);
+                phases.optimizer_seconds += stepped.elapsed().as_secs_f64();
+                phases.add(&actor.seconds, &critic.seconds);
                 for (s, v) in sums.iter_mut().zip([
-                    scalar(&pg),
-                    scalar(&vl),
-                    scalar(&ent),
-                    kl,
-                    clip_fraction,
+                    actor.policy_loss,
+                    critic.value_loss,
+                    actor.entropy,
+                    actor.approx_kl,
+                    actor.clip_fraction,
                     grad_norm,
                 ]) {
                     *s += v;
@@ -383,8 +429,254 @@ impl Learner {
             explained_variance: ev,
             grad_norm: sums[5] / count,
             update_seconds: start.elapsed().as_secs_f64(),
+            phases,
         }
     }
+
+    /// One minibatch's losses, back-propagated into the gradients (zeroed
+    /// by the caller; neither clipped nor stepped). Separate networks: the
+    /// actor's pass (the clipped surrogate minus the entropy bonus) and the
+    /// critic's (the weighted value loss) touch disjoint variables, so they
+    /// run one after the other or, with `ppo.parallel_networks`, at once on
+    /// two threads — the same gradients either way. A shared LSTM: one
+    /// forward over both heads and one backward of the summed loss.
+    fn backward(&self, mb: &Minibatch) -> (ActorPass, CriticPass) {
+        let p = &self.ppo;
+        let ent_coef = self.ent_coef;
+        let Some((actor, critic)) = self.model.networks() else {
+            return shared_pass(&self.model, mb, p, ent_coef);
+        };
+        let critic_inputs = CriticInputs {
+            obs: mb.obs.shallow_clone(),
+            state: handle(&mb.state.critic),
+            returns: mb.returns.shallow_clone(),
+        };
+        let starts = mb.starts.as_slice();
+        let (vf_coef, method) = (p.vf_coef, p.sequence);
+        run_both(
+            p.parallel_networks,
+            p.threads_per_pass(),
+            || actor_pass(&actor, mb, p, ent_coef),
+            move || critic_pass(&critic, &critic_inputs, starts, vf_coef, method),
+        )
+    }
+}
+
+/// One minibatch on the learner's device: whole environment sequences of
+/// the chunk, `[T, b]` each (`obs` `[T, b, dim]`).
+struct Minibatch {
+    obs: Tensor,
+    /// `[T, b]` row-major: an episode starts on that step.
+    starts: Vec<bool>,
+    state: RecurrentState,
+    actions: Tensor,
+    /// The log-probabilities the ratio is taken against.
+    old_log_probs: Tensor,
+    /// Normalised where `ppo.normalize_advantage` says so.
+    advantages: Tensor,
+    returns: Tensor,
+}
+
+/// A chunk ready for its minibatches, on the learner's device: its
+/// tensors and what the update trains it towards, `[T, B]`.
+struct Rollout {
+    tensors: ChunkTensors,
+    old_log_probs: Tensor,
+    advantages: Tensor,
+    returns: Tensor,
+}
+
+impl Rollout {
+    /// The minibatch of environments `envs` (their whole sequences), its
+    /// advantages normalised over it where `normalize` says so.
+    fn minibatch(&self, chunk: &TrajectoryChunk, envs: &[i64], normalize: bool) -> Minibatch {
+        let ChunkTensors { obs, actions, init } = &self.tensors;
+        let idx = Tensor::from_slice(envs).to_device(obs.device());
+        let pick = |t: &Tensor| t.index_select(1, &idx);
+        let pick_state = |s: &tch::nn::LSTMState| tch::nn::LSTMState((pick(&s.0.0), pick(&s.0.1)));
+        let mut advantages = pick(&self.advantages);
+        if normalize {
+            advantages = normalize_advantages(&advantages, &Tensor::ones_like(&advantages));
+        }
+        Minibatch {
+            obs: pick(obs),
+            starts: (0..chunk.n_steps)
+                .flat_map(|t| envs.iter().map(move |&j| t * chunk.num_envs + j as usize))
+                .map(|i| chunk.episode_starts[i])
+                .collect(),
+            state: RecurrentState {
+                actor: pick_state(&init.actor),
+                critic: pick_state(&init.critic),
+            },
+            actions: pick(actions),
+            old_log_probs: pick(&self.old_log_probs),
+            advantages,
+            returns: pick(&self.returns),
+        }
+    }
+}
+
+/// What the critic's pass reads, as handles its thread owns.
+struct CriticInputs {
+    obs: Tensor,
+    state: tch::nn::LSTMState,
+    returns: Tensor,
+}
+
+/// A second handle on a recurrent state.
+fn handle(s: &tch::nn::LSTMState) -> tch::nn::LSTMState {
+    tch::nn::LSTMState((s.0.0.shallow_clone(), s.0.1.shallow_clone()))
+}
+
+/// How long one network's pass over a minibatch took.
+#[derive(Debug, Clone, Copy, Default)]
+struct PassSeconds {
+    forward: f64,
+    backward: f64,
+}
+
+/// What the actor's pass over a minibatch measured.
+struct ActorPass {
+    policy_loss: f64,
+    entropy: f64,
+    approx_kl: f64,
+    clip_fraction: f64,
+    seconds: PassSeconds,
+}
+
+/// What the critic's pass over a minibatch measured.
+struct CriticPass {
+    value_loss: f64,
+    seconds: PassSeconds,
+}
+
+/// A loss's value as f64 (NaN if it is not a scalar).
+fn scalar(t: &Tensor) -> f64 {
+    f64::try_from(t.detach()).unwrap_or(f64::NAN)
+}
+
+/// The actor's part of the loss from its logits: the clipped surrogate
+/// minus `ent_coef` × the entropy, and what it measured.
+fn actor_loss(
+    logits: &Tensor,
+    mb: &Minibatch,
+    p: &PpoConfig,
+    ent_coef: f64,
+) -> (Tensor, ActorPass) {
+    let mask = Tensor::ones_like(&mb.old_log_probs);
+    let log_p = logits
+        .log_softmax(-1, Kind::Float)
+        .gather(-1, &mb.actions.unsqueeze(-1), false)
+        .squeeze_dim(-1);
+    let pg = clipped_surrogate_loss(
+        &log_p,
+        &mb.old_log_probs,
+        &mb.advantages,
+        p.clip_range,
+        &mask,
+    );
+    let ent = entropy(logits, &mask);
+    let (clip_fraction, approx_kl) =
+        clip_fraction_and_kl(&log_p, &mb.old_log_probs, p.clip_range, &mask);
+    let pass = ActorPass {
+        policy_loss: scalar(&pg),
+        entropy: scalar(&ent),
+        approx_kl,
+        clip_fraction,
+        seconds: PassSeconds::default(),
+    };
+    (pg - ent * ent_coef, pass)
+}
+
+/// The actor's pass: forward, its loss, backward.
+fn actor_pass(actor: &ActorNetwork, mb: &Minibatch, p: &PpoConfig, ent_coef: f64) -> ActorPass {
+    let start = Instant::now();
+    let (logits, _) = actor.logits(&mb.obs, &mb.starts, &mb.state.actor, p.sequence);
+    let (loss, mut pass) = actor_loss(&logits, mb, p, ent_coef);
+    let forward_done = Instant::now();
+    loss.backward();
+    pass.seconds = PassSeconds {
+        forward: (forward_done - start).as_secs_f64(),
+        backward: forward_done.elapsed().as_secs_f64(),
+    };
+    pass
+}
+
+/// The critic's pass: forward, `vf_coef` × the value loss, backward.
+fn critic_pass(
+    critic: &CriticNetwork,
+    inputs: &CriticInputs,
+    starts: &[bool],
+    vf_coef: f64,
+    method: SequenceMethod,
+) -> CriticPass {
+    let start = Instant::now();
+    let (values, _) = critic.values(&inputs.obs, starts, &inputs.state, method);
+    let vl = value_loss(
+        &values,
+        &inputs.returns,
+        &Tensor::ones_like(&inputs.returns),
+    );
+    let forward_done = Instant::now();
+    (&vl * vf_coef).backward();
+    CriticPass {
+        value_loss: scalar(&vl),
+        seconds: PassSeconds {
+            forward: (forward_done - start).as_secs_f64(),
+            backward: forward_done.elapsed().as_secs_f64(),
+        },
+    }
+}
+
+/// A shared LSTM's minibatch: one forward over both heads, one backward of
+/// the summed loss (timed as the actor's; the critic's pass is its part).
+fn shared_pass(
+    model: &ActorCritic,
+    mb: &Minibatch,
+    p: &PpoConfig,
+    ent_coef: f64,
+) -> (ActorPass, CriticPass) {
+    let start = Instant::now();
+    let (out, _) = model.forward_with(&mb.obs, &mb.starts, &mb.state, p.sequence);
+    let (actor_loss, mut actor) = actor_loss(&out.logits, mb, p, ent_coef);
+    let vl = value_loss(&out.values, &mb.returns, &Tensor::ones_like(&mb.returns));
+    let forward_done = Instant::now();
+    (actor_loss + &vl * p.vf_coef).backward();
+    actor.seconds = PassSeconds {
+        forward: (forward_done - start).as_secs_f64(),
+        backward: forward_done.elapsed().as_secs_f64(),
+    };
+    let critic = CriticPass {
+        value_loss: scalar(&vl),
+        seconds: PassSeconds::default(),
+    };
+    (actor, critic)
+}
+
+/// Runs `actor` on this thread and `critic` on a second one at the same
+/// time (`parallel`; the second thread's torch on `threads` threads), or
+/// the one after the other. A panic on the second thread is re-raised here.
+fn run_both<A, C: Send>(
+    parallel: bool,
+    threads: i32,
+    actor: impl FnOnce() -> A,
+    critic: impl FnOnce() -> C + Send,
+) -> (A, C) {
+    if !parallel {
+        let a = actor();
+        return (a, critic());
+    }
+    std::thread::scope(|s| {
+        let second = s.spawn(move || {
+            tch::set_num_threads(threads);
+            critic()
+        });
+        let a = actor();
+        let c = second
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        (a, c)
+    })
 }
 
 #[cfg(test)]
@@ -601,6 +893,65 @@ mod tests {
         assert!(
             decoupled.clip_fraction == 0.0 && decoupled.approx_kl.abs() < 1e-6,
             "{decoupled:?}"
+        );
+    }
+
+    /// The gradients of one minibatch (the whole chunk, one update old so
+    /// the ratio is not 1) with the two networks' passes at once on two
+    /// threads or one after the other, and the update's statistics.
+    fn gradients(parallel: bool) -> (Vec<(String, Tensor)>, UpdateStats) {
+        let ppo = PpoConfig {
+            num_envs: 4,
+            n_steps: 16,
+            minibatch_size: 64,
+            n_epochs: 2,
+            parallel_networks: parallel,
+            ..PpoConfig::default()
+        };
+        let (mut learner, chunk) = learner_and_chunk_with(ppo, Device::Cpu, 7);
+        let stats = learner.update(&chunk);
+        let (rollout, _) = learner.prepare(&chunk);
+        let batch = rollout.minibatch(&chunk, &[2, 0, 3, 1], true);
+        learner.opt.zero_grad();
+        learner.backward(&batch);
+        let mut grads: Vec<(String, Tensor)> = learner
+            .model()
+            .var_store()
+            .variables()
+            .into_iter()
+            .map(|(name, v)| (name, v.grad().copy()))
+            .collect();
+        grads.sort_by(|a, b| a.0.cmp(&b.0));
+        (grads, stats)
+    }
+
+    #[test]
+    fn the_networks_passes_on_two_threads_give_the_sequential_gradients() {
+        let (sequential, seq_stats) = gradients(false);
+        let (parallel, par_stats) = gradients(true);
+        assert_eq!(sequential.len(), parallel.len());
+        for ((name, s), (_, p)) in sequential.iter().zip(&parallel) {
+            let scale = f64::try_from(s.abs().max()).unwrap();
+            assert!(scale > 0.0, "{name}: no gradient");
+            let gap = f64::try_from((s - p).abs().max()).unwrap();
+            assert!(gap <= 1e-5 * scale, "{name}: max |Δg| {gap} of {scale}");
+        }
+        for (a, b) in [
+            (seq_stats.policy_loss, par_stats.policy_loss),
+            (seq_stats.value_loss, par_stats.value_loss),
+            (seq_stats.grad_norm, par_stats.grad_norm),
+        ] {
+            assert!((a - b).abs() <= 1e-5 * a.abs().max(1e-3), "{a} vs {b}");
+        }
+        let p = par_stats.phases;
+        assert!(
+            p.actor_forward_seconds > 0.0
+                && p.actor_backward_seconds > 0.0
+                && p.critic_forward_seconds > 0.0
+                && p.critic_backward_seconds > 0.0
+                && p.optimizer_seconds > 0.0
+                && p.prepare_seconds > 0.0,
+            "{p:?}"
         );
     }
 

@@ -199,6 +199,94 @@ impl Body {
     }
 }
 
+impl Body {
+    /// A second handle on the same variables (gradients still reach them),
+    /// for another thread to run this body on.
+    fn handle(&self) -> Body {
+        Body {
+            l1: linear_handle(&self.l1),
+            l2: linear_handle(&self.l2),
+            lstm: self.lstm.each_ref().map(Tensor::shallow_clone),
+            hidden: self.hidden,
+            lstm_first: self.lstm_first,
+        }
+    }
+}
+
+/// A second handle on a linear layer's variables.
+fn linear_handle(l: &nn::Linear) -> nn::Linear {
+    nn::Linear {
+        ws: l.ws.shallow_clone(),
+        bs: l.bs.as_ref().map(Tensor::shallow_clone),
+    }
+}
+
+/// One of the two networks — a body and its head — as a handle on the
+/// model's own variables that another thread can own (`Send`): what runs
+/// the actor's and the critic's passes of an update at the same time.
+#[derive(Debug)]
+struct Network {
+    body: Body,
+    head: nn::Linear,
+    kind: Kind,
+}
+
+impl Network {
+    /// The head's output `[T, B, out]` in f32 for sequences `x [T, B, in]`
+    /// from `state`, and the final state where `method` gives it.
+    fn forward(
+        &self,
+        x: &Tensor,
+        starts: &[bool],
+        state: &nn::LSTMState,
+        method: SequenceMethod,
+    ) -> (Tensor, Option<nn::LSTMState>) {
+        let (features, last) = self.body.seq(x, starts, state, method, self.kind);
+        (
+            linear(&features, &self.head, self.kind).to_kind(Kind::Float),
+            last,
+        )
+    }
+}
+
+/// The actor alone (its body and the policy head), on the model's variables.
+#[derive(Debug)]
+pub struct ActorNetwork(Network);
+
+impl ActorNetwork {
+    /// Action logits `[T, B, A]` for `obs [T, B, in]` with `starts` as in
+    /// [`ActorCritic::forward_with`], from the actor's `state`; the final
+    /// state where `method` gives it.
+    pub fn logits(
+        &self,
+        obs: &Tensor,
+        starts: &[bool],
+        state: &nn::LSTMState,
+        method: SequenceMethod,
+    ) -> (Tensor, Option<nn::LSTMState>) {
+        self.0.forward(obs, starts, state, method)
+    }
+}
+
+/// The critic alone (its body and the value head), on the model's variables.
+#[derive(Debug)]
+pub struct CriticNetwork(Network);
+
+impl CriticNetwork {
+    /// Values `[T, B]` for `obs [T, B, in]` from the critic's `state`; the
+    /// final state where `method` gives it.
+    pub fn values(
+        &self,
+        obs: &Tensor,
+        starts: &[bool],
+        state: &nn::LSTMState,
+        method: SequenceMethod,
+    ) -> (Tensor, Option<nn::LSTMState>) {
+        let (v, last) = self.0.forward(obs, starts, state, method);
+        (v.squeeze_dim(-1), last)
+    }
+}
+
 /// `t` in `kind` (a differentiable cast; none when already there).
 fn cast(t: &Tensor, kind: Kind) -> Tensor {
     if t.kind() == kind {
@@ -432,6 +520,23 @@ impl ActorCritic {
         (out, state)
     }
 
+    /// The actor and the critic as two handles on this model's variables,
+    /// each `Send`, so their passes can run on two threads at once; `None`
+    /// with a shared LSTM (the critic reads the actor's features). Each gives
+    /// what [`ActorCritic::forward_with`] gives for it, bit for bit.
+    pub fn networks(&self) -> Option<(ActorNetwork, CriticNetwork)> {
+        let critic = self.critic.as_ref()?;
+        let network = |body: &Body, head: &nn::Linear| Network {
+            body: body.handle(),
+            head: linear_handle(head),
+            kind: self.compute_kind,
+        };
+        Some((
+            ActorNetwork(network(&self.actor, &self.pi)),
+            CriticNetwork(network(critic, &self.vf)),
+        ))
+    }
+
     /// One step for `B` environments (`obs [B, in]`, `starts [B]`):
     /// logits `[B, A]`, values `[B]`, and the next state. No autograd.
     pub fn step(
@@ -619,6 +724,47 @@ mod tests {
         }
         let g = m.var_store().variables()["critic.lstm.weight_hh_l0"].grad();
         assert!(g.defined() && g.kind() == Kind::Float);
+    }
+
+    #[test]
+    fn the_two_networks_give_the_models_outputs_and_gradients_from_another_thread() {
+        let m = model(&PolicyConfig::default());
+        let obs = Tensor::randn([8, 4, 79], (Kind::Float, Device::Cpu));
+        let starts: Vec<bool> = (0..32).map(|i| i < 4 || i % 5 == 0).collect();
+        let state = m.zero_state(4);
+        let (whole, _) = m.forward_with(&obs, &starts, &state, SequenceMethod::Bucketed);
+        let (actor, critic) = m.networks().expect("separate networks");
+        let (critic_obs, critic_state) = (
+            obs.shallow_clone(),
+            nn::LSTMState((
+                state.critic.0.0.shallow_clone(),
+                state.critic.0.1.shallow_clone(),
+            )),
+        );
+        let critic_starts = starts.as_slice();
+        let values = std::thread::scope(|s| {
+            let other = s.spawn(move || {
+                let (v, _) = critic.values(
+                    &critic_obs,
+                    critic_starts,
+                    &critic_state,
+                    SequenceMethod::Bucketed,
+                );
+                v.sum(Kind::Float).backward();
+                v.detach()
+            });
+            other.join().unwrap()
+        });
+        let (logits, _) = actor.logits(&obs, &starts, &state.actor, SequenceMethod::Bucketed);
+        assert!(logits.equal(&whole.logits) && values.equal(&whole.values));
+        let vars = m.var_store().variables();
+        assert!(vars["critic.lstm.weight_hh_l0"].grad().defined());
+        assert!(!vars["actor.lstm.weight_hh_l0"].grad().defined());
+        let shared = model(&PolicyConfig {
+            shared_lstm: true,
+            ..PolicyConfig::default()
+        });
+        assert!(shared.networks().is_none());
     }
 
     #[test]
