@@ -235,8 +235,8 @@ impl<'a, T: Transport> Engine<'a, T> {
         hooks.observer.started(state.env_steps, learner.version());
 
         let resumed_at = opts.resume.then_some(state.env_steps);
-        let updates_log = Log::open(run_dir, "updates", resumed_at)?;
-        let evals_log = Log::open(run_dir, "evals", resumed_at)?;
+        let updates_log = Log::open(run_dir, "updates", "train", resumed_at)?;
+        let evals_log = Log::open(run_dir, "evals", "eval", resumed_at)?;
         let total = config.train.total_steps;
         let progress = ProgressBar::new(total).with_style(
             ProgressStyle::with_template(

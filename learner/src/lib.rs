@@ -10,6 +10,7 @@
 //!   observer interfaces, `RunOptions`;
 //! - [`flops`]: the arithmetic of one update, counted (benchmarks);
 //! - [`run_dir`]: the run directory's logs and `summary.json`;
+//! - [`tensorboard`]: the logs' rows as TensorBoard scalars in `RUN_DIR/tb/`;
 //! - [`local`]: local mode — the in-process transport and `run_local`;
 //! - [`serve`]: `learner serve`, the engine behind gRPC for remote actors;
 //! - [`learned`]: loading a learned policy from a checkpoint, evaluating one;
@@ -40,6 +41,7 @@ pub mod ppo;
 pub mod report;
 pub mod run_dir;
 pub mod serve;
+pub mod tensorboard;
 pub mod train;
 
 use std::path::PathBuf;

@@ -1,6 +1,6 @@
 //! The run directory's files besides checkpoints: `config.toml`, the
 //! per-update and per-evaluation logs (`updates.jsonl`/`.csv`,
-//! `evals.jsonl`/`.csv`) and `summary.json`.
+//! `evals.jsonl`/`.csv`, TensorBoard's `tb/`) and `summary.json`.
 
 use std::io::Write as _;
 use std::path::Path;
@@ -11,6 +11,7 @@ use serde::Serialize;
 use crate::LearnerError;
 use crate::checkpoint::Best;
 use crate::config::RunConfig;
+use crate::tensorboard::EventWriter;
 use crate::train::UpdateStats;
 
 /// `RUN_DIR/summary.json`.
@@ -166,22 +167,29 @@ pub fn write_summary(run_dir: &Path, summary: &Summary) -> Result<String, Learne
     Ok(line)
 }
 
-/// Appends JSON lines and CSV rows of one table.
+/// Appends JSON lines, CSV rows and TensorBoard scalars of one table.
 #[derive(Debug)]
 pub struct Log {
     jsonl: std::fs::File,
     csv: std::fs::File,
+    tb: EventWriter,
     header: bool,
     jsonl_path: std::path::PathBuf,
 }
 
 impl Log {
-    /// Opens `<name>.jsonl` and `<name>.csv` in `dir`, truncated: a fresh
-    /// run's logs start empty. A resumed run passes the checkpoint's env
-    /// steps: the rows up to that checkpoint are written back, those after
-    /// it (by the session that stopped) are dropped, so a resumed run's logs
-    /// read as a straight run's.
-    pub fn open(dir: &Path, name: &str, resumed_at: Option<u64>) -> Result<Log, LearnerError> {
+    /// Opens `<name>.jsonl` and `<name>.csv` in `dir`, truncated, and a new
+    /// TensorBoard event file in `dir/tb/` (tags `<tb_prefix>/<field>`): a
+    /// fresh run's logs start empty. A resumed run passes the checkpoint's
+    /// env steps: the rows up to that checkpoint are written back, those
+    /// after it (by the session that stopped) are dropped, so a resumed
+    /// run's logs read as a straight run's.
+    pub fn open(
+        dir: &Path,
+        name: &str,
+        tb_prefix: &'static str,
+        resumed_at: Option<u64>,
+    ) -> Result<Log, LearnerError> {
         let jsonl_path = dir.join(format!("{name}.jsonl"));
         let csv_path = dir.join(format!("{name}.csv"));
         let kept: Vec<serde_json::Value> = match resumed_at {
@@ -204,6 +212,7 @@ impl Log {
         let mut log = Log {
             jsonl: open(&jsonl_path)?,
             csv: open(&csv_path)?,
+            tb: EventWriter::create(dir, name, tb_prefix)?,
             header: true,
             jsonl_path,
         };
@@ -215,13 +224,15 @@ impl Log {
 
     /// Appends one row to both files.
     pub fn write(&mut self, row: &impl Serialize) -> Result<(), LearnerError> {
-        self.write_row(row).map_err(write_err(&self.jsonl_path))
+        let value = serde_json::to_value(row).expect("rows serialize");
+        self.write_row(&value)
+            .map_err(write_err(&self.jsonl_path))?;
+        self.tb.write_row(&value)
     }
 
-    fn write_row(&mut self, row: &impl Serialize) -> std::io::Result<()> {
-        let value = serde_json::to_value(row).expect("rows serialize");
+    fn write_row(&mut self, value: &serde_json::Value) -> std::io::Result<()> {
         writeln!(self.jsonl, "{value}")?;
-        let serde_json::Value::Object(map) = value else {
+        let Some(map) = value.as_object() else {
             return Ok(());
         };
         if self.header {
