@@ -3,8 +3,9 @@
 //! for every number of an update row, `eval/<field>` for every number of an
 //! evaluation row, at the row's `env_steps` as the step.
 //!
-//! The format is TensorBoard's documented one: a file named
-//! `events.out.tfevents.<seconds>.<host>` of TFRecord records (length as
+//! The format is TensorBoard's documented one: a file whose name holds
+//! `tfevents` (here `events.out.tfevents.<seconds>.dialnav.<table>`, one
+//! per table) of TFRecord records (length as
 //! little-endian u64, its masked CRC-32C, the bytes, their masked CRC-32C),
 //! each an `Event` protobuf (tensorflow/core/util/event.proto) — the first
 //! the file version `brain.Event:2`, then one per row with a `Summary` of
