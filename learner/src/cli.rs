@@ -40,6 +40,67 @@ pub enum Command {
     Plot(PlotArgs),
     /// Print the libtorch build this binary runs on, and check it loads.
     Info,
+    /// Domains beyond the paper's three rooms.
+    #[command(subcommand)]
+    Houses(HousesCommand),
+}
+
+/// `learner houses ...`.
+#[derive(Debug, Subcommand)]
+pub enum HousesCommand {
+    /// Write a generated domain file (ENV_SPEC §1's schema: what `--domain`
+    /// reads): N rooms in a topology, houses differing in values and in
+    /// which room sits where; the same for the same seed.
+    Generate(GenerateArgs),
+}
+
+/// `learner houses generate`.
+#[derive(Debug, Clone, Args)]
+pub struct GenerateArgs {
+    /// Rooms per house (2..=32; the first is the entrance).
+    #[arg(long, value_name = "N")]
+    pub rooms: usize,
+    /// Slots per room, three values each (1..=8; at most 64 entities).
+    #[arg(long, value_name = "K", default_value_t = 4)]
+    pub slots: usize,
+    /// Houses.
+    #[arg(long, value_name = "H", default_value_t = 10)]
+    pub houses: usize,
+    /// How each house's rooms are joined.
+    #[arg(long, value_enum)]
+    pub topology: TopologyName,
+    /// The generator's seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// The domain file to write.
+    #[arg(long, value_name = "FILE.toml")]
+    pub out: PathBuf,
+}
+
+/// A topology the command line can name
+/// (`dialnav_common::env::generate::Topology`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum TopologyName {
+    /// A corridor: each room joined to the next.
+    Line,
+    /// Every room joined to the entrance.
+    Star,
+    /// Rows of ⌈√N⌉ rooms, each joined to its right and lower neighbour.
+    Grid,
+    /// A random spanning tree and each further pair with probability 1/N.
+    Random,
+}
+
+impl From<TopologyName> for dialnav_common::env::generate::Topology {
+    fn from(t: TopologyName) -> Self {
+        use dialnav_common::env::generate::Topology;
+        match t {
+            TopologyName::Line => Topology::Line,
+            TopologyName::Star => Topology::Star,
+            TopologyName::Grid => Topology::Grid,
+            TopologyName::Random => Topology::Random,
+        }
+    }
 }
 
 /// A policy the command line can name.

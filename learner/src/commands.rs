@@ -12,6 +12,7 @@ use dialnav_common::env::act::{Action, feedback_act};
 use dialnav_common::env::config::EnvConfig;
 use dialnav_common::env::domain::{Domain, DomainError, PAPER_DOMAIN_TOML};
 use dialnav_common::env::eval::{Agent, RulePolicy, StepRecord, evaluate_rule, run_episode};
+use dialnav_common::env::generate::{GenerateError, GenerateSpec};
 use dialnav_common::env::ids::{EntityId, HouseId};
 use dialnav_common::env::seeds::eval_episode_seed;
 use dialnav_common::env::sim::Sim;
@@ -20,8 +21,8 @@ use dialnav_proto::auth::BearerToken;
 
 use crate::LearnerError;
 use crate::cli::{
-    BaselinesArgs, Command, EnvArgs, EvalArgs, ModeName, PolicyKind, Resume, RunArgs, ServeArgs,
-    TranscriptArgs,
+    BaselinesArgs, Command, EnvArgs, EvalArgs, GenerateArgs, HousesCommand, ModeName, PolicyKind,
+    Resume, RunArgs, ServeArgs, TranscriptArgs,
 };
 use crate::config::{Method, RunConfig};
 use crate::device::{DeviceChoice, cuda_device_count, cuda_library_loaded, device_name};
@@ -47,7 +48,42 @@ pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
             Ok(())
         }
         Command::Info => info(out),
+        Command::Houses(HousesCommand::Generate(args)) => houses_generate(&args, out),
     }
+}
+
+/// `learner houses generate`: the spec checked, the domain generated (and
+/// loaded back by the generator), the file written, one line printed.
+fn houses_generate(args: &GenerateArgs, out: &mut impl Write) -> Result<(), LearnerError> {
+    let spec = GenerateSpec {
+        rooms: args.rooms,
+        slots: args.slots,
+        houses: args.houses,
+        topology: args.topology.into(),
+        seed: args.seed,
+    };
+    let text = spec.generate().map_err(|e| match e {
+        GenerateError::Range { field, message } => LearnerError::Option {
+            option: match field {
+                "rooms" => "--rooms",
+                "slots" => "--slots",
+                _ => "--houses",
+            },
+            message,
+        },
+        GenerateError::Invalid(e) => LearnerError::Domain(e),
+    })?;
+    std::fs::write(&args.out, &text).map_err(run_dir::write_err(&args.out))?;
+    let domain = Domain::from_toml_str(&text, &args.out.display().to_string())?;
+    let (n, e) = (domain.num_rooms(), domain.num_entities());
+    writeln!(
+        out,
+        "wrote {}: {n} rooms, {e} entities, {} actions (E + 2N + 2), {} houses",
+        args.out.display(),
+        e + 2 * n + 2,
+        args.houses
+    )?;
+    Ok(())
 }
 
 /// Loads the domain and config the options name (or the defaults) and

@@ -548,3 +548,69 @@ fn learner_runs_on_jemalloc_with_purging_off() {
         );
     }
 }
+
+/// `houses generate` writes a domain `--domain` reads (A = E + 2N + 2 said
+/// and used), the same file for the same seed; counts past the limits exit
+/// 2 naming the option, and write nothing.
+#[test]
+fn houses_generate_writes_a_loadable_domain_the_same_for_the_same_seed() {
+    let dir = std::env::temp_dir().join(format!("dialnav-cli-houses-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let generate = |name: &str, seed: &str| {
+        let path = dir.join(name);
+        let o = learner(&[
+            "houses",
+            "generate",
+            "--rooms",
+            "6",
+            "--houses",
+            "4",
+            "--topology",
+            "random",
+            "--seed",
+            seed,
+            "--out",
+            path.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(
+            stdout(&o).contains("6 rooms, 24 entities, 38 actions"),
+            "{}",
+            stdout(&o)
+        );
+        std::fs::read_to_string(path).unwrap()
+    };
+    let a = generate("a.toml", "5");
+    assert_eq!(a, generate("b.toml", "5"));
+    assert_ne!(a, generate("c.toml", "6"));
+    let o = learner(&[
+        "eval",
+        "--policy",
+        "rd-sr",
+        "--episodes",
+        "20",
+        "--json",
+        "--domain",
+        dir.join("a.toml").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = dir.join("too_big.toml");
+    let o = learner(&[
+        "houses",
+        "generate",
+        "--rooms",
+        "20",
+        "--topology",
+        "line",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("--slots") && stderr(&o).contains("80 entities"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -2,6 +2,7 @@
 //! by, with no libtorch.
 //!
 //! - [`domain`]: the domain file and its loader (§1);
+//! - [`generate`]: generated domains of N rooms in a chosen topology;
 //! - [`config`]: `EnvConfig`, every probability and limit;
 //! - [`sim`]: episode start, one step, observations (§2–5);
 //! - [`act`]: actions and user responses, in the paper's act format (§3);
@@ -21,6 +22,7 @@ pub mod config;
 pub mod dialog;
 pub mod domain;
 pub mod eval;
+pub mod generate;
 pub mod ids;
 pub mod input;
 pub mod seeds;
