@@ -140,6 +140,17 @@ impl PolicyName {
     }
 }
 
+impl PolicyKind {
+    /// The method's name in the paper's tables and figures.
+    pub fn paper_name(self) -> &'static str {
+        match self {
+            PolicyKind::Rule(p) => p.paper_name(),
+            PolicyKind::Learned(Method::Joint) => "Joint Policy",
+            PolicyKind::Learned(Method::DpP) => "DP+P",
+        }
+    }
+}
+
 /// Where the simulator's domain and config come from.
 #[derive(Debug, Clone, Args)]
 pub struct EnvArgs {
@@ -383,6 +394,11 @@ pub struct PlotArgs {
     /// The chart's title.
     #[arg(long, default_value = "Evaluation success rate")]
     pub title: String,
+    /// One line per group instead of per run: the mean across its runs
+    /// with a ± SE band (`preset`: per method and preset; `method`: per
+    /// method).
+    #[arg(long, value_enum, value_name = "preset|method")]
+    pub group_by: Option<crate::plot::GroupBy>,
 }
 
 #[cfg(test)]

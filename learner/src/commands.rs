@@ -43,7 +43,7 @@ pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
         Command::Local(args) => local(&args, out).map(|_| ()),
         Command::Serve(args) => serve(&args, out).map(|_| ()),
         Command::Plot(args) => {
-            crate::plot::plot(&args.runs, &args.out, &args.title)?;
+            crate::plot::plot(&args.runs, &args.out, &args.title, args.group_by)?;
             writeln!(out, "wrote {}", args.out.display())?;
             Ok(())
         }
@@ -152,14 +152,6 @@ fn learned(
     Ok((other, model))
 }
 
-fn paper_name(policy: PolicyKind) -> &'static str {
-    match policy {
-        PolicyKind::Rule(p) => p.paper_name(),
-        PolicyKind::Learned(Method::Joint) => "Joint Policy",
-        PolicyKind::Learned(Method::DpP) => "DP+P",
-    }
-}
-
 /// `learner eval`: a table, or one JSON object on the last line.
 pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
     check_episodes(args.episodes)?;
@@ -190,7 +182,7 @@ pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
         writeln!(
             out,
             "{}",
-            report::table(&[(paper_name(kind).to_owned(), r)])
+            report::table(&[(kind.paper_name().to_owned(), r)])
         )?;
     }
     Ok(())
@@ -490,7 +482,7 @@ pub fn baselines(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), Learn
         labelled.push((
             format!(
                 "{} ({})",
-                paper_name(PolicyKind::Learned(method)),
+                PolicyKind::Learned(method).paper_name(),
                 dir.display()
             ),
             r,
@@ -505,7 +497,7 @@ pub fn baselines(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), Learn
         if runs.len() >= 2 {
             let name = format!(
                 "{} (mean ± SE across {} seeds)",
-                paper_name(PolicyKind::Learned(method)),
+                PolicyKind::Learned(method).paper_name(),
                 runs.len()
             );
             labelled.push((name, report::across_seeds(method.name(), &runs)));
@@ -562,12 +554,12 @@ pub fn transcript(args: &TranscriptArgs, out: &mut impl Write) -> Result<(), Lea
         PolicyKind::Rule(policy) => {
             let sim = load_sim(&args.env)?;
             let mut agent = policy.agent(&sim);
-            write_transcript(&sim, &mut agent, paper_name(kind), args.seed, out)
+            write_transcript(&sim, &mut agent, kind.paper_name(), args.seed, out)
         }
         PolicyKind::Learned(method) => {
             let (sim, model) = learned(method, args.checkpoint.as_deref(), &args.env)?;
             let mut agent = ModelAgent::new(model, &sim, method.input_kind(), true);
-            write_transcript(&sim, &mut agent, paper_name(kind), args.seed, out)
+            write_transcript(&sim, &mut agent, kind.paper_name(), args.seed, out)
         }
     }
 }

@@ -82,6 +82,42 @@ pub enum Preset {
 }
 
 impl Preset {
+    /// Every preset, in the order `--preset` lists them.
+    pub const ALL: [Preset; 3] = [Preset::Paper, Preset::Annealed, Preset::Tuned];
+
+    /// The command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Paper => "paper",
+            Preset::Annealed => "annealed",
+            Preset::Tuned => "tuned",
+        }
+    }
+
+    /// The preset a run's config was made from: the one whose learning
+    /// settings it has — everything but the method, the `[train]` length,
+    /// seed and evaluation schedule, and what changes speed only (torch
+    /// threads, the networks' layout, the sequence method) or follows the
+    /// mode (the correction async mode resolves). `None`: a config of its
+    /// own.
+    pub fn of(config: &RunConfig) -> Option<Preset> {
+        let learning = |c: &RunConfig| {
+            let mut c = c.clone();
+            c.train = TrainConfig::default();
+            let base = PpoConfig::default();
+            c.ppo.torch_threads = base.torch_threads;
+            c.ppo.parallel_networks = base.parallel_networks;
+            c.ppo.sequence = base.sequence;
+            c.ppo.advantages = None;
+            c.ppo.ratio = None;
+            c
+        };
+        let run = learning(config);
+        Preset::ALL
+            .into_iter()
+            .find(|p| learning(&p.config()) == run)
+    }
+
     /// The preset's run config.
     pub fn config(self) -> RunConfig {
         let mut c = RunConfig::default();
@@ -180,6 +216,21 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_runs_preset_is_recognised_from_its_learning_settings() {
+        for preset in Preset::ALL {
+            let mut c = preset.config();
+            c.train.seed = 7;
+            c.train.total_steps = 1_000_000;
+            c.train.method = Method::DpP;
+            c.ppo.torch_threads = 1;
+            c.ppo.resolve_for(crate::ppo::Chunks::Lagging);
+            assert_eq!(Preset::of(&c), Some(preset), "{preset:?}");
+            c.ppo.clip_range = 0.2;
+            assert_eq!(Preset::of(&c), None, "{preset:?} with another clip range");
+        }
+    }
+
+    #[test]
     fn presets_change_only_what_they_name() {
         use crate::ppo::Schedule;
         let paper = Preset::Paper.config();
@@ -198,7 +249,7 @@ mod tests {
             },
             annealed
         );
-        for preset in [Preset::Paper, Preset::Annealed, Preset::Tuned] {
+        for preset in Preset::ALL {
             preset.config().validate("preset").unwrap();
         }
     }
