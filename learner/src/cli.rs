@@ -38,6 +38,10 @@ pub enum Command {
     /// Plot learning curves (evaluation success against env steps) of run
     /// directories as SVG.
     Plot(PlotArgs),
+    /// Draw the paper's Fig. 3 — success rate, episode length, proximity
+    /// rate as bar charts with error bars, one bar per method — from
+    /// `learner baselines --out` directories.
+    Report(ReportArgs),
     /// Print the libtorch build this binary runs on, and check it loads.
     Info,
     /// Domains beyond the paper's three rooms.
@@ -380,6 +384,24 @@ pub struct ServeArgs {
     /// for actors never counts.
     #[arg(long, default_value_t = 300.0, value_name = "SECONDS")]
     pub stall_timeout: f64,
+}
+
+/// `learner report`.
+#[derive(Debug, Clone, Args)]
+pub struct ReportArgs {
+    /// Directories `learner baselines --out` wrote (each with
+    /// `baselines.json`); a method found in several is pooled across them.
+    #[arg(required = true, value_name = "DIR")]
+    pub dirs: Vec<PathBuf>,
+    /// The SVG file to write.
+    #[arg(long, value_name = "FILE.svg")]
+    pub out: PathBuf,
+    /// The figure's title.
+    #[arg(
+        long,
+        default_value = "Success rate, episode length and proximity rate"
+    )]
+    pub title: String,
 }
 
 /// `learner plot`.

@@ -47,6 +47,26 @@ pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
             writeln!(out, "wrote {}", args.out.display())?;
             Ok(())
         }
+        Command::Report(args) => {
+            let bars = crate::bar_charts::report(&args.dirs, &args.out, &args.title)?;
+            for b in &bars {
+                writeln!(
+                    out,
+                    "{}: success {:.3} ± {:.3}, length {:.2} ± {:.2}, proximity {:.3} ± {:.3} ({} report{})",
+                    b.label,
+                    b.report.success_rate,
+                    b.report.success_se,
+                    b.report.episode_length,
+                    b.report.length_se,
+                    b.report.proximity_rate,
+                    b.report.proximity_se,
+                    b.runs,
+                    if b.runs == 1 { "" } else { "s" }
+                )?;
+            }
+            writeln!(out, "wrote {}", args.out.display())?;
+            Ok(())
+        }
         Command::Info => info(out),
         Command::Houses(HousesCommand::Generate(args)) => houses_generate(&args, out),
     }

@@ -21,10 +21,12 @@
 //! - [`ppo`]: RecurrentPPO's config, GAE and losses;
 //! - [`train`]: the RecurrentPPO update on trajectory chunks;
 //! - [`plot`]: learning curves as SVG;
+//! - [`bar_charts`]: the paper's Fig. 3 (three bar charts) from baselines results;
 //! - [`report`]: tables, JSON and CSV of evaluation reports.
 
 #[cfg(feature = "jemalloc")]
 pub mod allocator;
+pub mod bar_charts;
 pub mod checkpoint;
 pub mod cli;
 pub mod commands;

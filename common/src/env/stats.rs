@@ -1,7 +1,7 @@
 //! The statistics of ENV_SPEC §8 over an evaluation: the mean and standard error
 //! of success, episode length and proximity rate.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::env::sim::EpisodeStats;
 
@@ -21,7 +21,8 @@ pub fn mean_and_se(xs: impl ExactSizeIterator<Item = f64> + Clone) -> (f64, f64)
 }
 
 /// One evaluation's summary; the JSON keys are the CLI contract.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EvalReport {
     /// The policy's name as given on the command line.
     pub policy: String,
