@@ -252,6 +252,10 @@ pub struct RunArgs {
     /// The run's seed (overrides `train.seed`).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Houses the evaluations play, held out from training (overrides
+    /// `train.eval_houses`; comma-separated names of the domain's houses).
+    #[arg(long, value_name = "HOUSE,...", value_delimiter = ',')]
+    pub eval_houses: Option<Vec<String>>,
     /// The run directory; default `runs/<local|serve>-<method>-seed<S>`.
     #[arg(long, value_name = "DIR")]
     pub run_dir: Option<PathBuf>,

@@ -358,11 +358,15 @@ pub fn resolve_run(
             (config, domain, run_dir, false)
         }
         Some(Resume::Always) => {
-            if args.config.is_some() || args.preset.is_some() || args.domain.is_some() {
+            if args.config.is_some()
+                || args.preset.is_some()
+                || args.domain.is_some()
+                || args.eval_houses.is_some()
+            {
                 return Err(LearnerError::Option {
                     option: "--resume",
                     message:
-                        "a resumed run keeps its own config and domain; drop --config, --preset and --domain (or use --resume auto)"
+                        "a resumed run keeps its own config and domain; drop --config, --preset, --domain and --eval-houses (or use --resume auto)"
                             .into(),
                 });
             }
@@ -453,6 +457,10 @@ fn given_run(
     if let Some(s) = args.seed {
         config.train.seed = s;
     }
+    if let Some(houses) = &args.eval_houses {
+        config.train.eval_houses = houses.clone();
+    }
+    config.validate("command line")?;
     let domain = match &args.domain {
         Some(path) => {
             let text = std::fs::read_to_string(path).map_err(|source| {
@@ -466,6 +474,11 @@ fn given_run(
         }
         None => PAPER_DOMAIN_TOML.to_owned(),
     };
+    let source = args.domain.as_ref().map_or_else(
+        || "the paper's domain".to_owned(),
+        |p| p.display().to_string(),
+    );
+    config.hold_out_houses(&Domain::from_toml_str(&domain, &source)?, "command line")?;
     let run_dir = args
         .run_dir
         .clone()

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use dialnav_common::agent::policy::PolicyConfig;
 use dialnav_common::env::config::{ConfigError, EnvConfig};
+use dialnav_common::env::domain::Domain;
 use dialnav_common::env::input::InputKind;
 use serde::{Deserialize, Serialize};
 
@@ -53,6 +54,11 @@ pub struct TrainConfig {
     pub eval_interval: u64,
     /// Episodes per evaluation, arg-max policy, fixed evaluation seeds (the paper: 100).
     pub eval_episodes: usize,
+    /// Houses the evaluations play, held out from training: with
+    /// `env.houses` empty, training plays every other house of the domain
+    /// ([`RunConfig::hold_out_houses`] writes them into `env.houses`).
+    /// Empty (the paper): the evaluations play the training houses.
+    pub eval_houses: Vec<String>,
 }
 
 impl Default for TrainConfig {
@@ -63,6 +69,7 @@ impl Default for TrainConfig {
             seed: 0,
             eval_interval: 100_000,
             eval_episodes: 100,
+            eval_houses: Vec::new(),
         }
     }
 }
@@ -202,7 +209,72 @@ impl RunConfig {
                 "must be at least 1".into(),
             ));
         }
+        for (i, name) in t.eval_houses.iter().enumerate() {
+            if t.eval_houses[..i].contains(name) {
+                return Err(invalid(
+                    "train.eval_houses".into(),
+                    format!("house \"{name}\" is listed twice"),
+                ));
+            }
+            if self.env.houses.contains(name) {
+                return Err(invalid(
+                    "train.eval_houses".into(),
+                    format!(
+                        "house \"{name}\" is also in env.houses: a held-out house is not trained on"
+                    ),
+                ));
+            }
+        }
         Ok(())
+    }
+
+    /// Holds `train.eval_houses` out of training on `domain`: each must be
+    /// one of its houses, and where `env.houses` is empty it becomes every
+    /// other house (at least one must be left), so actors, checkpoints and
+    /// the run's `config.toml` all say what training plays.
+    pub fn hold_out_houses(&mut self, domain: &Domain, file: &str) -> Result<(), ConfigError> {
+        let invalid = |message: String| ConfigError::Invalid {
+            file: file.to_owned(),
+            field: "train.eval_houses".into(),
+            message,
+        };
+        let held = &self.train.eval_houses;
+        if held.is_empty() {
+            return Ok(());
+        }
+        for name in held {
+            if domain.house_by_name(name).is_none() {
+                return Err(invalid(format!(
+                    "house \"{name}\" is not in the domain {}",
+                    domain.source
+                )));
+            }
+        }
+        if self.env.houses.is_empty() {
+            self.env.houses = domain
+                .houses
+                .iter()
+                .map(|h| h.name.clone())
+                .filter(|n| !held.contains(n))
+                .collect();
+            if self.env.houses.is_empty() {
+                return Err(invalid(format!(
+                    "holds out every house of {}: none is left to train on",
+                    domain.source
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// The `[env]` the evaluations play: `env` on `train.eval_houses` when
+    /// the run holds houses out, else `env` itself.
+    pub fn eval_env(&self) -> EnvConfig {
+        let mut env = self.env.clone();
+        if !self.train.eval_houses.is_empty() {
+            env.houses = self.train.eval_houses.clone();
+        }
+        env
     }
 
     /// The config as TOML (what a run directory and checkpoints record).
@@ -214,6 +286,39 @@ impl RunConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Two of the paper's ten houses held out: training plays the other
+    /// eight, evaluations the two; a house not in the domain, one listed
+    /// twice, one also trained on, or all ten held out are refused naming
+    /// `train.eval_houses`.
+    #[test]
+    fn eval_houses_are_held_out_of_training() {
+        let domain = Domain::paper();
+        let names: Vec<String> = domain.houses.iter().map(|h| h.name.clone()).collect();
+        let mut c = RunConfig::default();
+        c.train.eval_houses = names[8..].to_vec();
+        c.validate("t").unwrap();
+        c.hold_out_houses(&domain, "t").unwrap();
+        assert_eq!(c.env.houses, names[..8]);
+        assert_eq!(c.eval_env().houses, names[8..]);
+        assert_eq!(RunConfig::default().eval_env(), EnvConfig::default());
+        let refused = |eval: Vec<String>, env: Vec<String>| {
+            let mut c = RunConfig::default();
+            c.train.eval_houses = eval;
+            c.env.houses = env;
+            let e = c
+                .validate("t")
+                .and_then(|()| c.clone().hold_out_houses(&domain, "t"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("train.eval_houses"), "{e}");
+            e
+        };
+        assert!(refused(vec!["nowhere".into()], vec![]).contains("nowhere"));
+        assert!(refused(vec![names[0].clone(), names[0].clone()], vec![]).contains("twice"));
+        assert!(refused(vec![names[0].clone()], vec![names[0].clone()]).contains("env.houses"));
+        assert!(refused(names.clone(), vec![]).contains("none is left"));
+    }
 
     #[test]
     fn a_runs_preset_is_recognised_from_its_learning_settings() {

@@ -142,7 +142,9 @@ pub struct Engine<'a, T: Transport> {
     config: &'a RunConfig,
     opts: &'a RunOptions,
     hooks: &'a EngineHooks<'a>,
-    sim: Arc<Sim>,
+    /// What the evaluations play: the run's simulator, or on
+    /// `train.eval_houses` when it holds houses out.
+    eval_sim: Arc<Sim>,
     learner: Learner,
     state: RunState,
     transport: T,
@@ -176,6 +178,15 @@ impl<'a, T: Transport> Engine<'a, T> {
         let method = config.train.method;
         tch::set_num_threads(config.ppo.threads_per_pass());
         let shape = RunShape::new(method.input_kind(), &sim);
+        let eval_sim = if config.train.eval_houses.is_empty() {
+            sim.clone()
+        } else {
+            Arc::new(Sim::new(
+                sim.domain_arc(),
+                config.eval_env(),
+                "run config [train] eval_houses",
+            )?)
+        };
         let run_dir = &opts.run_dir;
         let last_dir = run_dir.join("last");
         let mut learner = Learner::new(
@@ -258,7 +269,7 @@ impl<'a, T: Transport> Engine<'a, T> {
             config,
             opts,
             hooks,
-            sim,
+            eval_sim,
             wall_before: state.wall_seconds,
             started_steps: state.env_steps,
             learner,
@@ -348,7 +359,7 @@ impl<'a, T: Transport> Engine<'a, T> {
         }
         let method = train.method;
         let report = evaluate_model(
-            &self.sim,
+            &self.eval_sim,
             method,
             copy_model(self.learner.model()),
             train.eval_episodes,

@@ -37,14 +37,16 @@ pub fn evaluate_model(
 }
 
 /// Loads a learned policy from a checkpoint directory (its own config and
-/// domain), for `eval`, `baselines` and `transcript`.
+/// domain), for `eval`, `baselines` and `transcript`, with the simulator its
+/// run evaluated on (`RunConfig::eval_env`: the held-out houses of a run
+/// that holds some out).
 pub fn load_policy(dir: &Path) -> Result<(RunConfig, Sim, ActorCritic), LearnerError> {
     let (config, domain_toml) = checkpoint::read_config(dir)?;
     let domain =
         Domain::from_toml_str(&domain_toml, &dir.join("domain.toml").display().to_string())?;
     let sim = Sim::new(
         Arc::new(domain),
-        config.env.clone(),
+        config.eval_env(),
         &dir.join("config.toml").display().to_string(),
     )?;
     let shape = RunShape::new(config.train.method.input_kind(), &sim);

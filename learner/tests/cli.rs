@@ -614,3 +614,50 @@ fn houses_generate_writes_a_loadable_domain_the_same_for_the_same_seed() {
     assert!(!out.exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `--eval-houses`: training plays the other houses (the run's config says
+/// which), the evaluations the held-out ones; a house the domain lacks
+/// exits 2 naming `train.eval_houses`.
+#[test]
+fn eval_houses_are_held_out_of_training_and_named_in_the_config() {
+    let dir = std::env::temp_dir().join(format!("dialnav-cli-heldout-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (config, _) = easy_config();
+    let run = |houses: &str| {
+        learner(&[
+            "local",
+            "--config",
+            config.to_str().unwrap(),
+            "--total-steps",
+            "512",
+            "--eval-houses",
+            houses,
+            "--run-dir",
+            dir.to_str().unwrap(),
+        ])
+    };
+    let o = run("nowhere-01");
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("train.eval_houses") && stderr(&o).contains("nowhere-01"),
+        "{}",
+        stderr(&o)
+    );
+    let o = run("maple-01,birch-02");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let written: toml::Table =
+        toml::from_str(&std::fs::read_to_string(dir.join("config.toml")).unwrap()).unwrap();
+    let list = |section: &str, key: &str| -> Vec<String> {
+        written[section][key]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap().to_owned())
+            .collect()
+    };
+    assert_eq!(list("train", "eval_houses"), ["maple-01", "birch-02"]);
+    let trained = list("env", "houses");
+    assert_eq!(trained.len(), 8, "{trained:?}");
+    assert!(!trained.iter().any(|h| h == "maple-01" || h == "birch-02"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
