@@ -353,9 +353,40 @@ async fn session(
         Some(_) => session.collect_slots(&mut feed).await,
         None => session.collect_async(&mut feed).await,
     };
+    // A push refused because the learner just finished the run (its queue
+    // closes as the engine ends, a moment before the run-complete marker
+    // goes out on the weights stream): the stream's end decides.
+    let result = match result {
+        Err(Failure::Retry(why)) if completes_within(&mut feed, COMPLETION_GRACE).await => {
+            tracing::debug!(%why, "the session ended as the run completed");
+            Ok(())
+        }
+        other => other,
+    };
     follower.abort();
     let _ = follower.await;
     result
+}
+
+/// How long a session that failed waits for the weights stream to say
+/// whether the run is complete (the learner keeps its servers up for up to
+/// 2 s after the marker, for its actors to hear it).
+const COMPLETION_GRACE: Duration = Duration::from_secs(2);
+
+/// The weights stream ends with the run-complete marker within `grace`
+/// (`false` as soon as it ends otherwise, or when `grace` passes).
+async fn completes_within(feed: &mut watch::Receiver<Feed>, grace: Duration) -> bool {
+    let ended = tokio::time::timeout(grace, async {
+        loop {
+            if let Some(end) = &feed.borrow_and_update().end {
+                return matches!(end, StreamEnd::Complete);
+            }
+            if feed.changed().await.is_err() {
+                return false;
+            }
+        }
+    });
+    ended.await.unwrap_or(false)
 }
 
 /// The learner's client, with the token attached to every call.

@@ -575,6 +575,56 @@ fn async_mode_trains_on_lagging_chunks_within_the_bound() {
     stop_cleanly(&mut learner);
 }
 
+/// Async mode's actors never wait for weights, so the run's end finds them
+/// pushing: the learner's queue closes a moment before the run-complete
+/// marker goes out. They still hear that the run is complete and exit 0
+/// (they once took the refused push for a lost learner and reconnected to
+/// it forever).
+#[test]
+fn async_actors_exit_zero_when_the_run_completes() {
+    let _one = serialized();
+    let dir = temp_dir("async-done");
+    let mut learner = serve(
+        &dir,
+        &[
+            "--total-steps",
+            "4096",
+            "--mode",
+            "async",
+            "--max-policy-lag",
+            "1",
+            "--min-actors",
+            "2",
+        ],
+        &temp_dir("async-done-serve.log"),
+    );
+    let mut a = actor(
+        &learner.grpc,
+        &["--envs", "8"],
+        &temp_dir("async-done-a.log"),
+    );
+    let mut b = actor(
+        &learner.grpc,
+        &["--envs", "8"],
+        &temp_dir("async-done-b.log"),
+    );
+    let summary = learner.proc.line("{", Duration::from_secs(120));
+    assert!(summary.contains("\"env_steps\":4096"), "{summary}");
+    for (name, proc) in [("a", &mut a), ("b", &mut b)] {
+        let status = proc.wait(Duration::from_secs(20));
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "actor {name} did not exit 0 after the run completed: {status:?}"
+        );
+    }
+    assert!(
+        learner
+            .proc
+            .wait(Duration::from_secs(20))
+            .is_some_and(|s| s.success())
+    );
+}
+
 #[test]
 fn an_actor_with_the_wrong_token_exits_non_zero_without_retrying() {
     let _one = serialized();
