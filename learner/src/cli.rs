@@ -42,6 +42,9 @@ pub enum Command {
     /// rate as bar charts with error bars, one bar per method — from
     /// `learner baselines --out` directories.
     Report(ReportArgs),
+    /// Evaluate a checkpoint and the rule baselines while one `[env]`
+    /// probability varies; write a table (JSON, CSV) and an SVG plot.
+    Sweep(SweepArgs),
     /// Print the libtorch build this binary runs on, and check it loads.
     Info,
     /// Domains beyond the paper's three rooms.
@@ -388,6 +391,30 @@ pub struct ServeArgs {
     /// for actors never counts.
     #[arg(long, default_value_t = 300.0, value_name = "SECONDS")]
     pub stall_timeout: f64,
+}
+
+/// `learner sweep`.
+#[derive(Debug, Clone, Args)]
+pub struct SweepArgs {
+    /// The checkpoint directory of the learned policy (its own domain and
+    /// `[env]`; its evaluation houses where it holds some out).
+    #[arg(long, value_name = "DIR")]
+    pub checkpoint: PathBuf,
+    /// The `[env]` probability to vary.
+    #[arg(long, value_enum)]
+    pub param: crate::sweep::SweepParam,
+    /// Its values, comma-separated (each within the field's range).
+    #[arg(long, value_name = "V,...", value_delimiter = ',', required = true)]
+    pub values: Vec<f64>,
+    /// Evaluation episodes per method and value.
+    #[arg(long, default_value_t = 1000)]
+    pub episodes: usize,
+    /// The evaluation set.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// The directory for sweep.json, sweep.csv and sweep.svg.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
 }
 
 /// `learner report`.

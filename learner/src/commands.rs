@@ -67,6 +67,37 @@ pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
             writeln!(out, "wrote {}", args.out.display())?;
             Ok(())
         }
+        Command::Sweep(args) => {
+            check_episodes(args.episodes)?;
+            let sweep = crate::sweep::sweep(
+                &args.checkpoint,
+                args.param,
+                &args.values,
+                args.episodes,
+                args.seed,
+            )?;
+            sweep.write(&args.out)?;
+            for p in &sweep.points {
+                let row: Vec<String> = p
+                    .reports
+                    .iter()
+                    .map(|r| format!("{} {:.3} ± {:.3}", r.policy, r.success_rate, r.success_se))
+                    .collect();
+                writeln!(
+                    out,
+                    "{} = {}: {}",
+                    args.param.name(),
+                    p.value,
+                    row.join(", ")
+                )?;
+            }
+            writeln!(
+                out,
+                "wrote {}/sweep.json, sweep.csv and sweep.svg",
+                args.out.display()
+            )?;
+            Ok(())
+        }
         Command::Info => info(out),
         Command::Houses(HousesCommand::Generate(args)) => houses_generate(&args, out),
     }

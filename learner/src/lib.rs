@@ -21,6 +21,7 @@
 //! - [`ppo`]: RecurrentPPO's config, GAE and losses;
 //! - [`train`]: the RecurrentPPO update on trajectory chunks;
 //! - [`plot`]: learning curves as SVG;
+//! - [`sweep`]: a checkpoint and the baselines as one `[env]` probability varies;
 //! - [`bar_charts`]: the paper's Fig. 3 (three bar charts) from baselines results;
 //! - [`report`]: tables, JSON and CSV of evaluation reports.
 
@@ -43,6 +44,7 @@ pub mod ppo;
 pub mod report;
 pub mod run_dir;
 pub mod serve;
+pub mod sweep;
 pub mod tensorboard;
 pub mod train;
 

@@ -174,16 +174,37 @@ pub fn group_curves(runs: &[Run], by: GroupBy) -> Result<Vec<Curve>, LearnerErro
         .collect())
 }
 
-/// Draws the curves into an SVG file.
-pub fn write_svg(curves: &[Curve], out: &Path, title: &str) -> Result<(), LearnerError> {
+/// What a chart's x axis shows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum XAxis {
+    /// Environment steps (learning curves), labelled in millions.
+    EnvSteps,
+    /// The values of a named parameter (sweeps).
+    Value(&'static str),
+}
+
+/// Draws the curves into an SVG file: success rate (0–1) against `x`.
+pub fn write_svg(curves: &[Curve], out: &Path, title: &str, x: XAxis) -> Result<(), LearnerError> {
     let draw_err = |e: String| LearnerError::Write {
         path: out.to_path_buf(),
         source: std::io::Error::other(e),
     };
-    let max_x = curves
-        .iter()
-        .flat_map(|c| c.points.iter().map(|p| p.0))
-        .fold(1.0, f64::max);
+    let xs = || curves.iter().flat_map(|c| c.points.iter().map(|p| p.0));
+    let (min_x, max_x) = match x {
+        XAxis::EnvSteps => (0.0, xs().fold(1.0, f64::max) * 1.02),
+        XAxis::Value(_) => {
+            let (lo, hi) = (
+                xs().fold(f64::INFINITY, f64::min),
+                xs().fold(f64::NEG_INFINITY, f64::max),
+            );
+            let pad = ((hi - lo) * 0.05).max(1e-3);
+            if lo.is_finite() {
+                (lo - pad, hi + pad)
+            } else {
+                (0.0, 1.0)
+            }
+        }
+    };
     let root = SVGBackend::new(out, (900, 540)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| draw_err(e.to_string()))?;
     let mut chart = ChartBuilder::on(&root)
@@ -191,14 +212,20 @@ pub fn write_svg(curves: &[Curve], out: &Path, title: &str) -> Result<(), Learne
         .margin(16)
         .x_label_area_size(44)
         .y_label_area_size(56)
-        .build_cartesian_2d(0.0..max_x * 1.02, 0.0..1.0)
+        .build_cartesian_2d(min_x..max_x, 0.0..1.0)
         .map_err(|e| draw_err(e.to_string()))?;
     chart
         .configure_mesh()
-        .x_desc("environment steps")
+        .x_desc(match x {
+            XAxis::EnvSteps => "environment steps",
+            XAxis::Value(name) => name,
+        })
         .y_desc("evaluation success rate")
         .x_labels(8)
-        .x_label_formatter(&|x| format!("{:.2}M", x / 1e6))
+        .x_label_formatter(&|v| match x {
+            XAxis::EnvSteps => format!("{:.2}M", v / 1e6),
+            XAxis::Value(_) => format!("{v:.2}"),
+        })
         .draw()
         .map_err(|e| draw_err(e.to_string()))?;
     for (i, c) in curves.iter().enumerate() {
@@ -260,7 +287,7 @@ pub fn plot(
         None => run_curves(&runs),
         Some(by) => group_curves(&runs, by)?,
     };
-    write_svg(&curves, out, title)
+    write_svg(&curves, out, title, XAxis::EnvSteps)
 }
 
 #[cfg(test)]
@@ -371,7 +398,7 @@ mod tests {
             .to_string();
         assert!(e.contains("bare") && e.contains("config.toml"), "{e}");
         let out = dir.join("groups.svg");
-        write_svg(&by_preset, &out, "groups").unwrap();
+        write_svg(&by_preset, &out, "groups", XAxis::EnvSteps).unwrap();
         assert!(std::fs::read_to_string(&out).unwrap().contains("<polygon"));
         let _ = std::fs::remove_dir_all(&dir);
     }

@@ -661,3 +661,67 @@ fn eval_houses_are_held_out_of_training_and_named_in_the_config() {
     assert!(!trained.iter().any(|h| h == "maple-01" || h == "birch-02"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `sweep`: the checkpoint and the three rule baselines at every value,
+/// as JSON, CSV and SVG; a value out of the field's range exits 2 naming
+/// the field, before anything is written.
+#[test]
+fn sweep_evaluates_every_method_at_every_value() {
+    let run = train_on("cpu", "sweep");
+    let out = run.join("sweep");
+    let o = learner(&[
+        "sweep",
+        "--checkpoint",
+        run.join("last").to_str().unwrap(),
+        "--param",
+        "p_hear_same_room",
+        "--values",
+        "0.6,1.0",
+        "--episodes",
+        "10",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let sweep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("sweep.json")).unwrap()).unwrap();
+    assert_eq!(sweep["param"], "p_hear_same_room");
+    let points = sweep["points"].as_array().unwrap();
+    assert_eq!(points.len(), 2);
+    for p in points {
+        let policies: Vec<&str> = p["reports"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r["policy"].as_str().unwrap())
+            .collect();
+        assert_eq!(policies, ["joint", "random", "rd-el", "rd-sr"]);
+    }
+    let csv = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 2 * 4, "{csv}");
+    assert!(
+        std::fs::read_to_string(out.join("sweep.svg"))
+            .unwrap()
+            .contains("<svg")
+    );
+    let bad = run.join("sweep-bad");
+    let o = learner(&[
+        "sweep",
+        "--checkpoint",
+        run.join("last").to_str().unwrap(),
+        "--param",
+        "p_user_wander",
+        "--values",
+        "0.1,1.5",
+        "--out",
+        bad.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("p_user_wander") && stderr(&o).contains("1.5"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!bad.exists());
+    let _ = std::fs::remove_dir_all(&run);
+}

@@ -1,0 +1,256 @@
+//! `learner sweep`: a checkpoint's learned policy and the rule baselines
+//! evaluated while one probability of the simulator (`[env]`) varies — the
+//! same evaluation episodes at every value — written as a table (JSON, CSV)
+//! and an SVG plot of success rate against the value, ± SE.
+
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Arc;
+
+use dialnav_common::env::config::EnvConfig;
+use dialnav_common::env::eval::evaluate_rule;
+use dialnav_common::env::sim::Sim;
+use dialnav_common::env::stats::EvalReport;
+use serde::Serialize;
+
+use crate::LearnerError;
+use crate::cli::PolicyKind;
+use crate::learned::{evaluate_model, load_policy};
+use crate::plot::{Curve, XAxis, write_svg};
+
+/// A probability of `[env]` that a sweep can vary (ENV_SPEC §4's names).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SweepParam {
+    /// The user hears the robot in the same room.
+    #[value(name = "p_hear_same_room")]
+    PHearSameRoom,
+    /// The user hears the robot from another room.
+    #[value(name = "p_hear_other_room")]
+    PHearOtherRoom,
+    /// The user's feedback is flipped.
+    #[value(name = "p_feedback_flip")]
+    PFeedbackFlip,
+    /// A goto reaches the next room.
+    #[value(name = "p_nav_success")]
+    PNavSuccess,
+    /// A following user goes elsewhere.
+    #[value(name = "p_user_follow_noise")]
+    PUserFollowNoise,
+    /// The user follows without guidance.
+    #[value(name = "p_user_follow_unguided")]
+    PUserFollowUnguided,
+    /// The user wanders off.
+    #[value(name = "p_user_wander")]
+    PUserWander,
+    /// The user starts with the robot.
+    #[value(name = "p_user_start_with_robot")]
+    PUserStartWithRobot,
+}
+
+impl SweepParam {
+    /// The `[env]` field's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            SweepParam::PHearSameRoom => "p_hear_same_room",
+            SweepParam::PHearOtherRoom => "p_hear_other_room",
+            SweepParam::PFeedbackFlip => "p_feedback_flip",
+            SweepParam::PNavSuccess => "p_nav_success",
+            SweepParam::PUserFollowNoise => "p_user_follow_noise",
+            SweepParam::PUserFollowUnguided => "p_user_follow_unguided",
+            SweepParam::PUserWander => "p_user_wander",
+            SweepParam::PUserStartWithRobot => "p_user_start_with_robot",
+        }
+    }
+
+    /// `env` with this field set to `value`.
+    pub fn set(self, env: &EnvConfig, value: f64) -> EnvConfig {
+        let mut env = env.clone();
+        let field = match self {
+            SweepParam::PHearSameRoom => &mut env.p_hear_same_room,
+            SweepParam::PHearOtherRoom => &mut env.p_hear_other_room,
+            SweepParam::PFeedbackFlip => &mut env.p_feedback_flip,
+            SweepParam::PNavSuccess => &mut env.p_nav_success,
+            SweepParam::PUserFollowNoise => &mut env.p_user_follow_noise,
+            SweepParam::PUserFollowUnguided => &mut env.p_user_follow_unguided,
+            SweepParam::PUserWander => &mut env.p_user_wander,
+            SweepParam::PUserStartWithRobot => &mut env.p_user_start_with_robot,
+        };
+        *field = value;
+        env
+    }
+}
+
+/// One value of the sweep and every method's evaluation at it.
+#[derive(Debug, Clone, Serialize)]
+pub struct SweepPoint {
+    /// The value of the parameter.
+    pub value: f64,
+    /// The learned policy's, then the rule baselines'.
+    pub reports: Vec<EvalReport>,
+}
+
+/// The whole sweep (`sweep.json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct Sweep {
+    /// The parameter varied.
+    pub param: SweepParam,
+    /// The checkpoint evaluated.
+    pub checkpoint: String,
+    /// Episodes per method and value.
+    pub episodes: usize,
+    /// The evaluation set.
+    pub eval_set: u64,
+    /// Value by value.
+    pub points: Vec<SweepPoint>,
+}
+
+/// Evaluates the checkpoint in `dir` and the rule baselines at each of
+/// `values` of `param` (the checkpoint's own `[env]` otherwise, its
+/// evaluation houses), `episodes` arg-max episodes of evaluation set
+/// `eval_set` each. A value out of the field's range is refused (exit 2)
+/// before anything runs.
+pub fn sweep(
+    dir: &Path,
+    param: SweepParam,
+    values: &[f64],
+    episodes: usize,
+    eval_set: u64,
+) -> Result<Sweep, LearnerError> {
+    let (config, sim, _) = load_policy(dir)?;
+    let method = config.train.method;
+    let envs = values
+        .iter()
+        .map(|&v| {
+            let env = param.set(sim.config(), v);
+            Sim::new(sim.domain_arc(), env, "--values").map_err(|e| LearnerError::Option {
+                option: "--values",
+                message: format!("{} = {v}: {e}", param.name()),
+            })
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut points = Vec::new();
+    for (&value, sim) in values.iter().zip(envs) {
+        tracing::info!(param = param.name(), value, "evaluating");
+        let sim = Arc::new(sim);
+        let (_, _, model) = load_policy(dir)?;
+        let mut reports = vec![evaluate_model(
+            &sim,
+            method,
+            model,
+            episodes,
+            eval_set,
+            method.name(),
+        )];
+        for p in crate::commands::RULE_POLICIES {
+            reports.push(evaluate_rule(&sim, p, episodes, eval_set));
+        }
+        points.push(SweepPoint { value, reports });
+    }
+    Ok(Sweep {
+        param,
+        checkpoint: dir.display().to_string(),
+        episodes,
+        eval_set,
+        points,
+    })
+}
+
+impl Sweep {
+    /// One CSV row per value and method.
+    pub fn csv(&self) -> String {
+        let mut out = format!(
+            "{},policy,episodes,success_rate,success_se,episode_length,length_se,proximity_rate,proximity_se\n",
+            self.param.name()
+        );
+        for p in &self.points {
+            for r in &p.reports {
+                let _ = writeln!(
+                    out,
+                    "{},{},{},{},{},{},{},{},{}",
+                    p.value,
+                    r.policy,
+                    r.episodes,
+                    r.success_rate,
+                    r.success_se,
+                    r.episode_length,
+                    r.length_se,
+                    r.proximity_rate,
+                    r.proximity_se
+                );
+            }
+        }
+        out
+    }
+
+    /// Success rate against the value, one line per method (± SE band).
+    pub fn curves(&self) -> Vec<Curve> {
+        let Some(first) = self.points.first() else {
+            return Vec::new();
+        };
+        (0..first.reports.len())
+            .map(|i| {
+                let policy = &first.reports[i].policy;
+                let label = policy_label(policy);
+                Curve {
+                    label,
+                    points: self
+                        .points
+                        .iter()
+                        .map(|p| (p.value, p.reports[i].success_rate, p.reports[i].success_se))
+                        .collect(),
+                }
+            })
+            .collect()
+    }
+
+    /// Writes `sweep.json`, `sweep.csv` and `sweep.svg` into `out`.
+    pub fn write(&self, out: &Path) -> Result<(), LearnerError> {
+        std::fs::create_dir_all(out).map_err(crate::run_dir::write_err(out))?;
+        let json = serde_json::to_string_pretty(self).expect("sweeps serialize");
+        for (name, text) in [("sweep.json", json + "\n"), ("sweep.csv", self.csv())] {
+            let path = out.join(name);
+            std::fs::write(&path, text).map_err(crate::run_dir::write_err(&path))?;
+        }
+        write_svg(
+            &self.curves(),
+            &out.join("sweep.svg"),
+            &format!(
+                "Success rate as {} varies ({} episodes per point)",
+                self.param.name(),
+                self.episodes
+            ),
+            XAxis::Value(self.param.name()),
+        )
+    }
+}
+
+/// A report's policy as the paper names it.
+fn policy_label(policy: &str) -> String {
+    use clap::ValueEnum;
+    crate::cli::PolicyName::from_str(policy, false)
+        .map(|p| PolicyKind::paper_name(p.kind()).to_owned())
+        .unwrap_or_else(|_| policy.to_owned())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_param_sets_its_own_field() {
+        use clap::ValueEnum;
+        for &p in SweepParam::value_variants() {
+            let env = p.set(&EnvConfig::default(), 0.123);
+            let text = toml::to_string(&env).unwrap();
+            let line = format!("{} = 0.123", p.name());
+            assert!(text.contains(&line), "{p:?}: {text}");
+            assert_eq!(
+                text.matches("0.123").count(),
+                1,
+                "{p:?} set another field too"
+            );
+            assert_eq!(SweepParam::from_str(p.name(), false), Ok(p));
+        }
+    }
+}
