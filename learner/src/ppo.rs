@@ -59,9 +59,9 @@ pub struct PpoConfig {
     /// exact; `bucketed` measured fastest).
     pub sequence: SequenceMethod,
     /// Compute the update's forward and backward passes in bfloat16 (the
-    /// weights, Adam and the losses stay f32). Faster on an idle 2-core
-    /// machine (`--bench update`; the 2.5× slower once reported was measured
-    /// beside two training runs); off until it is shown to learn as well.
+    /// weights, Adam and the losses stay f32). Its speed depends on the CPU
+    /// (README, "Performance": faster than f32 where the CPU has bf16
+    /// instructions, far slower on one without); off.
     pub bf16: bool,
     /// The advantages and value targets of an update: `gae` (GAE over the
     /// behaviour critic's values, as sb3) or `vtrace` (IMPALA's V-trace over
