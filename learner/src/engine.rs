@@ -486,7 +486,7 @@ pub fn run_engine<T: Transport>(
 /// evaluation stays on the CPU (`ModelAgent` steps one environment at a
 /// time, where a GPU's launch latency would dominate), built from the
 /// model's CPU `FlatWeights`.
-fn copy_model(model: &ActorCritic) -> ActorCritic {
+pub(crate) fn copy_model(model: &ActorCritic) -> ActorCritic {
     let mut copy = ActorCritic::new(
         model.config(),
         model.input_dim(),

@@ -49,24 +49,30 @@ pub fn across_seeds(policy: &str, runs: &[&EvalReport]) -> EvalReport {
     }
 }
 
+/// The CSV header of a report's columns.
+pub const CSV_HEADER: &str =
+    "policy,episodes,success_rate,success_se,episode_length,length_se,proximity_rate,proximity_se";
+
+/// One report as a CSV line's cells (the columns of [`CSV_HEADER`]).
+pub fn csv_cells(r: &EvalReport) -> String {
+    format!(
+        "{},{},{},{},{},{},{},{}",
+        r.policy,
+        r.episodes,
+        r.success_rate,
+        r.success_se,
+        r.episode_length,
+        r.length_se,
+        r.proximity_rate,
+        r.proximity_se
+    )
+}
+
 /// The CSV header and one line per report.
 pub fn csv(reports: &[EvalReport]) -> String {
-    let mut out = String::from(
-        "policy,episodes,success_rate,success_se,episode_length,length_se,proximity_rate,proximity_se\n",
-    );
+    let mut out = format!("{CSV_HEADER}\n");
     for r in reports {
-        let _ = writeln!(
-            out,
-            "{},{},{},{},{},{},{},{}",
-            r.policy,
-            r.episodes,
-            r.success_rate,
-            r.success_se,
-            r.episode_length,
-            r.length_se,
-            r.proximity_rate,
-            r.proximity_se
-        );
+        let _ = writeln!(out, "{}", csv_cells(r));
     }
     out
 }

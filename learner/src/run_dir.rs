@@ -222,7 +222,7 @@ impl Log {
         Ok(log)
     }
 
-    /// Appends one row to both files.
+    /// Appends one row to both files and the table's TensorBoard events.
     pub fn write(&mut self, row: &impl Serialize) -> Result<(), LearnerError> {
         let value = serde_json::to_value(row).expect("rows serialize");
         self.write_row(&value)

@@ -117,7 +117,7 @@ pub fn sweep(
     episodes: usize,
     eval_set: u64,
 ) -> Result<Sweep, LearnerError> {
-    let (config, sim, _) = load_policy(dir)?;
+    let (config, sim, model) = load_policy(dir)?;
     let method = config.train.method;
     let envs = values
         .iter()
@@ -133,11 +133,10 @@ pub fn sweep(
     for (&value, sim) in values.iter().zip(envs) {
         tracing::info!(param = param.name(), value, "evaluating");
         let sim = Arc::new(sim);
-        let (_, _, model) = load_policy(dir)?;
         let mut reports = vec![evaluate_model(
             &sim,
             method,
-            model,
+            crate::engine::copy_model(&model),
             episodes,
             eval_set,
             method.name(),
@@ -157,27 +156,13 @@ pub fn sweep(
 }
 
 impl Sweep {
-    /// One CSV row per value and method.
+    /// One CSV row per value and method: the value, then a report's
+    /// columns ([`crate::report::CSV_HEADER`]).
     pub fn csv(&self) -> String {
-        let mut out = format!(
-            "{},policy,episodes,success_rate,success_se,episode_length,length_se,proximity_rate,proximity_se\n",
-            self.param.name()
-        );
+        let mut out = format!("{},{}\n", self.param.name(), crate::report::CSV_HEADER);
         for p in &self.points {
             for r in &p.reports {
-                let _ = writeln!(
-                    out,
-                    "{},{},{},{},{},{},{},{},{}",
-                    p.value,
-                    r.policy,
-                    r.episodes,
-                    r.success_rate,
-                    r.success_se,
-                    r.episode_length,
-                    r.length_se,
-                    r.proximity_rate,
-                    r.proximity_se
-                );
+                let _ = writeln!(out, "{},{}", p.value, crate::report::csv_cells(r));
             }
         }
         out

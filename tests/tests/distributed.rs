@@ -531,15 +531,14 @@ fn a_killed_learner_resumes_and_its_actors_reconnect_by_themselves() {
     let _ = a.wait(Duration::ZERO);
 }
 
-#[test]
-fn async_mode_trains_on_lagging_chunks_within_the_bound() {
-    let _one = serialized();
-    let dir = temp_dir("async");
-    let mut learner = serve(
-        &dir,
+/// `learner serve --mode async --max-policy-lag 1` for `total_steps` in
+/// `dir`, and two actors of 8 environments (logs named after `name`).
+fn async_run(dir: &Path, name: &str, total_steps: &str) -> (Learner, [Proc; 2]) {
+    let learner = serve(
+        dir,
         &[
             "--total-steps",
-            "100000000",
+            total_steps,
             "--mode",
             "async",
             "--max-policy-lag",
@@ -547,11 +546,24 @@ fn async_mode_trains_on_lagging_chunks_within_the_bound() {
             "--min-actors",
             "2",
         ],
-        &temp_dir("async-serve.log"),
+        &temp_dir(&format!("{name}-serve.log")),
     );
+    let actors = ["a", "b"].map(|a| {
+        actor(
+            &learner.grpc,
+            &["--envs", "8"],
+            &temp_dir(&format!("{name}-{a}.log")),
+        )
+    });
+    (learner, actors)
+}
+
+#[test]
+fn async_mode_trains_on_lagging_chunks_within_the_bound() {
+    let _one = serialized();
+    let dir = temp_dir("async");
+    let (mut learner, _actors) = async_run(&dir, "async", "100000000");
     let m = learner.metrics.clone();
-    let _a = actor(&learner.grpc, &["--envs", "8"], &temp_dir("async-a.log"));
-    let _b = actor(&learner.grpc, &["--envs", "8"], &temp_dir("async-b.log"));
     let s = wait_for(Duration::from_secs(90), "async updates", || {
         let s = scrape(&m)?;
         (s["dialnav_learner_updates_total"] >= 6.0).then_some(s)
@@ -584,33 +596,10 @@ fn async_mode_trains_on_lagging_chunks_within_the_bound() {
 fn async_actors_exit_zero_when_the_run_completes() {
     let _one = serialized();
     let dir = temp_dir("async-done");
-    let mut learner = serve(
-        &dir,
-        &[
-            "--total-steps",
-            "4096",
-            "--mode",
-            "async",
-            "--max-policy-lag",
-            "1",
-            "--min-actors",
-            "2",
-        ],
-        &temp_dir("async-done-serve.log"),
-    );
-    let mut a = actor(
-        &learner.grpc,
-        &["--envs", "8"],
-        &temp_dir("async-done-a.log"),
-    );
-    let mut b = actor(
-        &learner.grpc,
-        &["--envs", "8"],
-        &temp_dir("async-done-b.log"),
-    );
+    let (mut learner, mut actors) = async_run(&dir, "async-done", "4096");
     let summary = learner.proc.line("{", Duration::from_secs(120));
     assert!(summary.contains("\"env_steps\":4096"), "{summary}");
-    for (name, proc) in [("a", &mut a), ("b", &mut b)] {
+    for (name, proc) in ["a", "b"].into_iter().zip(&mut actors) {
         let status = proc.wait(Duration::from_secs(20));
         assert!(
             status.is_some_and(|s| s.success()),

@@ -344,20 +344,8 @@ mod tests {
     #[test]
     fn counts_past_the_limits_are_refused_naming_the_field() {
         let cases = [
-            (
-                GenerateSpec {
-                    rooms: 1,
-                    ..spec(1, Topology::Line, 0)
-                },
-                "rooms",
-            ),
-            (
-                GenerateSpec {
-                    rooms: 33,
-                    ..spec(33, Topology::Line, 0)
-                },
-                "rooms",
-            ),
+            (spec(1, Topology::Line, 0), "rooms"),
+            (spec(33, Topology::Line, 0), "rooms"),
             (
                 GenerateSpec {
                     slots: 0,
