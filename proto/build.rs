@@ -1,4 +1,5 @@
-//! Compiles `dialnav/v1/dialnav.proto` with protox (pure Rust: no system
+//! Compiles `dialnav/v1/dialnav.proto` (the learner's service) and
+//! `dialnav/v1/policy.proto` (the policy server's) with protox (pure Rust: no system
 //! `protoc`) and generates the prost messages and tonic stubs; like
 //! `build/rpath.rs`, records libtorch's directory as the rpath of this
 //! crate's tests (they link dialnav-common, which links libtorch); and
@@ -7,14 +8,16 @@
 //! it, having no `.git` — else `git rev-parse HEAD`, else `unknown`).
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let proto = "dialnav/v1/dialnav.proto";
-    println!("cargo:rerun-if-changed={proto}");
+    let protos = ["dialnav/v1/dialnav.proto", "dialnav/v1/policy.proto"];
+    for proto in protos {
+        println!("cargo:rerun-if-changed={proto}");
+    }
     println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     if let Some(lib) = std::env::var_os("DEP_TCH_LIBTORCH_LIB") {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.to_string_lossy());
     }
     println!("cargo:rustc-env=DIALNAV_GIT_REVISION={}", git_revision());
-    let fds = protox::compile([proto], ["."])?;
+    let fds = protox::compile(protos, ["."])?;
     tonic_prost_build::configure()
         .bytes(".dialnav.v1.WeightsChunk.data")
         .compile_fds(fds)?;

@@ -35,6 +35,10 @@ pub enum Command {
     /// Train behind gRPC: remote `actor --connect` processes run the
     /// simulator and stream trajectories; weights are broadcast back.
     Serve(Box<ServeArgs>),
+    /// Serve a trained policy to robots over gRPC (`dialnav.v1.Policy`): one
+    /// session per conversation, the tracker and the input encoding on the
+    /// server, concurrent sessions batched.
+    ServePolicy(ServePolicyArgs),
     /// Plot learning curves (evaluation success against env steps) of run
     /// directories as SVG.
     Plot(PlotArgs),
@@ -188,8 +192,19 @@ pub struct EvalArgs {
     /// The checkpoint directory of a learned policy (`RUN_DIR/best`,
     /// `RUN_DIR/last`); its own domain and env config are used unless
     /// --domain or --env-config is given.
-    #[arg(long, value_name = "PATH")]
+    #[arg(long, value_name = "PATH", conflicts_with = "policy_server")]
     pub checkpoint: Option<PathBuf>,
+    /// Play the learned policy through a `learner serve-policy` server
+    /// (`http://HOST:PORT`), one session per episode, on the episodes of
+    /// --domain / --env-config (default: the paper's).
+    #[arg(long, value_name = "URL")]
+    pub policy_server: Option<String>,
+    /// The bearer token file the policy server asks for.
+    #[arg(long, value_name = "FILE", requires = "policy_server")]
+    pub token_file: Option<PathBuf>,
+    /// Also write every episode's statistics, one JSON object per line.
+    #[arg(long, value_name = "FILE")]
+    pub episodes_out: Option<PathBuf>,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub env: EnvArgs,
@@ -327,19 +342,9 @@ pub struct ServeArgs {
     /// Actors to wait for before the first update.
     #[arg(long, default_value_t = 1)]
     pub min_actors: usize,
-    /// File holding the shared bearer token every call must carry.
-    #[arg(long, value_name = "FILE")]
-    pub token_file: Option<PathBuf>,
-    /// Serve gRPC over TLS with this certificate (PEM; with --tls-key).
-    #[arg(long, value_name = "FILE", requires = "tls_key")]
-    pub tls_cert: Option<PathBuf>,
-    /// The TLS certificate's private key (PEM; with --tls-cert).
-    #[arg(long, value_name = "FILE", requires = "tls_cert")]
-    pub tls_key: Option<PathBuf>,
-    /// Mutual TLS: clients must present a certificate signed by this CA
-    /// (PEM; needs --tls-cert).
-    #[arg(long, value_name = "FILE", requires = "tls_cert")]
-    pub tls_client_ca: Option<PathBuf>,
+    #[command(flatten)]
+    #[allow(missing_docs)]
+    pub access: AccessArgs,
     /// sync: updates use only the current version's chunks; async: chunks
     /// up to --max-policy-lag versions old.
     #[arg(long, value_enum, default_value_t = ModeName::Sync)]
@@ -391,6 +396,52 @@ pub struct ServeArgs {
     /// for actors never counts.
     #[arg(long, default_value_t = 300.0, value_name = "SECONDS")]
     pub stall_timeout: f64,
+}
+
+/// Who may call a gRPC server (`serve`, `serve-policy`): a shared token,
+/// TLS, mutual TLS.
+#[derive(Debug, Clone, Args)]
+pub struct AccessArgs {
+    /// File holding the shared bearer token every call must carry.
+    #[arg(long, value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
+    /// Serve gRPC over TLS with this certificate (PEM; with --tls-key).
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The TLS certificate's private key (PEM; with --tls-cert).
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Mutual TLS: clients must present a certificate signed by this CA
+    /// (PEM; needs --tls-cert).
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
+}
+
+/// `learner serve-policy`.
+#[derive(Debug, Clone, Args)]
+pub struct ServePolicyArgs {
+    /// The checkpoint directory of the policy (`RUN_DIR/best`,
+    /// `RUN_DIR/last`); its own domain and `[env]` (`max_steps`).
+    #[arg(long, value_name = "DIR")]
+    pub checkpoint: PathBuf,
+    /// gRPC address to listen on.
+    #[arg(long, default_value = "127.0.0.1:50052", value_name = "ADDR")]
+    pub listen: String,
+    /// Address for Prometheus `/metrics` (none by default).
+    #[arg(long, value_name = "ADDR")]
+    pub metrics_listen: Option<String>,
+    #[command(flatten)]
+    #[allow(missing_docs)]
+    pub access: AccessArgs,
+    /// Sessions open at most; `OpenSession` past it is RESOURCE_EXHAUSTED.
+    #[arg(long, default_value_t = 1024, value_name = "N")]
+    pub max_sessions: usize,
+    /// Seconds a session may stay idle before it expires.
+    #[arg(long, default_value_t = 600.0, value_name = "SECONDS")]
+    pub session_ttl: f64,
+    /// Turns of concurrent sessions decided in one forward pass at most.
+    #[arg(long, default_value_t = 64, value_name = "N")]
+    pub max_batch: usize,
 }
 
 /// `learner sweep`.

@@ -11,7 +11,9 @@ use dialnav_common::agent::rollout::StalenessPolicy;
 use dialnav_common::env::act::{Action, feedback_act};
 use dialnav_common::env::config::EnvConfig;
 use dialnav_common::env::domain::{Domain, DomainError, PAPER_DOMAIN_TOML};
-use dialnav_common::env::eval::{Agent, RulePolicy, StepRecord, evaluate_rule, run_episode};
+use dialnav_common::env::eval::{
+    Agent, RulePolicy, StepRecord, evaluate, evaluate_rule, run_episode,
+};
 use dialnav_common::env::generate::{GenerateError, GenerateSpec};
 use dialnav_common::env::ids::{EntityId, HouseId};
 use dialnav_common::env::seeds::eval_episode_seed;
@@ -21,14 +23,16 @@ use dialnav_proto::auth::BearerToken;
 
 use crate::LearnerError;
 use crate::cli::{
-    BaselinesArgs, Command, EnvArgs, EvalArgs, GenerateArgs, HousesCommand, ModeName, PolicyKind,
-    Resume, RunArgs, ServeArgs, TranscriptArgs,
+    AccessArgs, BaselinesArgs, Command, EnvArgs, EvalArgs, GenerateArgs, HousesCommand, ModeName,
+    PolicyKind, Resume, RunArgs, ServeArgs, ServePolicyArgs, TranscriptArgs,
 };
 use crate::config::{Method, RunConfig};
 use crate::device::{DeviceChoice, cuda_device_count, cuda_library_loaded, device_name};
 use crate::engine::RunOptions;
-use crate::learned::{evaluate_model, load_policy};
+use crate::learned::{evaluate_model, load_policy, model_episodes};
 use crate::local::run_local;
+use crate::policy_server::client::RemoteAgent;
+use crate::policy_server::{PolicyListeners, PolicyServerOptions, ServedPolicy};
 use crate::ppo::Chunks;
 use crate::report;
 use crate::run_dir::{self, RunDirContents, Summary};
@@ -42,6 +46,7 @@ pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
         Command::Transcript(args) => transcript(&args, out),
         Command::Local(args) => local(&args, out).map(|_| ()),
         Command::Serve(args) => serve(&args, out).map(|_| ()),
+        Command::ServePolicy(args) => serve_policy(&args, out),
         Command::Plot(args) => {
             crate::plot::plot(&args.runs, &args.out, &args.title, args.group_by)?;
             writeln!(out, "wrote {}", args.out.display())?;
@@ -207,8 +212,14 @@ fn learned(
 pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
     check_episodes(args.episodes)?;
     let kind = args.policy.kind();
-    let r = match kind {
+    let (name, episodes) = match kind {
         PolicyKind::Rule(policy) => {
+            if args.policy_server.is_some() {
+                return Err(LearnerError::Option {
+                    option: "--policy-server",
+                    message: format!("policy {} is rule-based: it runs here", policy.name()),
+                });
+            }
             let sim = load_sim(&args.env)?;
             tracing::info!(
                 policy = policy.name(),
@@ -216,13 +227,51 @@ pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
                 seed = args.seed,
                 "evaluating"
             );
-            evaluate_rule(&sim, policy, args.episodes, args.seed)
+            let mut agent = policy.agent(&sim);
+            (
+                policy.name(),
+                evaluate(&sim, &mut agent, args.episodes, args.seed),
+            )
         }
-        PolicyKind::Learned(method) => {
-            let (sim, model) = learned(method, args.checkpoint.as_deref(), &args.env)?;
-            evaluate_model(&sim, method, model, args.episodes, args.seed, method.name())
-        }
+        PolicyKind::Learned(method) => match &args.policy_server {
+            Some(url) => {
+                let sim = load_sim(&args.env)?;
+                let token =
+                    match &args.token_file {
+                        Some(path) => Some(BearerToken::from_file(path).map_err(|e| {
+                            LearnerError::Option {
+                                option: "--token-file",
+                                message: e.to_string(),
+                            }
+                        })?),
+                        None => None,
+                    };
+                let mut agent = RemoteAgent::connect(url, token, method.name(), &sim)?;
+                let episodes = evaluate(&sim, &mut agent, args.episodes, args.seed);
+                agent.finish()?;
+                (method.name(), episodes)
+            }
+            None => {
+                let (sim, model) = learned(method, args.checkpoint.as_deref(), &args.env)?;
+                (
+                    method.name(),
+                    model_episodes(&sim, method, model, args.episodes, args.seed),
+                )
+            }
+        },
     };
+    if let Some(path) = &args.episodes_out {
+        let mut text = String::new();
+        for e in &episodes {
+            text.push_str(&serde_json::to_string(e).expect("episode stats serialize"));
+            text.push('\n');
+        }
+        std::fs::write(path, text).map_err(|source| LearnerError::Write {
+            path: path.clone(),
+            source,
+        })?;
+    }
+    let r = EvalReport::from_episodes(name, &episodes);
     if args.json {
         writeln!(
             out,
@@ -293,21 +342,7 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
             "needs --mode async (in sync mode each env slot delivers one chunk per policy version, and the benchmark never publishes another)".into(),
         ));
     }
-    let tls = match (&args.tls_cert, &args.tls_key) {
-        (Some(cert), Some(key)) => Some(dialnav_proto::tls::server_tls(
-            cert,
-            key,
-            args.tls_client_ca.as_deref(),
-            handshake_timeout,
-        )?),
-        _ => None,
-    };
-    let token = match &args.token_file {
-        Some(path) => {
-            Some(BearerToken::from_file(path).map_err(|e| option("--token-file", e.to_string()))?)
-        }
-        None => None,
-    };
+    let (token, tls) = access(&args.access, handshake_timeout)?;
     let open_to_all = tls.is_none() && token.is_none();
     let options = ServeOptions {
         token,
@@ -337,20 +372,12 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
         .enable_all()
         .build()?;
     runtime.block_on(async {
-        let bind = |option: &'static str, addr: String| async move {
-            tokio::net::TcpListener::bind(&addr)
-                .await
-                .map_err(|e| LearnerError::Option {
-                    option,
-                    message: format!("cannot listen on {addr}: {e}"),
-                })
-        };
-        let grpc = bind("--listen", args.listen.clone()).await?;
+        let grpc = bind("--listen", &args.listen).await?;
         if open_to_all && grpc.local_addr().is_ok_and(|a| !a.ip().is_loopback()) {
             tracing::warn!(listen = %args.listen, "serving a non-loopback address with neither TLS (--tls-cert) nor a token (--token-file): anyone who reaches it can join and push");
         }
         let metrics = match &args.metrics_listen {
-            Some(addr) => Some(bind("--metrics-listen", addr.clone()).await?),
+            Some(addr) => Some(bind("--metrics-listen", addr).await?),
             None => None,
         };
         writeln!(out, "listening on {}", grpc.local_addr()?)?;
@@ -362,6 +389,109 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
             Listeners { grpc, metrics },
             config,
             opts,
+            options,
+            dialnav_proto::shutdown::shutdown_signal(),
+        )
+        .await
+    })
+}
+
+/// Who may call a gRPC server: the bearer token and the TLS configuration
+/// its flags name (`--token-file`, `--tls-cert`, `--tls-key`,
+/// `--tls-client-ca`).
+fn access(
+    args: &AccessArgs,
+    handshake_timeout: std::time::Duration,
+) -> Result<
+    (
+        Option<BearerToken>,
+        Option<tonic::transport::ServerTlsConfig>,
+    ),
+    LearnerError,
+> {
+    let tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(cert), Some(key)) => Some(dialnav_proto::tls::server_tls(
+            cert,
+            key,
+            args.tls_client_ca.as_deref(),
+            handshake_timeout,
+        )?),
+        _ => None,
+    };
+    let token = match &args.token_file {
+        Some(path) => Some(
+            BearerToken::from_file(path).map_err(|e| LearnerError::Option {
+                option: "--token-file",
+                message: e.to_string(),
+            })?,
+        ),
+        None => None,
+    };
+    Ok((token, tls))
+}
+
+/// Binds a listener for `option`'s address.
+async fn bind(option: &'static str, addr: &str) -> Result<tokio::net::TcpListener, LearnerError> {
+    tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| LearnerError::Option {
+            option,
+            message: format!("cannot listen on {addr}: {e}"),
+        })
+}
+
+/// `learner serve-policy`: loads the checkpoint, binds the listeners,
+/// prints their addresses, serves until SIGTERM or Ctrl-C.
+pub fn serve_policy(args: &ServePolicyArgs, out: &mut impl Write) -> Result<(), LearnerError> {
+    let option = |option: &'static str, message: &str| LearnerError::Option {
+        option,
+        message: message.into(),
+    };
+    if args.max_sessions == 0 {
+        return Err(option("--max-sessions", "must be at least 1"));
+    }
+    if !(1..=4096).contains(&args.max_batch) {
+        return Err(option("--max-batch", "must be between 1 and 4096"));
+    }
+    if !(args.session_ttl.is_finite() && args.session_ttl >= 0.01 && args.session_ttl <= 604_800.0)
+    {
+        return Err(option(
+            "--session-ttl",
+            "must be a number of seconds between 0.01 and 604800 (a week)",
+        ));
+    }
+    let (token, tls) = access(&args.access, std::time::Duration::from_secs(10))?;
+    let (config, sim, model) = load_policy(&args.checkpoint)?;
+    let options = PolicyServerOptions {
+        token,
+        tls,
+        max_sessions: args.max_sessions,
+        session_ttl: std::time::Duration::from_secs_f64(args.session_ttl),
+        max_batch: args.max_batch,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let grpc = bind("--listen", &args.listen).await?;
+        let metrics = match &args.metrics_listen {
+            Some(addr) => Some(bind("--metrics-listen", addr).await?),
+            None => None,
+        };
+        writeln!(out, "listening on {}", grpc.local_addr()?)?;
+        if let Some(m) = &metrics {
+            writeln!(out, "metrics on http://{}/metrics", m.local_addr()?)?;
+        }
+        out.flush()?;
+        tracing::info!(checkpoint = %args.checkpoint.display(), method = config.train.method.name(), "serving the policy");
+        crate::policy_server::serve_policy(
+            PolicyListeners { grpc, metrics },
+            ServedPolicy {
+                method: config.train.method,
+                sim,
+                model,
+            },
             options,
             dialnav_proto::shutdown::shutdown_signal(),
         )

@@ -11,7 +11,7 @@ use dialnav_common::agent::policy::ActorCritic;
 use dialnav_common::env::domain::Domain;
 use dialnav_common::env::eval::evaluate;
 use dialnav_common::env::input::RunShape;
-use dialnav_common::env::sim::Sim;
+use dialnav_common::env::sim::{EpisodeStats, Sim};
 use dialnav_common::env::stats::EvalReport;
 use tch::Device;
 
@@ -32,8 +32,22 @@ pub fn evaluate_model(
     eval_set: u64,
     name: &str,
 ) -> EvalReport {
+    EvalReport::from_episodes(
+        name,
+        &model_episodes(sim, method, model, episodes, eval_set),
+    )
+}
+
+/// The episodes [`evaluate_model`] summarizes, one by one.
+pub fn model_episodes(
+    sim: &Sim,
+    method: Method,
+    model: ActorCritic,
+    episodes: usize,
+    eval_set: u64,
+) -> Vec<EpisodeStats> {
     let mut agent = ModelAgent::new(model, sim, method.input_kind(), true);
-    EvalReport::from_episodes(name, &evaluate(sim, &mut agent, episodes, eval_set))
+    evaluate(sim, &mut agent, episodes, eval_set)
 }
 
 /// Loads a learned policy from a checkpoint directory (its own config and

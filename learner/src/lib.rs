@@ -13,6 +13,8 @@
 //! - [`tensorboard`]: the logs' rows as TensorBoard scalars in `RUN_DIR/tb/`;
 //! - [`local`]: local mode — the in-process transport and `run_local`;
 //! - [`serve`]: `learner serve`, the engine behind gRPC for remote actors;
+//! - [`policy_server`]: `learner serve-policy`, a checkpoint behind gRPC for
+//!   a robot (sessions, batching), and its client for `eval --policy-server`;
 //! - [`learned`]: loading a learned policy from a checkpoint, evaluating one;
 //! - [`metrics`]: the learner's Prometheus metrics;
 //! - [`checkpoint`]: atomic checkpoints that resume exactly;
@@ -40,6 +42,7 @@ pub mod local;
 pub mod metrics;
 pub mod optim;
 pub mod plot;
+pub mod policy_server;
 pub mod ppo;
 pub mod report;
 pub mod run_dir;
@@ -103,6 +106,14 @@ pub enum LearnerError {
     /// `serve`'s engine thread panicked.
     #[error("the engine thread panicked")]
     EnginePanicked,
+    /// A call to a policy server (`eval --policy-server`) failed.
+    #[error("policy server {url}: {message}")]
+    PolicyServer {
+        /// The server's URL.
+        url: String,
+        /// The call and what went wrong.
+        message: String,
+    },
     /// libtorch failed.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
@@ -131,6 +142,7 @@ impl LearnerError {
             | LearnerError::Worker(_)
             | LearnerError::EngineStuck { .. }
             | LearnerError::EnginePanicked
+            | LearnerError::PolicyServer { .. }
             | LearnerError::Write { .. }
             | LearnerError::Output(_)
             | LearnerError::Torch(_) => 1,

@@ -1,5 +1,6 @@
-//! dialnav's wire boundary: the `dialnav.v1` gRPC contract (compiled from
-//! `dialnav/v1/dialnav.proto` by protox and tonic-prost-build), every
+//! dialnav's wire boundary: the `dialnav.v1` gRPC contracts (compiled from
+//! `dialnav/v1/dialnav.proto`, the learner's, and `dialnav/v1/policy.proto`,
+//! the policy server's, by protox and tonic-prost-build), every
 //! conversion between wire and domain types, the shared-token check, the
 //! Prometheus `/metrics` and `/healthz` endpoint both binaries serve, their
 //! build information, TLS for both, and the stop signal both obey.
@@ -7,7 +8,7 @@
 //! Nothing outside this crate builds or reads a wire message field by
 //! field: learner and actor call [`join`] (the handshake), [`weights`] (the
 //! weights stream), [`trajectory`] (chunks and push replies) and
-//! [`convert`], which validate everything that arrives
+//! [`convert`] and [`policy`] (the policy server's requests and replies), which validate everything that arrives
 //! (`tests/tests/wire_fields.rs` checks their sources for it).
 
 pub mod auth;
@@ -15,6 +16,7 @@ pub mod build_info;
 pub mod convert;
 pub mod join;
 pub mod metrics_http;
+pub mod policy;
 pub mod shutdown;
 pub mod slots;
 pub mod tls;

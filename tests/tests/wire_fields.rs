@@ -8,7 +8,8 @@
 //! - (c) read or write a field that only wire messages have (`.want_more`,
 //!   not followed by `(`).
 //!
-//! The messages and their fields come from `proto/dialnav/v1/dialnav.proto`;
+//! The messages and their fields come from `proto/dialnav/v1/dialnav.proto`
+//! and `policy.proto`;
 //! a field name that a Rust struct of `common`, `learner` or `actor` also
 //! declares (`num_envs`, `seed`, …) cannot be told apart without types and is
 //! left out of (c). Comments, strings and char literals are blanked before
@@ -162,8 +163,11 @@ fn matching(s: &[char], open: usize) -> usize {
 
 /// The wire contract: message names and every field name of any message.
 fn wire_contract() -> (BTreeSet<String>, BTreeSet<String>) {
-    let path = root().join("proto/dialnav/v1/dialnav.proto");
-    let text = std::fs::read_to_string(&path).unwrap();
+    let text: String = ["dialnav.proto", "policy.proto"]
+        .iter()
+        .map(|f| std::fs::read_to_string(root().join("proto/dialnav/v1").join(f)).unwrap())
+        .collect::<Vec<_>>()
+        .join("\n");
     let s = blank(&text);
     let (mut messages, mut fields) = (BTreeSet::new(), BTreeSet::new());
     let mut i = 0;
@@ -190,6 +194,7 @@ fn wire_contract() -> (BTreeSet<String>, BTreeSet<String>) {
         }
     }
     assert!(messages.contains("JoinRequest") && fields.contains("want_more"));
+    assert!(messages.contains("ActRequest") && fields.contains("perception"));
     (messages, fields)
 }
 

@@ -3,7 +3,7 @@
 
 use crate::env::act::{Action, Feedback, UserMove};
 use crate::env::baselines::{RandomPolicy, RdPolicy, RdVariant};
-use crate::env::ids::RoomId;
+use crate::env::ids::{HouseId, RoomId};
 use crate::env::seeds::{eval_episode_seed, policy_seed};
 use crate::env::sim::{EnvState, EpisodeStats, Observation, Sim};
 use crate::env::stats::EvalReport;
@@ -11,9 +11,10 @@ use crate::env::tracker::Tracker;
 
 /// A policy that acts on what the robot sees, one episode at a time.
 pub trait Agent {
-    /// A new episode begins with `first` observed; `episode_seed` seeds any
-    /// randomness of the agent's own.
-    fn begin(&mut self, first: &Observation, episode_seed: u64);
+    /// A new episode begins in house `house` (the robot knows which house
+    /// it shows) with `first` observed; `episode_seed` seeds any randomness
+    /// of the agent's own.
+    fn begin(&mut self, first: &Observation, house: HouseId, episode_seed: u64);
     /// The next action.
     fn act(&mut self, obs: &Observation, tracker: &Tracker) -> Action;
 }
@@ -77,7 +78,7 @@ pub enum RuleAgent {
 }
 
 impl Agent for RuleAgent {
-    fn begin(&mut self, first: &Observation, episode_seed: u64) {
+    fn begin(&mut self, first: &Observation, _house: HouseId, episode_seed: u64) {
         match self {
             RuleAgent::Random(p) => p.reset(policy_seed(episode_seed)),
             RuleAgent::Rd(p) => p.reset(first.robot_room),
@@ -122,7 +123,7 @@ pub fn run_episode(
     let mut state = sim.new_state(seed);
     let mut tracker = Tracker::new(sim.domain().num_entities());
     let mut obs = sim.reset(&mut state, seed);
-    agent.begin(&obs, seed);
+    agent.begin(&obs, state.house(), seed);
     loop {
         let action = agent.act(&obs, &tracker);
         let user_before = state.user_room();
