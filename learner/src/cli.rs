@@ -49,6 +49,9 @@ pub enum Command {
     /// Evaluate a checkpoint and the rule baselines while one `[env]`
     /// probability varies; write a table (JSON, CSV) and an SVG plot.
     Sweep(SweepArgs),
+    /// Play the user yourself: the robot is a checkpoint's policy or a
+    /// baseline; you answer and move in the terminal.
+    Play(PlayArgs),
     /// Print the libtorch build this binary runs on, and check it loads.
     Info,
     /// Domains beyond the paper's three rooms.
@@ -442,6 +445,38 @@ pub struct ServePolicyArgs {
     /// Turns of concurrent sessions decided in one forward pass at most.
     #[arg(long, default_value_t = 64, value_name = "N")]
     pub max_batch: usize,
+}
+
+/// The robot's policy in `learner play`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PlayPolicy {
+    /// RD+P (episode length).
+    RdEl,
+    /// RD+P (success rate).
+    RdSr,
+}
+
+/// `learner play`.
+#[derive(Debug, Clone, Args)]
+#[group(id = "robot", required = true, args = ["checkpoint", "policy"])]
+pub struct PlayArgs {
+    /// The robot is this checkpoint's learned policy (its own domain and
+    /// `[env]`).
+    #[arg(long, value_name = "DIR", conflicts_with = "policy")]
+    pub checkpoint: Option<PathBuf>,
+    /// The robot is a rule baseline (on --domain / --env-config).
+    #[arg(long, value_enum)]
+    pub policy: Option<PlayPolicy>,
+    /// Which episode: your requirements, where you start (evaluation
+    /// episode S).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Tour this house instead of the episode's.
+    #[arg(long, value_name = "NAME")]
+    pub house: Option<String>,
+    #[command(flatten)]
+    #[allow(missing_docs)]
+    pub env: EnvArgs,
 }
 
 /// `learner sweep`.

@@ -24,7 +24,7 @@ use dialnav_proto::auth::BearerToken;
 use crate::LearnerError;
 use crate::cli::{
     AccessArgs, BaselinesArgs, Command, EnvArgs, EvalArgs, GenerateArgs, HousesCommand, ModeName,
-    PolicyKind, Resume, RunArgs, ServeArgs, ServePolicyArgs, TranscriptArgs,
+    PlayArgs, PlayPolicy, PolicyKind, Resume, RunArgs, ServeArgs, ServePolicyArgs, TranscriptArgs,
 };
 use crate::config::{Method, RunConfig};
 use crate::device::{DeviceChoice, cuda_device_count, cuda_library_loaded, device_name};
@@ -47,6 +47,7 @@ pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
         Command::Local(args) => local(&args, out).map(|_| ()),
         Command::Serve(args) => serve(&args, out).map(|_| ()),
         Command::ServePolicy(args) => serve_policy(&args, out),
+        Command::Play(args) => play(&args, &mut std::io::stdin().lock(), out),
         Command::Plot(args) => {
             crate::plot::plot(&args.runs, &args.out, &args.title, args.group_by)?;
             writeln!(out, "wrote {}", args.out.display())?;
@@ -461,6 +462,7 @@ pub fn serve_policy(args: &ServePolicyArgs, out: &mut impl Write) -> Result<(), 
         ));
     }
     let (token, tls) = access(&args.access, std::time::Duration::from_secs(10))?;
+    let open_to_all = tls.is_none() && token.is_none();
     let (config, sim, model) = load_policy(&args.checkpoint)?;
     let options = PolicyServerOptions {
         token,
@@ -475,6 +477,9 @@ pub fn serve_policy(args: &ServePolicyArgs, out: &mut impl Write) -> Result<(), 
         .build()?;
     runtime.block_on(async {
         let grpc = bind("--listen", &args.listen).await?;
+        if open_to_all && grpc.local_addr().is_ok_and(|a| !a.ip().is_loopback()) {
+            tracing::warn!(listen = %args.listen, "serving a non-loopback address with neither TLS (--tls-cert) nor a token (--token-file): anyone who reaches it can open sessions");
+        }
         let metrics = match &args.metrics_listen {
             Some(addr) => Some(bind("--metrics-listen", addr).await?),
             None => None,
@@ -497,6 +502,57 @@ pub fn serve_policy(args: &ServePolicyArgs, out: &mut impl Write) -> Result<(), 
         )
         .await
     })
+}
+
+/// `learner play`: the robot from a checkpoint or a baseline, the person at
+/// `input` / `out` as the user.
+pub fn play(
+    args: &PlayArgs,
+    input: &mut impl std::io::BufRead,
+    out: &mut impl Write,
+) -> Result<(), LearnerError> {
+    let (sim, mut agent, name): (Sim, Box<dyn Agent>, &str) = match (&args.checkpoint, args.policy)
+    {
+        (Some(dir), _) => {
+            let (config, sim, model) = load_policy(dir)?;
+            let method = config.train.method;
+            let agent = ModelAgent::new(model, &sim, method.input_kind(), true);
+            let name = match method {
+                Method::Joint => "the Joint Policy",
+                Method::DpP => "DP+P",
+            };
+            (sim, Box::new(agent), name)
+        }
+        (None, policy) => {
+            let sim = load_sim(&args.env)?;
+            let rule = match policy {
+                Some(PlayPolicy::RdSr) => RulePolicy::RdSr,
+                _ => RulePolicy::RdEl,
+            };
+            let agent = rule.agent(&sim);
+            (sim, Box::new(agent), rule.paper_name())
+        }
+    };
+    let house = match &args.house {
+        None => None,
+        Some(name) => Some(sim.domain().house_by_name(name).ok_or_else(|| {
+            let names: Vec<&str> = sim
+                .domain()
+                .houses
+                .iter()
+                .map(|h| h.name.as_str())
+                .collect();
+            LearnerError::Option {
+                option: "--house",
+                message: format!(
+                    "no house {name:?} in the domain (houses: {})",
+                    names.join(", ")
+                ),
+            }
+        })?),
+    };
+    crate::play::play(&sim, &mut *agent, name, args.seed, house, input, out)?;
+    Ok(())
 }
 
 /// The run a `local` or `serve` command line describes: a resumed run's own

@@ -22,6 +22,7 @@
 //! - [`optim`]: Adam with saveable moments, gradient clipping;
 //! - [`ppo`]: RecurrentPPO's config, GAE and losses;
 //! - [`train`]: the RecurrentPPO update on trajectory chunks;
+//! - [`play`]: `learner play`, a person as the user in the terminal;
 //! - [`plot`]: learning curves as SVG;
 //! - [`sweep`]: a checkpoint and the baselines as one `[env]` probability varies;
 //! - [`bar_charts`]: the paper's Fig. 3 (three bar charts) from baselines results;
@@ -41,6 +42,7 @@ pub mod learned;
 pub mod local;
 pub mod metrics;
 pub mod optim;
+pub mod play;
 pub mod plot;
 pub mod policy_server;
 pub mod ppo;

@@ -725,3 +725,67 @@ fn sweep_evaluates_every_method_at_every_value() {
     assert!(!bad.exists());
     let _ = std::fs::remove_dir_all(&run);
 }
+
+/// An evaluation episode that starts with the user beside the robot.
+fn episode_with_the_user_beside_the_robot() -> u64 {
+    let sim = dialnav_common::env::sim::Sim::paper();
+    (0..100)
+        .find(|&i| {
+            let s = sim.new_state(dialnav_common::env::seeds::eval_episode_seed(0, i));
+            s.user_room() == s.robot_room()
+        })
+        .unwrap()
+}
+
+fn play(args: &[&str], input: &str) -> Output {
+    use std::io::Write as _;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_learner"))
+        .arg("play")
+        .args(args)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(input.as_bytes())
+        .unwrap();
+    child.wait_with_output().unwrap()
+}
+
+/// `learner play` through stdin: a whole episode as a person who says yes
+/// and follows (a bad line gets a hint and the question again), `q` quits,
+/// the end of the input quits, a bad `--house` exits 2 naming it.
+#[test]
+fn play_plays_an_episode_through_stdin_and_q_quits() {
+    let seed = episode_with_the_user_beside_the_robot().to_string();
+    let input = format!("perhaps\n{}", "y\nf\n".repeat(200));
+    let o = play(&["--policy", "rd-el", "--seed", &seed], &input);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(text.contains("Your requirements"), "{text}");
+    assert!(text.contains("? type"), "no hint after a bad line: {text}");
+    assert!(
+        text.contains("The robot reported") || text.contains("did not report"),
+        "{text}"
+    );
+    assert!(text.contains("Return: "), "{text}");
+
+    for input in ["q\n", ""] {
+        let o = play(&["--policy", "rd-sr"], input);
+        assert!(o.status.success(), "{input:?}: {}", stderr(&o));
+        assert!(stdout(&o).contains("You quit."), "{input:?}");
+    }
+    let o = play(&["--policy", "rd-el", "--house", "nowhere"], "");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--house"), "{}", stderr(&o));
+    let o = play(&[], "");
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "neither --checkpoint nor --policy"
+    );
+}

@@ -432,3 +432,96 @@ async fn concurrent_sessions_get_the_actions_each_gets_alone() {
         .expect("the server stops")
         .unwrap();
 }
+
+/// The test venv's python (`scripts/test-venv`), or `None` (with the reason
+/// printed) to skip; missing while `DIALNAV_REQUIRE_TEST_VENV` is set
+/// (`scripts/test` sets it), a failure.
+fn test_python() -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let python = root.join("target/test-venv/bin/python");
+    if python.exists() {
+        return Some(python);
+    }
+    let why = format!(
+        "{} is missing: run scripts/test-venv (scripts/test does)",
+        python.display()
+    );
+    assert!(
+        std::env::var_os("DIALNAV_REQUIRE_TEST_VENV").is_none(),
+        "{why}"
+    );
+    eprintln!("skipped: {why}");
+    None
+}
+
+/// The README's Python client (`examples/python/`: stubs generated from
+/// the proto by grpcio-tools) plays one session to its end against a served
+/// checkpoint: consecutive turns from 0, the last one over, every turn an
+/// `Act` the server counted, the session closed.
+#[test]
+fn the_python_client_plays_a_session_to_its_end() {
+    let Some(python) = test_python() else {
+        return;
+    };
+    let _one = serialized();
+    let dir = temp_dir("policy-python");
+    let checkpoint = trained("joint", &dir);
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let stubs = dir.join("stubs");
+    let o = Command::new(root.join("examples/python/generate"))
+        .arg(&stubs)
+        .env("PYTHON", &python)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let server = Proc::spawn(
+        &bin("learner"),
+        &[
+            "serve-policy".into(),
+            "--checkpoint".into(),
+            checkpoint.to_str().unwrap().into(),
+            "--listen".into(),
+            "127.0.0.1:0".into(),
+            "--metrics-listen".into(),
+            "127.0.0.1:0".into(),
+        ],
+        &dir.join("serve-policy.log"),
+    );
+    let grpc =
+        server.line("listening on ", Duration::from_secs(60))["listening on ".len()..].to_owned();
+    let metrics = server
+        .line("metrics on http://", Duration::from_secs(10))
+        .trim_start_matches("metrics on http://")
+        .trim_end_matches("/metrics")
+        .to_owned();
+    let o = Command::new(&python)
+        .arg(root.join("examples/python/policy_client.py"))
+        .args(["--server", &grpc])
+        .env("DIALNAV_POLICY_STUBS", &stubs)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let turns: Vec<serde_json::Value> = String::from_utf8(o.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(!turns.is_empty() && turns.len() <= 50, "{turns:?}");
+    for (i, t) in turns.iter().enumerate() {
+        assert_eq!(t["turn"], i, "{t}");
+        assert_eq!(t["session_over"], i + 1 == turns.len(), "{t}");
+        assert!(
+            t["dialog_act"]
+                .as_str()
+                .unwrap()
+                .starts_with(t["intent"].as_str().unwrap()),
+            "{t}"
+        );
+    }
+    assert_eq!(
+        metric(&metrics, "dialnav_policy_acts_total"),
+        Some(turns.len() as f64)
+    );
+    assert_eq!(metric(&metrics, "dialnav_policy_open_sessions"), Some(0.0));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -333,6 +333,18 @@ impl Sim {
                 s.follow_target = None;
             }
         }
+        self.end_step(s, feedback, reward, terminated)
+    }
+
+    /// The end of every step: proximity, truncation at `max_steps`, the
+    /// observation.
+    fn end_step(
+        &self,
+        s: &mut EnvState,
+        feedback: Feedback,
+        reward: f32,
+        terminated: bool,
+    ) -> Step {
         if s.robot == s.user {
             s.together_steps += 1;
         }
@@ -346,6 +358,85 @@ impl Sim {
             truncated,
         }
     }
+
+    /// Starts the episode of `seed` as [`Sim::reset`] does, in `house`
+    /// instead of the drawn one (the requirements and the user's start room
+    /// do not depend on the house: the same draws).
+    pub fn reset_in_house(&self, state: &mut EnvState, seed: u64, house: HouseId) -> Observation {
+        let first = self.reset(state, seed);
+        state.house = house;
+        first
+    }
+
+    /// One step of ENV_SPEC §4 with a person as the user (`learner play`):
+    /// the robot acts and moves as in [`Sim::step`] (a goto succeeds with
+    /// `p_nav_success`), but hearing, feedback and the user's moves are the
+    /// person's `reply` — an inform is heard when the person, in the robot's
+    /// room, answers it (a heard requirement joins D), and the person ends
+    /// the step where they chose. Reward, report and truncation as in
+    /// [`Sim::step`]. Panics if the episode is already over.
+    pub fn step_person(&self, s: &mut EnvState, action: Action, reply: PersonReply) -> Step {
+        assert!(!s.done, "step called on a finished episode; reset first");
+        let co = s.robot == s.user;
+        s.t += 1;
+        let mut feedback = Feedback::None;
+        let mut reward = STEP_COST;
+        let mut terminated = false;
+        let house = &self.domain.houses[s.house.index()];
+        match action {
+            Action::Inform(e) => {
+                if co && reply.feedback != Feedback::None {
+                    if s.required & bit(e) != 0 {
+                        s.delivered |= bit(e);
+                    }
+                    feedback = reply.feedback;
+                }
+            }
+            Action::Goto(r) if r != s.robot => {
+                let next = house.next_hop(s.robot, r);
+                if self.p_nav_success.sample(&mut s.rng) {
+                    s.robot = next;
+                }
+            }
+            Action::Report => {
+                terminated = true;
+                reward = s.delivered.count_ones() as f32 / s.required.count_ones() as f32;
+            }
+            Action::Guidance(_) | Action::Goto(_) | Action::Stay => {}
+        }
+        if !terminated {
+            s.user = match reply.user_move {
+                PersonMove::Stay => s.user,
+                PersonMove::Follow if co => s.robot,
+                PersonMove::Follow => s.user,
+                PersonMove::Goto(r) => r,
+            };
+        }
+        s.follow_target = None;
+        self.end_step(s, feedback, reward, terminated)
+    }
+}
+
+/// What a person playing the user did after the robot's action
+/// ([`Sim::step_person`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PersonReply {
+    /// Their answer to an inform they heard (`None`: no answer, not heard).
+    pub feedback: Feedback,
+    /// Where they went.
+    pub user_move: PersonMove,
+}
+
+/// A person's move after the robot's action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PersonMove {
+    /// Stay where they are.
+    Stay,
+    /// Go where the robot is now (only from the robot's room; otherwise
+    /// they stay).
+    Follow,
+    /// Walk to a room.
+    Goto(RoomId),
 }
 
 impl EnvState {
