@@ -155,7 +155,7 @@ fn main() {
             } else {
                 Kind::Float
             };
-            if v.ppo.parallel_networks {
+            if v.ppo.networks_in_parallel() {
                 gemm_bound(kind, 1, 2)
             } else {
                 gemm_bound(kind, v.ppo.torch_threads, 1)

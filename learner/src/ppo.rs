@@ -51,9 +51,13 @@ pub struct PpoConfig {
     pub torch_threads: i32,
     /// Run the actor's and the critic's forward and backward passes at the
     /// same time on two threads (separate networks only; with a shared LSTM
-    /// the update is one pass), each on half of `torch_threads` (at least
-    /// one); gradient clipping and Adam's step follow, over both. The same
+    /// the update is one pass; with `torch_threads = 1` one after the
+    /// other), each on half of `torch_threads`; gradient clipping and Adam's step follow, over both. The same
     /// gradients as one after the other, within float rounding.
+    /// On by default: as fast as both networks on two threads when the
+    /// machine is idle, and 1.4 × slower instead of 3.4 × beside one busy
+    /// process (RESULTS.md, `scripts/bench-contention`), since a one-thread
+    /// pass has no OpenMP team to stall.
     pub parallel_networks: bool,
     /// How training runs the LSTM over sequences with episode starts (all
     /// exact; `bucketed` measured fastest).
@@ -128,7 +132,7 @@ impl Default for PpoConfig {
             adam_eps: 1e-5,
             normalize_advantage: true,
             torch_threads: 2,
-            parallel_networks: false,
+            parallel_networks: true,
             sequence: SequenceMethod::Bucketed,
             bf16: false,
             advantages: None,
@@ -182,11 +186,18 @@ pub enum Chunks {
 }
 
 impl PpoConfig {
+    /// Whether the update runs the two networks' passes at once:
+    /// `parallel_networks` with at least two torch threads to split (with
+    /// one, the passes run one after the other on it).
+    pub fn networks_in_parallel(&self) -> bool {
+        self.parallel_networks && self.torch_threads >= 2
+    }
+
     /// Torch threads of each pass of the update: all of `torch_threads`, or
-    /// half of them (at least one) when the two networks run at once.
+    /// half of them when the two networks run at once.
     pub fn threads_per_pass(&self) -> i32 {
-        if self.parallel_networks {
-            (self.torch_threads / 2).max(1)
+        if self.networks_in_parallel() {
+            self.torch_threads / 2
         } else {
             self.torch_threads
         }
@@ -529,6 +540,14 @@ mod tests {
         assert_eq!(threads(2, true), 1);
         assert_eq!(threads(1, true), 1);
         assert_eq!(threads(8, true), 4);
+        assert_eq!(threads(3, true), 1);
+        // One torch thread: one pass after the other, on it.
+        let one = PpoConfig {
+            torch_threads: 1,
+            ..PpoConfig::default()
+        };
+        assert!(PpoConfig::default().networks_in_parallel());
+        assert!(!one.networks_in_parallel());
         let parsed: PpoConfig = toml::from_str("parallel_networks = true").unwrap();
         assert!(parsed.parallel_networks);
     }

@@ -267,7 +267,7 @@ impl Learner {
         let starts = chunk.episode_starts.as_slice();
         let (critic_obs, critic_state) = (obs.shallow_clone(), handle(&init.critic));
         run_both(
-            self.ppo.parallel_networks,
+            self.ppo.networks_in_parallel(),
             self.ppo.threads_per_pass(),
             || {
                 tch::no_grad(|| {
@@ -454,7 +454,7 @@ impl Learner {
         let starts = mb.starts.as_slice();
         let (vf_coef, method) = (p.vf_coef, p.sequence);
         run_both(
-            p.parallel_networks,
+            p.networks_in_parallel(),
             p.threads_per_pass(),
             || actor_pass(&actor, mb, p, ent_coef),
             move || critic_pass(&critic, &critic_inputs, starts, vf_coef, method),

@@ -90,6 +90,31 @@ fn expected(dir: &Path) -> BTreeMap<String, Vec<(i64, f32)>> {
     out
 }
 
+/// The same tags and steps, and values within one f32 step of each other:
+/// the logs print f64s in decimal and the JSON parser reads them back
+/// correctly rounded only to within a bit, which can move an f64 lying on an
+/// f32 rounding boundary to the neighbouring f32.
+fn assert_same(
+    read: &BTreeMap<String, Vec<(i64, f32)>>,
+    logged: &BTreeMap<String, Vec<(i64, f32)>>,
+) {
+    assert_eq!(
+        read.keys().collect::<Vec<_>>(),
+        logged.keys().collect::<Vec<_>>()
+    );
+    for (tag, values) in read {
+        let want = &logged[tag];
+        assert_eq!(values.len(), want.len(), "{tag}: {values:?} vs {want:?}");
+        for (&(step, v), &(want_step, w)) in values.iter().zip(want) {
+            assert_eq!(step, want_step, "{tag}");
+            assert!(
+                v.to_bits().abs_diff(w.to_bits()) <= 1,
+                "{tag} at {step}: read {v}, logged {w}"
+            );
+        }
+    }
+}
+
 #[test]
 fn tensorboard_reads_every_logged_number_also_after_a_resume() {
     let Some(python) = test_python() else {
@@ -99,7 +124,7 @@ fn tensorboard_reads_every_logged_number_also_after_a_resume() {
     let _ = std::fs::remove_dir_all(&dir);
     train(&dir, "1024", false);
     let first = read_back(&python, &dir);
-    assert_eq!(first, expected(&dir));
+    assert_same(&first, &expected(&dir));
     assert_eq!(first["train/value_loss"].len(), 2, "{first:?}");
     assert_eq!(
         first["eval/success_rate"]
@@ -110,7 +135,7 @@ fn tensorboard_reads_every_logged_number_also_after_a_resume() {
     );
     train(&dir, "1536", true);
     let resumed = read_back(&python, &dir);
-    assert_eq!(resumed, expected(&dir));
+    assert_same(&resumed, &expected(&dir));
     let steps: Vec<i64> = resumed["train/policy_loss"].iter().map(|s| s.0).collect();
     assert_eq!(steps, [512, 1024, 1536], "one row per update, none twice");
     let _ = std::fs::remove_dir_all(&dir);
