@@ -32,7 +32,7 @@ use crate::engine::RunOptions;
 use crate::learned::{evaluate_model, load_policy, model_episodes};
 use crate::local::run_local;
 use crate::policy_server::client::RemoteAgent;
-use crate::policy_server::{PolicyListeners, PolicyServerOptions, ServedPolicy};
+use crate::policy_server::{PolicyServerOptions, ServedPolicy};
 use crate::ppo::Chunks;
 use crate::report;
 use crate::run_dir::{self, RunDirContents, Summary};
@@ -237,16 +237,7 @@ pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
         PolicyKind::Learned(method) => match &args.policy_server {
             Some(url) => {
                 let sim = load_sim(&args.env)?;
-                let token =
-                    match &args.token_file {
-                        Some(path) => Some(BearerToken::from_file(path).map_err(|e| {
-                            LearnerError::Option {
-                                option: "--token-file",
-                                message: e.to_string(),
-                            }
-                        })?),
-                        None => None,
-                    };
+                let token = token_file(args.token_file.as_deref())?;
                 let mut agent = RemoteAgent::connect(url, token, method.name(), &sim)?;
                 let episodes = evaluate(&sim, &mut agent, args.episodes, args.seed);
                 agent.finish()?;
@@ -373,21 +364,16 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
         .enable_all()
         .build()?;
     runtime.block_on(async {
-        let grpc = bind("--listen", &args.listen).await?;
-        if open_to_all && grpc.local_addr().is_ok_and(|a| !a.ip().is_loopback()) {
-            tracing::warn!(listen = %args.listen, "serving a non-loopback address with neither TLS (--tls-cert) nor a token (--token-file): anyone who reaches it can join and push");
-        }
-        let metrics = match &args.metrics_listen {
-            Some(addr) => Some(bind("--metrics-listen", addr).await?),
-            None => None,
-        };
-        writeln!(out, "listening on {}", grpc.local_addr()?)?;
-        if let Some(m) = &metrics {
-            writeln!(out, "metrics on http://{}/metrics", m.local_addr()?)?;
-        }
-        out.flush()?;
+        let listeners = bind_listeners(
+            &args.listen,
+            args.metrics_listen.as_deref(),
+            open_to_all,
+            "join and push",
+            out,
+        )
+        .await?;
         crate::serve::serve(
-            Listeners { grpc, metrics },
+            listeners,
             config,
             opts,
             options,
@@ -419,16 +405,45 @@ fn access(
         )?),
         _ => None,
     };
-    let token = match &args.token_file {
-        Some(path) => Some(
-            BearerToken::from_file(path).map_err(|e| LearnerError::Option {
-                option: "--token-file",
-                message: e.to_string(),
-            })?,
-        ),
+    Ok((token_file(args.token_file.as_deref())?, tls))
+}
+
+/// The bearer token `--token-file` names, if any.
+fn token_file(path: Option<&Path>) -> Result<Option<BearerToken>, LearnerError> {
+    path.map(|p| {
+        BearerToken::from_file(p).map_err(|e| LearnerError::Option {
+            option: "--token-file",
+            message: e.to_string(),
+        })
+    })
+    .transpose()
+}
+
+/// Binds `--listen` and `--metrics-listen` and prints their addresses
+/// (`listening on ADDR`, `metrics on http://ADDR/metrics`); warns when an
+/// open server (`open_to_all`: neither TLS nor a token) listens beyond
+/// loopback, where anyone could `what`.
+async fn bind_listeners(
+    listen: &str,
+    metrics_listen: Option<&str>,
+    open_to_all: bool,
+    what: &str,
+    out: &mut impl Write,
+) -> Result<Listeners, LearnerError> {
+    let grpc = bind("--listen", listen).await?;
+    if open_to_all && grpc.local_addr().is_ok_and(|a| !a.ip().is_loopback()) {
+        tracing::warn!(%listen, "serving a non-loopback address with neither TLS (--tls-cert) nor a token (--token-file): anyone who reaches it can {what}");
+    }
+    let metrics = match metrics_listen {
+        Some(addr) => Some(bind("--metrics-listen", addr).await?),
         None => None,
     };
-    Ok((token, tls))
+    writeln!(out, "listening on {}", grpc.local_addr()?)?;
+    if let Some(m) = &metrics {
+        writeln!(out, "metrics on http://{}/metrics", m.local_addr()?)?;
+    }
+    out.flush()?;
+    Ok(Listeners { grpc, metrics })
 }
 
 /// Binds a listener for `option`'s address.
@@ -476,22 +491,17 @@ pub fn serve_policy(args: &ServePolicyArgs, out: &mut impl Write) -> Result<(), 
         .enable_all()
         .build()?;
     runtime.block_on(async {
-        let grpc = bind("--listen", &args.listen).await?;
-        if open_to_all && grpc.local_addr().is_ok_and(|a| !a.ip().is_loopback()) {
-            tracing::warn!(listen = %args.listen, "serving a non-loopback address with neither TLS (--tls-cert) nor a token (--token-file): anyone who reaches it can open sessions");
-        }
-        let metrics = match &args.metrics_listen {
-            Some(addr) => Some(bind("--metrics-listen", addr).await?),
-            None => None,
-        };
-        writeln!(out, "listening on {}", grpc.local_addr()?)?;
-        if let Some(m) = &metrics {
-            writeln!(out, "metrics on http://{}/metrics", m.local_addr()?)?;
-        }
-        out.flush()?;
+        let listeners = bind_listeners(
+            &args.listen,
+            args.metrics_listen.as_deref(),
+            open_to_all,
+            "open sessions",
+            out,
+        )
+        .await?;
         tracing::info!(checkpoint = %args.checkpoint.display(), method = config.train.method.name(), "serving the policy");
         crate::policy_server::serve_policy(
-            PolicyListeners { grpc, metrics },
+            listeners,
             ServedPolicy {
                 method: config.train.method,
                 sim,

@@ -20,9 +20,8 @@ use dialnav_common::env::seeds::eval_episode_seed;
 use dialnav_common::env::sim::Sim;
 use dialnav_common::env::tracker::Tracker;
 use dialnav_learner::config::Method;
-use dialnav_learner::policy_server::{
-    PolicyListeners, PolicyServerOptions, ServedPolicy, serve_policy,
-};
+use dialnav_learner::policy_server::{PolicyServerOptions, ServedPolicy, serve_policy};
+use dialnav_learner::serve::Listeners;
 use dialnav_proto::pb;
 use dialnav_proto::pb::policy_client::PolicyClient;
 use procs::{Proc, bin, data, metric, serialized, temp_dir};
@@ -213,7 +212,7 @@ async fn start(
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let task = tokio::spawn(async move {
         serve_policy(
-            PolicyListeners {
+            Listeners {
                 grpc,
                 metrics: None,
             },

@@ -34,6 +34,7 @@ use tonic::service::interceptor::InterceptedService;
 
 use crate::LearnerError;
 use crate::config::Method;
+use crate::serve::Listeners;
 use sessions::{SessionError, SessionId, SessionTable, Turned};
 
 /// What `serve-policy` needs besides the policy.
@@ -225,19 +226,10 @@ fn run_table(
 /// How long calls in flight get to finish after the stop signal.
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
 
-/// The listeners `serve_policy` runs on (tests bind port 0).
-#[derive(Debug)]
-pub struct PolicyListeners {
-    /// gRPC.
-    pub grpc: tokio::net::TcpListener,
-    /// Prometheus `/metrics`, if any.
-    pub metrics: Option<tokio::net::TcpListener>,
-}
-
 /// Serves `policy` on `listeners` until `shutdown` completes; then ends the
 /// servers (calls in flight are answered) and returns once every task has.
 pub async fn serve_policy(
-    listeners: PolicyListeners,
+    listeners: Listeners,
     policy: ServedPolicy,
     options: PolicyServerOptions,
     shutdown: impl Future<Output = ()> + Send + 'static,
