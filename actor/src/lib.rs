@@ -4,9 +4,12 @@
 //!   learner, follows its weights and streams trajectory chunks to it;
 //! - [`metrics`]: the actor's Prometheus metrics;
 //! - [`bench`]: `actor bench`, simulator throughput on this core;
+//! - [`env_pipe`]: `actor env-pipe`, environments stepped over stdin and
+//!   stdout for another RL library;
 //! - [`ActorError`]: why the actor stopped, with its exit code.
 
 pub mod connect;
+pub mod env_pipe;
 pub mod metrics;
 
 use std::sync::Arc;

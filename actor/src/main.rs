@@ -10,7 +10,10 @@ use std::time::Duration;
 use clap::{Args, Parser, Subcommand};
 use dialnav_actor::ActorError;
 use dialnav_actor::connect::{ConnectOptions, run};
+use dialnav_actor::env_pipe::PipeError;
 use dialnav_actor::metrics::ActorMetrics;
+use dialnav_common::env::batch::EnvBatch;
+use dialnav_common::env::input::InputKind;
 use dialnav_common::env::sim::Sim;
 use dialnav_proto::auth::BearerToken;
 use dialnav_proto::shutdown::shutdown_signal;
@@ -115,6 +118,18 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Step a batch of training environments over stdin and stdout (binary,
+    /// little-endian; protocol in the `env_pipe` module's docs): another RL
+    /// library trains on this simulator, tracker and policy input
+    /// (`scripts/bench-sb3`).
+    EnvPipe {
+        /// Environments per batch.
+        #[arg(long, default_value_t = 32)]
+        envs: usize,
+        /// The run seed of the training episodes.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Measure a learner's ingest: join, collect one chunk, push it over and
     /// over and print one JSON object (run the learner with
     /// `--ingest-only --mode async`).
@@ -166,6 +181,7 @@ fn main() -> ExitCode {
         .init();
     let result = match cli.command {
         Some(Command::Bench { envs, steps, seed }) => bench(envs, steps, seed),
+        Some(Command::EnvPipe { envs, seed }) => env_pipe(envs, seed),
         Some(Command::BenchPush {
             connect,
             envs,
@@ -195,6 +211,20 @@ fn bench(envs: usize, steps: u64, seed: u64) -> Result<(), ActorError> {
         serde_json::to_string(&report).expect("reports serialize")
     );
     Ok(())
+}
+
+fn env_pipe(envs: usize, seed: u64) -> Result<(), ActorError> {
+    if envs == 0 {
+        return Err(usage("--envs must be at least 1"));
+    }
+    let mut batch = EnvBatch::new(Arc::new(Sim::paper()), InputKind::Joint, envs, seed);
+    let (stdin, stdout) = (std::io::stdin(), std::io::stdout());
+    let mut output = std::io::BufWriter::new(stdout.lock());
+    match dialnav_actor::env_pipe::serve_pipe(&mut batch, &mut stdin.lock(), &mut output) {
+        Ok(_) => Ok(()),
+        Err(e @ PipeError::Input { .. }) => Err(usage(e.to_string())),
+        Err(PipeError::Io { what, source }) => Err(ActorError::Io { what, source }),
+    }
 }
 
 fn token(path: Option<&PathBuf>) -> Result<Option<BearerToken>, ActorError> {
