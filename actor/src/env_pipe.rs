@@ -245,12 +245,18 @@ mod tests {
         let input = frames(&[&[0, 1], &[0, 99]]);
         let e = serve_pipe(&mut batch(2), &mut input.as_slice(), &mut out).unwrap_err();
         let text = e.to_string();
-        assert!(text.contains("frame 1") && text.contains("action 99"), "{text}");
+        assert!(
+            text.contains("frame 1") && text.contains("action 99"),
+            "{text}"
+        );
 
         let mut cut = frames(&[&[0, 1]]);
         cut.extend_from_slice(&[1, 0, 0]);
         let e = serve_pipe(&mut batch(2), &mut cut.as_slice(), &mut out).unwrap_err();
         let text = e.to_string();
-        assert!(text.contains("frame 1") && text.contains("3 of 8 bytes"), "{text}");
+        assert!(
+            text.contains("frame 1") && text.contains("3 of 8 bytes"),
+            "{text}"
+        );
     }
 }

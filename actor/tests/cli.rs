@@ -76,7 +76,10 @@ fn env_pipe(args: &[&str], input: &[u8]) -> (Option<i32>, Vec<u8>, String) {
 
 #[test]
 fn env_pipe_steps_frames_until_its_input_ends_and_refuses_a_bad_action_with_2() {
-    let actions: Vec<u8> = [3u32, 19, 0, 7].iter().flat_map(|a| a.to_le_bytes()).collect();
+    let actions: Vec<u8> = [3u32, 19, 0, 7]
+        .iter()
+        .flat_map(|a| a.to_le_bytes())
+        .collect();
     let (code, out, err) = env_pipe(&["--envs", "2", "--seed", "5"], &actions);
     assert_eq!(code, Some(0), "{err}");
     let newline = out.iter().position(|&c| c == b'\n').unwrap();
@@ -84,12 +87,18 @@ fn env_pipe_steps_frames_until_its_input_ends_and_refuses_a_bad_action_with_2() 
     let d = header["obs_dim"].as_u64().unwrap() as usize;
     assert_eq!(header["num_envs"], 2);
     // The first observations, then two frames of obs, rewards, flags, final obs.
-    assert_eq!(out.len() - newline - 1, 4 * 2 * d + 2 * (4 * 2 * d + 4 * 2 + 2 + 4 * 2 * d));
+    assert_eq!(
+        out.len() - newline - 1,
+        4 * 2 * d + 2 * (4 * 2 * d + 4 * 2 + 2 + 4 * 2 * d)
+    );
 
     let bad: Vec<u8> = [3u32, 20].iter().flat_map(|a| a.to_le_bytes()).collect();
     let (code, _, err) = env_pipe(&["--envs", "2"], &bad);
     assert_eq!(code, Some(2), "{err}");
-    assert!(err.contains("frame 0") && err.contains("action 20"), "{err}");
+    assert!(
+        err.contains("frame 0") && err.contains("action 20"),
+        "{err}"
+    );
     let (code, _, err) = env_pipe(&["--envs", "0"], &[]);
     assert_eq!(code, Some(2), "{err}");
 }
