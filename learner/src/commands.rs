@@ -898,7 +898,7 @@ fn step_lines(sim: &Sim, house: HouseId, s: &StepRecord) -> String {
 }
 
 /// `learner info`: the libtorch this binary loaded, a tensor computed with
-/// it, whether the CUDA library is loaded and the devices it sees, and the
+/// it, the CPU and its instruction sets, whether the CUDA library is loaded and the devices it sees, and the
 /// device `--device auto` trains on here.
 pub fn info(out: &mut impl Write) -> Result<(), LearnerError> {
     let t = tch::Tensor::from_slice(&[1.0f32, 2.0, 3.0]);
@@ -911,6 +911,11 @@ pub fn info(out: &mut impl Write) -> Result<(), LearnerError> {
         tch::get_num_threads(),
         tch::get_num_interop_threads()
     )?;
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|text| crate::device::cpu_summary(&text))
+        .unwrap_or_else(|| "unknown (no /proc/cpuinfo)".into());
+    writeln!(out, "cpu: {cpu}")?;
     writeln!(
         out,
         "mkl: {}, openmp: {}",

@@ -1,7 +1,7 @@
 //! The device the learner trains on: `--device auto|cpu|cuda|cuda:N` as a
 //! closed [`DeviceChoice`], resolved once against the CUDA devices torch
 //! sees into a `tch::Device` (or a [`DeviceError`], exit 2), and what this
-//! binary knows about CUDA for `learner info`.
+//! binary knows about CUDA and the CPU for `learner info`.
 //!
 //! The device is a command-line option, never a config key: the run config
 //! and the checkpoints stay device-free, so a run trained on a GPU resumes
@@ -143,6 +143,55 @@ pub fn cuda_library_loaded() -> Option<bool> {
     Some(maps.lines().any(|l| l.ends_with("/libtorch_cuda.so")))
 }
 
+/// The instruction-set extensions that decide the update's speed by
+/// precision (f32: AVX2 / FMA / AVX-512; bf16: AVX-512 BF16 or AMX), in the
+/// order `learner info` lists them, as `/proc/cpuinfo` spells them.
+pub const CPU_FLAGS: [&str; 5] = ["avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16"];
+
+/// One line on the CPU from `/proc/cpuinfo`'s text: its model name, family
+/// and model numbers, logical CPUs, and which of [`CPU_FLAGS`] it has —
+/// without bf16 instructions a bf16 update is emulated and much slower than
+/// f32 (docs/RESULTS.md). `None` when the text names no processor.
+pub fn cpu_summary(cpuinfo: &str) -> Option<String> {
+    let field = |key: &str| {
+        cpuinfo.lines().find_map(|l| {
+            let (k, v) = l.split_once(':')?;
+            (k.trim() == key).then(|| v.trim().to_owned())
+        })
+    };
+    let logical = cpuinfo
+        .lines()
+        .filter(|l| {
+            l.split_once(':')
+                .is_some_and(|(k, _)| k.trim() == "processor")
+        })
+        .count();
+    if logical == 0 {
+        return None;
+    }
+    let model = field("model name").unwrap_or_else(|| "unknown model".into());
+    let flags = field("flags").unwrap_or_default();
+    let has: Vec<&str> = flags.split_whitespace().collect();
+    let listed: Vec<String> = CPU_FLAGS
+        .iter()
+        .map(|f| {
+            if has.contains(f) {
+                (*f).to_owned()
+            } else {
+                format!("no {f}")
+            }
+        })
+        .collect();
+    let numbers = match (field("cpu family"), field("model")) {
+        (Some(family), Some(m)) => format!(" (family {family} model {m})"),
+        _ => String::new(),
+    };
+    Some(format!(
+        "{model}{numbers}, {logical} logical CPU(s); {}",
+        listed.join(", ")
+    ))
+}
+
 /// A device as the logs and `learner info` name it: `cpu`, `cuda:N`.
 pub fn device_name(device: Device) -> String {
     match device {
@@ -155,6 +204,24 @@ pub fn device_name(device: Device) -> String {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_cpu_summary_names_the_model_and_which_flags_it_has() {
+        let text = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n\
+                    model name\t: AMD EPYC 7B13\nflags\t\t: fpu avx2 fma sse\n\n\
+                    processor\t: 1\ncpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC 7B13\n";
+        assert_eq!(
+            super::cpu_summary(text).unwrap(),
+            "AMD EPYC 7B13 (family 25 model 1), 2 logical CPU(s); avx2, fma, no avx512f, \
+             no avx512_bf16, no amx_bf16"
+        );
+        let bf16 = "processor : 0\nmodel name : Xeon\nflags : avx512f avx512_bf16 amx_bf16\n";
+        assert_eq!(
+            super::cpu_summary(bf16).unwrap(),
+            "Xeon, 1 logical CPU(s); no avx2, no fma, avx512f, avx512_bf16, amx_bf16"
+        );
+        assert_eq!(super::cpu_summary("no cpus here"), None);
+    }
+
     use super::*;
 
     #[test]

@@ -264,6 +264,18 @@ fn info_finds_libtorch_without_ld_library_path() {
     let o = learner(&["info"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stdout(&o).contains("1 + 2 + 3 = 6"), "{}", stdout(&o));
+    // This machine's CPU and whether it has the instructions bf16 needs.
+    if std::path::Path::new("/proc/cpuinfo").exists() {
+        let out = stdout(&o);
+        let cpu = out
+            .lines()
+            .find(|l| l.starts_with("cpu: "))
+            .unwrap_or_else(|| panic!("{out}"));
+        assert!(
+            cpu.contains("logical CPU(s)") && cpu.contains("avx512_bf16"),
+            "{cpu}"
+        );
+    }
 }
 
 #[test]
