@@ -121,9 +121,10 @@ pub fn serve_pipe(
                 frame,
                 message: e.to_string(),
             })?;
+        let flag = |on: bool, bit: u8| if on { bit } else { 0 };
         for (i, f) in flags.iter_mut().enumerate() {
-            *f = u8::from(batch.terminated()[i]) * FLAG_TERMINATED
-                | u8::from(batch.truncated()[i]) * FLAG_TRUNCATED;
+            *f = flag(batch.terminated()[i], FLAG_TERMINATED)
+                | flag(batch.truncated()[i], FLAG_TRUNCATED);
         }
         for (i, stats) in batch.finished() {
             if stats.success {
@@ -220,10 +221,10 @@ mod tests {
             rest = tail;
             assert_eq!(f32s(obs), expect.obs());
             assert_eq!(f32s(rewards), expect.rewards());
-            for i in 0..b {
-                assert_eq!(flags[i] & FLAG_TERMINATED != 0, expect.terminated()[i]);
-                assert_eq!(flags[i] & FLAG_TRUNCATED != 0, expect.truncated()[i]);
-                if flags[i] != 0 {
+            for (i, &flag) in flags.iter().enumerate() {
+                assert_eq!(flag & FLAG_TERMINATED != 0, expect.terminated()[i]);
+                assert_eq!(flag & FLAG_TRUNCATED != 0, expect.truncated()[i]);
+                if flag != 0 {
                     ended += 1;
                     assert_eq!(
                         f32s(final_obs)[i * d..(i + 1) * d],

@@ -204,25 +204,25 @@ pub fn device_name(device: Device) -> String {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn the_cpu_summary_names_the_model_and_which_flags_it_has() {
         let text = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n\
                     model name\t: AMD EPYC 7B13\nflags\t\t: fpu avx2 fma sse\n\n\
                     processor\t: 1\ncpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC 7B13\n";
         assert_eq!(
-            super::cpu_summary(text).unwrap(),
+            cpu_summary(text).unwrap(),
             "AMD EPYC 7B13 (family 25 model 1), 2 logical CPU(s); avx2, fma, no avx512f, \
              no avx512_bf16, no amx_bf16"
         );
         let bf16 = "processor : 0\nmodel name : Xeon\nflags : avx512f avx512_bf16 amx_bf16\n";
         assert_eq!(
-            super::cpu_summary(bf16).unwrap(),
+            cpu_summary(bf16).unwrap(),
             "Xeon, 1 logical CPU(s); no avx2, no fma, avx512f, avx512_bf16, amx_bf16"
         );
-        assert_eq!(super::cpu_summary("no cpus here"), None);
+        assert_eq!(cpu_summary("no cpus here"), None);
     }
-
-    use super::*;
 
     #[test]
     fn values_parse_and_print_back() {

@@ -265,7 +265,7 @@ fn info_finds_libtorch_without_ld_library_path() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stdout(&o).contains("1 + 2 + 3 = 6"), "{}", stdout(&o));
     // This machine's CPU and whether it has the instructions bf16 needs.
-    if std::path::Path::new("/proc/cpuinfo").exists() {
+    if Path::new("/proc/cpuinfo").exists() {
         let out = stdout(&o);
         let cpu = out
             .lines()
