@@ -43,9 +43,14 @@ impl RunIdentity {
         )
     }
 
-    /// The legend label of one run: method · preset · seed.
-    fn label(self) -> String {
-        format!("{} · seed {}", self.group_label(), self.seed)
+    /// The legend label of one run: method · preset · seed; a run of its
+    /// own config also names its directory (`name`), or several such runs
+    /// would share one label.
+    fn label(self, name: &str) -> String {
+        match self.preset {
+            Some(_) => format!("{} · seed {}", self.group_label(), self.seed),
+            None => format!("{} {name} · seed {}", self.group_label(), self.seed),
+        }
     }
 }
 
@@ -117,14 +122,14 @@ pub fn read_run(run_dir: &Path) -> Result<Run, LearnerError> {
     })
 }
 
-/// One line per run, labelled method · preset · seed (or its directory's
-/// name without a config).
+/// One line per run, labelled method · preset · seed (with its directory's
+/// name for a config of its own; only the name without a config).
 pub fn run_curves(runs: &[Run]) -> Vec<Curve> {
     runs.iter()
         .map(|r| Curve {
             label: r
                 .identity
-                .map_or_else(|| r.name.clone(), RunIdentity::label),
+                .map_or_else(|| r.name.clone(), |id| id.label(&r.name)),
             points: r.points.iter().map(|&(x, y)| (x, y, 0.0)).collect(),
         })
         .collect()
@@ -316,13 +321,25 @@ mod tests {
         let evals = "{\"env_steps\":100000,\"success_rate\":0.1}\n{\"env_steps\":200000,\"success_rate\":0.4}\n";
         let bare = write_run(&dir, "run-a", None, evals);
         let tuned = write_run(&dir, "joint-s1", Some(&seeded(Preset::Tuned, 1)), evals);
+        let mut own = seeded(Preset::Tuned, 2);
+        own.ppo.num_envs = 16;
+        own.ppo.minibatch_size = 2048;
+        let own = write_run(&dir, "envs16-s2", Some(&own), evals);
         let run = read_run(&bare).unwrap();
         assert_eq!(run.points, vec![(100000.0, 0.1), (200000.0, 0.4)]);
-        let labels: Vec<String> = run_curves(&[run, read_run(&tuned).unwrap()])
-            .into_iter()
-            .map(|c| c.label)
-            .collect();
-        assert_eq!(labels, ["run-a", "Joint Policy · tuned · seed 1"]);
+        let labels: Vec<String> =
+            run_curves(&[run, read_run(&tuned).unwrap(), read_run(&own).unwrap()])
+                .into_iter()
+                .map(|c| c.label)
+                .collect();
+        assert_eq!(
+            labels,
+            [
+                "run-a",
+                "Joint Policy · tuned · seed 1",
+                "Joint Policy · own config envs16-s2 · seed 2"
+            ]
+        );
         let out = dir.join("curve.svg");
         plot(&[bare.clone(), tuned], &out, "test", None).unwrap();
         let svg = std::fs::read_to_string(&out).unwrap();
