@@ -898,8 +898,8 @@ fn step_lines(sim: &Sim, house: HouseId, s: &StepRecord) -> String {
 }
 
 /// `learner info`: the libtorch this binary loaded, a tensor computed with
-/// it, the CPU and its instruction sets, whether the CUDA library is loaded and the devices it sees, and the
-/// device `--device auto` trains on here.
+/// it, the CPU and its instruction sets, whether the CUDA library is loaded
+/// and the devices it sees, and the device `--device auto` trains on here.
 pub fn info(out: &mut impl Write) -> Result<(), LearnerError> {
     let t = tch::Tensor::from_slice(&[1.0f32, 2.0, 3.0]);
     let sum = t.f_sum(tch::Kind::Float)?.f_double_value(&[])?;

@@ -259,6 +259,13 @@ fn baselines_writes_a_table_json_and_csv() {
     assert_eq!(csv.lines().count(), 4);
 }
 
+/// The line of `learner info`'s output `out` that starts with `prefix`.
+fn info_line<'a>(out: &'a str, prefix: &str) -> &'a str {
+    out.lines()
+        .find(|l| l.starts_with(prefix))
+        .unwrap_or_else(|| panic!("no line starting {prefix:?} in: {out}"))
+}
+
 #[test]
 fn info_finds_libtorch_without_ld_library_path() {
     let o = learner(&["info"]);
@@ -267,10 +274,7 @@ fn info_finds_libtorch_without_ld_library_path() {
     // This machine's CPU and whether it has the instructions bf16 needs.
     if Path::new("/proc/cpuinfo").exists() {
         let out = stdout(&o);
-        let cpu = out
-            .lines()
-            .find(|l| l.starts_with("cpu: "))
-            .unwrap_or_else(|| panic!("{out}"));
+        let cpu = info_line(&out, "cpu: ");
         assert!(
             cpu.contains("logical CPU(s)") && cpu.contains("avx512_bf16"),
             "{cpu}"
@@ -283,18 +287,12 @@ fn info_says_whether_cuda_is_loaded_and_which_device_auto_picks() {
     let o = learner(&["info"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let out = stdout(&o);
-    let cuda = out
-        .lines()
-        .find(|l| l.starts_with("cuda: "))
-        .unwrap_or_else(|| panic!("no cuda line: {out}"));
+    let cuda = info_line(&out, "cuda: ");
     assert!(
         cuda.contains("libtorch_cuda.so") && cuda.contains("device(s) visible"),
         "{cuda}"
     );
-    let device = out
-        .lines()
-        .find(|l| l.starts_with("device: --device auto trains on "))
-        .unwrap_or_else(|| panic!("no device line: {out}"));
+    let device = info_line(&out, "device: --device auto trains on ");
     if cuda.contains(" 0 device(s) visible") {
         assert!(device.ends_with(" cpu"), "{device}");
     }
@@ -303,7 +301,7 @@ fn info_says_whether_cuda_is_loaded_and_which_device_auto_picks() {
 /// The CUDA devices `learner info` says torch sees.
 fn visible_cuda_devices() -> usize {
     let out = stdout(&learner(&["info"]));
-    let line = out.lines().find(|l| l.starts_with("cuda: ")).unwrap();
+    let line = info_line(&out, "cuda: ");
     let before = line.split(" device(s) visible").next().unwrap();
     before.rsplit(' ').next().unwrap().parse().unwrap()
 }
