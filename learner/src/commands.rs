@@ -722,6 +722,7 @@ pub fn baselines(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), Learn
     check_episodes(args.episodes)?;
     let sim = load_sim(&args.env)?;
     let mut labelled: Vec<(String, EvalReport)> = Vec::new();
+    let mut seeds: Vec<u64> = Vec::new(); // the training seed of each checkpoint's run
     for dir in &args.checkpoints {
         let (config, trained_on, model) = load_policy(dir)?;
         let method = config.train.method;
@@ -739,6 +740,7 @@ pub fn baselines(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), Learn
             "evaluating"
         );
         let r = evaluate_model(&sim, method, model, args.episodes, args.seed, method.name());
+        seeds.push(config.train.seed);
         labelled.push((
             format!(
                 "{} ({})",
@@ -749,12 +751,23 @@ pub fn baselines(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), Learn
         ));
     }
     for method in [Method::Joint, Method::DpP] {
-        let runs: Vec<&EvalReport> = labelled
+        let (runs, run_seeds): (Vec<&EvalReport>, Vec<u64>) = labelled
             .iter()
-            .map(|(_, r)| r)
-            .filter(|r| r.policy == method.name())
-            .collect();
-        if runs.len() >= 2 {
+            .zip(&seeds)
+            .filter(|((_, r), _)| r.policy == method.name())
+            .map(|((_, r), &seed)| (r, seed))
+            .unzip();
+        let distinct: std::collections::BTreeSet<u64> = run_seeds.iter().copied().collect();
+        if runs.len() >= 2 && distinct.len() < runs.len() {
+            // Two checkpoints of one seed (say a run's best and last) are not
+            // independent samples: no standard error across seeds from them.
+            tracing::warn!(
+                policy = method.name(),
+                checkpoints = runs.len(),
+                seeds = distinct.len(),
+                "checkpoints share training seeds: no mean-across-seeds row"
+            );
+        } else if runs.len() >= 2 {
             let name = format!(
                 "{} (mean ± SE across {} seeds)",
                 PolicyKind::Learned(method).paper_name(),

@@ -259,6 +259,53 @@ fn baselines_writes_a_table_json_and_csv() {
     assert_eq!(csv.lines().count(), 4);
 }
 
+/// `baselines --checkpoint`: a mean-across-seeds row only over checkpoints
+/// of distinct training seeds — a run's best and last are one seed, not two.
+#[test]
+fn baselines_pools_checkpoints_only_across_distinct_seeds() {
+    let one = train_seeded("cpu", "baselines-seed1", 1);
+    let two = train_seeded("cpu", "baselines-seed2", 2);
+    let (config, domain) = easy_config();
+    // The runs' own `[env]` (10-step episodes), as an env-config file.
+    let config: toml::Table = toml::from_str(&std::fs::read_to_string(config).unwrap()).unwrap();
+    let env = temp_file(
+        "easy_env.toml",
+        &toml::to_string(config["env"].as_table().unwrap()).unwrap(),
+    );
+    let table = |checkpoints: &[PathBuf]| {
+        let mut args = vec![
+            "baselines".to_owned(),
+            "--episodes".to_owned(),
+            "20".to_owned(),
+            "--domain".to_owned(),
+            domain.display().to_string(),
+            "--env-config".to_owned(),
+            env.display().to_string(),
+        ];
+        for c in checkpoints {
+            args.extend(["--checkpoint".to_owned(), c.display().to_string()]);
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = learner(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        stdout(&o)
+    };
+    let out = table(&[one.join("best"), one.join("last")]);
+    assert!(out.contains("Joint Policy ("), "{out}");
+    assert!(
+        !out.contains("across"),
+        "one seed's best and last pooled: {out}"
+    );
+    let out = table(&[one.join("last"), two.join("last")]);
+    assert!(
+        out.contains("Joint Policy (mean ± SE across 2 seeds)"),
+        "{out}"
+    );
+    for dir in [one, two] {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}
+
 /// The line of `learner info`'s output `out` that starts with `prefix`.
 fn info_line<'a>(out: &'a str, prefix: &str) -> &'a str {
     out.lines()
@@ -379,7 +426,14 @@ fn easy_config() -> (PathBuf, PathBuf) {
 }
 
 fn train_on(device: &str, name: &str) -> PathBuf {
+    train_seeded(device, name, 0)
+}
+
+/// A 1,024-step run of the easy config on the two-room domain, on `device`,
+/// with training seed `seed`.
+fn train_seeded(device: &str, name: &str, seed: u64) -> PathBuf {
     let (config, domain) = easy_config();
+    let seed = seed.to_string();
     let dir = std::env::temp_dir().join(format!("dialnav-cli-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let o = learner(&[
@@ -390,6 +444,8 @@ fn train_on(device: &str, name: &str) -> PathBuf {
         domain.to_str().unwrap(),
         "--total-steps",
         "1024",
+        "--seed",
+        &seed,
         "--device",
         device,
         "--run-dir",
