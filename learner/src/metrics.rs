@@ -399,6 +399,8 @@ mod tests {
             approx_kl: 0.0,
             clip_fraction: 0.0,
             explained_variance: 0.0,
+            epochs: 10,
+            optimizer_steps: 10,
             grad_norm: 0.0,
             update_seconds: 0.0,
             learning_rate: 0.0,

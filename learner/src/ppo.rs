@@ -43,6 +43,11 @@ pub struct PpoConfig {
     pub adam_eps: f64,
     /// Normalise advantages per minibatch (sb3: true).
     pub normalize_advantage: bool,
+    /// Stop an update's epochs early once a minibatch's approximate KL
+    /// divergence from the rollout's policy exceeds 1.5 × this, that
+    /// minibatch's step not taken (sb3's `target_kl`: unset, no limit).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_kl: Option<f64>,
     /// Torch intra-op threads of the update. Local mode alternates rollouts
     /// and updates, so both cores of a 2-core machine serve the update (2:
     /// 1.35 s an update against 2.27 s on 1); use 1 where other processes
@@ -131,6 +136,7 @@ impl Default for PpoConfig {
             max_grad_norm: 0.5,
             adam_eps: 1e-5,
             normalize_advantage: true,
+            target_kl: None,
             torch_threads: 2,
             parallel_networks: true,
             sequence: SequenceMethod::Bucketed,
@@ -274,6 +280,11 @@ impl PpoConfig {
             if !(v > 0.0 && v.is_finite()) {
                 return err(field, format!("{v} must be positive and finite"));
             }
+        }
+        if let Some(kl) = self.target_kl
+            && !(kl > 0.0 && kl.is_finite())
+        {
+            return err("target_kl", format!("{kl} must be positive and finite"));
         }
         if !(1..=256).contains(&self.torch_threads) {
             return err(
@@ -500,6 +511,13 @@ pub fn clip_fraction_and_kl(
     })
 }
 
+/// Whether a minibatch's approximate KL divergence `approx_kl` from the
+/// rollout's policy ends the update's epochs: above 1.5 × `target_kl`, as
+/// sb3's PPO; never without a target.
+pub fn exceeds_target_kl(approx_kl: f64, target_kl: Option<f64>) -> bool {
+    target_kl.is_some_and(|target| approx_kl > 1.5 * target)
+}
+
 /// Explained variance `1 − Var[returns − values] / Var[returns]` (NaN when
 /// the returns do not vary).
 pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
@@ -600,7 +618,14 @@ mod tests {
             ..PpoConfig::default()
         };
         assert_eq!(bad.validate().unwrap_err().field, "vtrace_c_bar");
-        assert_eq!((c.advantages, c.ratio), (None, None));
+        for kl in [0.0, -0.01, f64::NAN] {
+            let bad = PpoConfig {
+                target_kl: Some(kl),
+                ..PpoConfig::default()
+            };
+            assert_eq!(bad.validate().unwrap_err().field, "target_kl");
+        }
+        assert_eq!((c.advantages, c.ratio, c.target_kl), (None, None, None));
         let v: PpoConfig = toml::from_str("advantages = \"vtrace\"").unwrap();
         assert_eq!(v.advantages, Some(AdvantageEstimator::Vtrace));
         let e = toml::from_str::<PpoConfig>("advantages = \"retrace\"").unwrap_err();
@@ -838,6 +863,13 @@ mod tests {
         assert!(
             close(f64::from(v[0]), -1.0 / 2f64.sqrt()) && close(f64::from(v[1]), 1.0 / 2f64.sqrt())
         );
+    }
+
+    #[test]
+    fn target_kl_stops_above_one_and_a_half_times_the_target() {
+        assert!(!exceeds_target_kl(0.03, Some(0.02)));
+        assert!(exceeds_target_kl(0.0301, Some(0.02)));
+        assert!(!exceeds_target_kl(1e9, None));
     }
 
     #[test]

@@ -28,8 +28,8 @@ use tch::{Device, Kind, Tensor};
 use crate::optim::Adam;
 use crate::ppo::{
     AdvantageEstimator, PpoConfig, PpoRatio, clip_fraction_and_kl, clipped_surrogate_loss,
-    compute_gae, compute_vtrace, entropy, explained_variance, normalize_advantages,
-    proximal_advantages, value_loss,
+    compute_gae, compute_vtrace, entropy, exceeds_target_kl, explained_variance,
+    normalize_advantages, proximal_advantages, value_loss,
 };
 
 /// A chunk's observations `[T, B, dim]`, actions `[T, B]` and initial
@@ -107,8 +107,12 @@ pub struct UpdateStats {
     pub clip_fraction: f64,
     /// Explained variance of the rollout's values.
     pub explained_variance: f64,
-    /// Gradient norm before clipping.
+    /// Gradient norm before clipping (mean over the optimizer steps).
     pub grad_norm: f64,
+    /// Epochs begun: `ppo.n_epochs` unless `ppo.target_kl` stopped them.
+    pub epochs: u64,
+    /// Optimizer steps taken (minibatches × epochs without `target_kl`).
+    pub optimizer_steps: u64,
     /// Seconds the update took.
     pub update_seconds: f64,
     /// The learning rate the update used.
@@ -387,21 +391,20 @@ impl Learner {
         let envs_per_mb = (self.ppo.minibatch_size / chunk.n_steps).clamp(1, chunk.num_envs);
         phases.prepare_seconds += start.elapsed().as_secs_f64();
 
-        let mut sums = [0.0f64; 6];
-        let mut count = 0.0;
+        // Means over the minibatches measured; the gradient norm over those stepped.
+        let (mut sums, mut measured) = ([0.0f64; 5], 0.0);
+        let (mut grad_norms, mut steps) = (0.0, 0.0);
         let mut order: Vec<i64> = (0..chunk.num_envs as i64).collect();
-        for _ in 0..self.ppo.n_epochs {
+        let mut epochs = 0;
+        'epochs: for _ in 0..self.ppo.n_epochs {
             order.shuffle(&mut self.rng);
+            epochs += 1;
             for mb in order.chunks(envs_per_mb) {
                 let picked = Instant::now();
                 let batch = rollout.minibatch(chunk, mb, self.ppo.normalize_advantage);
                 phases.prepare_seconds += picked.elapsed().as_secs_f64();
                 self.opt.zero_grad();
                 let (actor, critic) = self.backward(&batch);
-                let stepped = Instant::now();
-                let grad_norm = self.opt.clip_grad_norm(self.ppo.max_grad_norm);
-                self.opt.step();
-                phases.optimizer_seconds += stepped.elapsed().as_secs_f64();
                 phases.add(&actor.seconds, &critic.seconds);
                 for (s, v) in sums.iter_mut().zip([
                     actor.policy_loss,
@@ -409,11 +412,18 @@ impl Learner {
                     actor.entropy,
                     actor.approx_kl,
                     actor.clip_fraction,
-                    grad_norm,
                 ]) {
                     *s += v;
                 }
-                count += 1.0;
+                measured += 1.0;
+                if exceeds_target_kl(actor.approx_kl, self.ppo.target_kl) {
+                    break 'epochs; // this minibatch's step is not taken
+                }
+                let stepped = Instant::now();
+                grad_norms += self.opt.clip_grad_norm(self.ppo.max_grad_norm);
+                self.opt.step();
+                phases.optimizer_seconds += stepped.elapsed().as_secs_f64();
+                steps += 1.0;
             }
         }
         self.version = self.version.next();
@@ -421,13 +431,15 @@ impl Learner {
             learning_rate: self.opt.learning_rate(),
             ent_coef: self.ent_coef,
             policy_version: self.version.0,
-            policy_loss: sums[0] / count,
-            value_loss: sums[1] / count,
-            entropy: sums[2] / count,
-            approx_kl: sums[3] / count,
-            clip_fraction: sums[4] / count,
+            policy_loss: sums[0] / measured,
+            value_loss: sums[1] / measured,
+            entropy: sums[2] / measured,
+            approx_kl: sums[3] / measured,
+            clip_fraction: sums[4] / measured,
             explained_variance: ev,
-            grad_norm: sums[5] / count,
+            grad_norm: if steps > 0.0 { grad_norms / steps } else { 0.0 },
+            epochs,
+            optimizer_steps: steps as u64,
             update_seconds: start.elapsed().as_secs_f64(),
             phases,
         }
@@ -790,6 +802,31 @@ mod tests {
             .zip(b)
             .map(|(x, y)| (x - y).abs())
             .fold(0.0, f32::max)
+    }
+
+    /// Without a target every epoch steps every minibatch; a target KL far
+    /// below what one step moves the policy stops the update after its
+    /// first step (the first minibatch's policy is the rollout's: KL 0).
+    #[test]
+    fn target_kl_stops_the_epochs_early() {
+        let ppo = PpoConfig {
+            num_envs: 4,
+            n_steps: 32,
+            minibatch_size: 64,
+            n_epochs: 4,
+            ..PpoConfig::default()
+        };
+        let (mut full, chunk) = learner_and_chunk_with(ppo.clone(), Device::Cpu, 5);
+        let stats = full.update(&chunk);
+        assert_eq!((stats.epochs, stats.optimizer_steps), (4, 8));
+        let limited = PpoConfig {
+            target_kl: Some(1e-9),
+            ..ppo
+        };
+        let (mut limited, chunk) = learner_and_chunk_with(limited, Device::Cpu, 5);
+        let stats = limited.update(&chunk);
+        assert_eq!((stats.epochs, stats.optimizer_steps), (1, 1));
+        assert!(stats.approx_kl.is_finite() && stats.grad_norm > 0.0, "{stats:?}");
     }
 
     /// On a chunk its own weights collected, V-trace (ρ̄ = c̄ = 1) reads the
