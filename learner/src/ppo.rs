@@ -44,8 +44,9 @@ pub struct PpoConfig {
     /// Normalise advantages per minibatch (sb3: true).
     pub normalize_advantage: bool,
     /// Stop an update's epochs early once a minibatch's approximate KL
-    /// divergence from the rollout's policy exceeds 1.5 × this, that
-    /// minibatch's step not taken (sb3's `target_kl`: unset, no limit).
+    /// divergence from the policy PPO's ratio is taken against (`ratio`: the
+    /// rollout's, or π_prox) exceeds 1.5 × this, that minibatch's step not
+    /// taken (sb3's `target_kl`: unset, no limit).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target_kl: Option<f64>,
     /// Torch intra-op threads of the update. Local mode alternates rollouts

@@ -826,7 +826,10 @@ mod tests {
         let (mut limited, chunk) = learner_and_chunk_with(limited, Device::Cpu, 5);
         let stats = limited.update(&chunk);
         assert_eq!((stats.epochs, stats.optimizer_steps), (1, 1));
-        assert!(stats.approx_kl.is_finite() && stats.grad_norm > 0.0, "{stats:?}");
+        assert!(
+            stats.approx_kl.is_finite() && stats.grad_norm > 0.0,
+            "{stats:?}"
+        );
     }
 
     /// On a chunk its own weights collected, V-trace (ρ̄ = c̄ = 1) reads the
