@@ -751,14 +751,18 @@ pub fn baselines(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), Learn
         ));
     }
     for method in [Method::Joint, Method::DpP] {
-        let (runs, run_seeds): (Vec<&EvalReport>, Vec<u64>) = labelled
+        // Only the checkpoints' rows (the first `seeds.len()`), not a mean row.
+        let (runs, run_seeds): (Vec<&EvalReport>, Vec<u64>) = labelled[..seeds.len()]
             .iter()
             .zip(&seeds)
             .filter(|((_, r), _)| r.policy == method.name())
             .map(|((_, r), &seed)| (r, seed))
             .unzip();
-        let distinct: std::collections::BTreeSet<u64> = run_seeds.iter().copied().collect();
-        if runs.len() >= 2 && distinct.len() < runs.len() {
+        if runs.len() < 2 {
+            continue;
+        }
+        let distinct: std::collections::BTreeSet<u64> = run_seeds.into_iter().collect();
+        if distinct.len() < runs.len() {
             // Two checkpoints of one seed (say a run's best and last) are not
             // independent samples: no standard error across seeds from them.
             tracing::warn!(
@@ -767,14 +771,14 @@ pub fn baselines(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), Learn
                 seeds = distinct.len(),
                 "checkpoints share training seeds: no mean-across-seeds row"
             );
-        } else if runs.len() >= 2 {
-            let name = format!(
-                "{} (mean ± SE across {} seeds)",
-                PolicyKind::Learned(method).paper_name(),
-                runs.len()
-            );
-            labelled.push((name, report::across_seeds(method.name(), &runs)));
+            continue;
         }
+        let name = format!(
+            "{} (mean ± SE across {} seeds)",
+            PolicyKind::Learned(method).paper_name(),
+            runs.len()
+        );
+        labelled.push((name, report::across_seeds(method.name(), &runs)));
     }
     for &p in &RULE_POLICIES {
         tracing::info!(policy = p.name(), episodes = args.episodes, "evaluating");

@@ -759,16 +759,24 @@ mod tests {
         (learner, weights)
     }
 
-    /// A small learner with `advantages`, and a chunk its current weights
-    /// collected.
-    fn learner_and_chunk(advantages: AdvantageEstimator) -> (Learner, TrajectoryChunk) {
-        let ppo = PpoConfig {
+    /// The small update of these tests: 4 environments × 32 steps, two
+    /// minibatches of 64, 4 epochs.
+    fn small_ppo() -> PpoConfig {
+        PpoConfig {
             num_envs: 4,
             n_steps: 32,
             minibatch_size: 64,
             n_epochs: 4,
-            advantages: Some(advantages),
             ..PpoConfig::default()
+        }
+    }
+
+    /// A small learner with `advantages`, and a chunk its current weights
+    /// collected.
+    fn learner_and_chunk(advantages: AdvantageEstimator) -> (Learner, TrajectoryChunk) {
+        let ppo = PpoConfig {
+            advantages: Some(advantages),
+            ..small_ppo()
         };
         learner_and_chunk_with(ppo, Device::Cpu, 5)
     }
@@ -809,13 +817,7 @@ mod tests {
     /// first step (the first minibatch's policy is the rollout's: KL 0).
     #[test]
     fn target_kl_stops_the_epochs_early() {
-        let ppo = PpoConfig {
-            num_envs: 4,
-            n_steps: 32,
-            minibatch_size: 64,
-            n_epochs: 4,
-            ..PpoConfig::default()
-        };
+        let ppo = small_ppo();
         let (mut full, chunk) = learner_and_chunk_with(ppo.clone(), Device::Cpu, 5);
         let stats = full.update(&chunk);
         assert_eq!((stats.epochs, stats.optimizer_steps), (4, 8));
