@@ -928,11 +928,7 @@ pub fn info(out: &mut impl Write) -> Result<(), LearnerError> {
         tch::get_num_threads(),
         tch::get_num_interop_threads()
     )?;
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|text| crate::device::cpu_summary(&text))
-        .unwrap_or_else(|| "unknown (no /proc/cpuinfo)".into());
-    writeln!(out, "cpu: {cpu}")?;
+    writeln!(out, "cpu: {}", crate::device::this_cpu())?;
     writeln!(
         out,
         "mkl: {}, openmp: {}",

@@ -192,6 +192,15 @@ pub fn cpu_summary(cpuinfo: &str) -> Option<String> {
     ))
 }
 
+/// [`cpu_summary`] of this machine's `/proc/cpuinfo`, or a line saying why
+/// there is none: what `learner info` prints and `summary.json` records.
+pub fn this_cpu() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|text| cpu_summary(&text))
+        .unwrap_or_else(|| "unknown (no /proc/cpuinfo)".into())
+}
+
 /// A device as the logs and `learner info` name it: `cpu`, `cuda:N`.
 pub fn device_name(device: Device) -> String {
     match device {

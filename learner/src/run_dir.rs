@@ -31,6 +31,11 @@ pub struct Summary {
     pub best: Option<Best>,
     /// The run directory.
     pub run_dir: String,
+    /// The dialnav version that wrote this summary.
+    pub dialnav_version: String,
+    /// The CPU this session ran on ([`crate::device::this_cpu`]): its speed,
+    /// and bf16's, depend on it.
+    pub cpu: String,
 }
 
 /// One evaluation row of `evals.jsonl`.

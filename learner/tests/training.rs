@@ -93,6 +93,16 @@ fn easy_variant_is_learned_and_the_same_seed_gives_the_same_run() {
     ] {
         assert!(a.join(file).exists(), "{file} missing");
     }
+    // summary.json says which dialnav and which CPU the run came from.
+    let written: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(written["dialnav_version"], env!("CARGO_PKG_VERSION"));
+    assert_eq!(
+        written["cpu"],
+        dialnav_learner::device::this_cpu().as_str(),
+        "summary.json records the CPU as `learner info` names it"
+    );
+    assert!(!first.cpu.is_empty());
     let second = train(&config, &domain, &b, false);
     assert_eq!(first.best, second.best);
     assert_eq!(weights(&a.join("last")), weights(&b.join("last")));
