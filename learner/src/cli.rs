@@ -260,8 +260,9 @@ pub struct RunArgs {
     #[arg(long, value_name = "FILE", conflicts_with = "preset")]
     pub config: Option<PathBuf>,
     /// A named config instead of --config: `paper` (the default),
-    /// `annealed` (the learning rate decays linearly to 0) or `tuned`
-    /// (`annealed` with γ = 0.999).
+    /// `annealed` (the learning rate decays linearly to 0), `tuned`
+    /// (`annealed` with γ = 0.999) or `fast` (ours, for 1 M env steps: γ =
+    /// 0.999, 8 environments, target KL 0.02, an annealed entropy bonus).
     #[arg(long, value_enum)]
     pub preset: Option<Preset>,
     /// The method to train (overrides `train.method`).

@@ -86,11 +86,18 @@ pub enum Preset {
     /// reward and the success metric are undiscounted, and γ = 0.99 taxes a
     /// retry round about as much as its step costs (docs/RESULTS.md).
     Tuned,
+    /// Ours, not the paper's: for a 1,000,000-step budget (its
+    /// `train.total_steps`). `tuned`'s discount with a constant learning
+    /// rate, 8 environments and minibatches of 1,024 (four times the
+    /// updates per env step), a target KL of 0.02 and an entropy bonus of
+    /// 0.01 annealed linearly to 0 (docs/RESULTS.md, "Toward `--preset
+    /// fast`").
+    Fast,
 }
 
 impl Preset {
     /// Every preset, in the order `--preset` lists them.
-    pub const ALL: [Preset; 3] = [Preset::Paper, Preset::Annealed, Preset::Tuned];
+    pub const ALL: [Preset; 4] = [Preset::Paper, Preset::Annealed, Preset::Tuned, Preset::Fast];
 
     /// The command-line name.
     pub fn name(self) -> &'static str {
@@ -98,6 +105,7 @@ impl Preset {
             Preset::Paper => "paper",
             Preset::Annealed => "annealed",
             Preset::Tuned => "tuned",
+            Preset::Fast => "fast",
         }
     }
 
@@ -131,8 +139,16 @@ impl Preset {
         if matches!(self, Preset::Annealed | Preset::Tuned) {
             c.ppo.lr_schedule = crate::ppo::Schedule::Linear;
         }
-        if self == Preset::Tuned {
+        if matches!(self, Preset::Tuned | Preset::Fast) {
             c.ppo.gamma = 0.999;
+        }
+        if self == Preset::Fast {
+            c.ppo.num_envs = 8;
+            c.ppo.minibatch_size = 1024;
+            c.ppo.target_kl = Some(0.02);
+            c.ppo.ent_coef = 0.01;
+            c.ppo.ent_schedule = crate::ppo::Schedule::Linear;
+            c.train.total_steps = 1_000_000;
         }
         c
     }
@@ -354,6 +370,31 @@ mod tests {
             },
             annealed
         );
+        let fast = Preset::Fast.config();
+        assert_eq!(
+            RunConfig {
+                ppo: PpoConfig {
+                    lr_schedule: Schedule::Constant,
+                    ..tuned.ppo.clone()
+                },
+                ..tuned.clone()
+            },
+            RunConfig {
+                ppo: PpoConfig {
+                    num_envs: paper.ppo.num_envs,
+                    minibatch_size: paper.ppo.minibatch_size,
+                    target_kl: None,
+                    ent_coef: paper.ppo.ent_coef,
+                    ent_schedule: paper.ppo.ent_schedule,
+                    ..fast.ppo.clone()
+                },
+                train: TrainConfig::default(),
+                ..fast.clone()
+            },
+            "fast is tuned's discount at a constant rate plus what it names"
+        );
+        assert_eq!(fast.train.total_steps, 1_000_000);
+        assert_eq!(fast.ppo.target_kl, Some(0.02));
         for preset in Preset::ALL {
             preset.config().validate("preset").unwrap();
         }

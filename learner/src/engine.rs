@@ -423,7 +423,8 @@ impl<'a, T: Transport> Engine<'a, T> {
                 / session.max(1e-9),
             best: self.state.best,
             run_dir: self.opts.run_dir.display().to_string(),
-            dialnav_version: env!("CARGO_PKG_VERSION").to_owned(),
+            dialnav_version: dialnav_proto::build_info::VERSION.to_owned(),
+            revision: dialnav_proto::build_info::REVISION.to_owned(),
             cpu: crate::device::this_cpu(),
         };
         let line = run_dir::write_summary(&self.opts.run_dir, &summary)?;

@@ -33,6 +33,8 @@ pub struct Summary {
     pub run_dir: String,
     /// The dialnav version that wrote this summary.
     pub dialnav_version: String,
+    /// The git commit the binary was built from (`learner --version`).
+    pub revision: String,
     /// The CPU this session ran on ([`crate::device::this_cpu`]): its speed,
     /// and bf16's, depend on it.
     pub cpu: String,

@@ -855,3 +855,45 @@ fn play_plays_an_episode_through_stdin_and_q_quits() {
         "neither --checkpoint nor --policy"
     );
 }
+
+/// `--preset fast` trains with the settings it names, for its own budget
+/// unless `--total-steps` says otherwise.
+#[test]
+fn preset_fast_trains_with_its_settings() {
+    let (_, domain) = easy_config();
+    let dir = std::env::temp_dir().join(format!("dialnav-cli-fast-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let o = learner(&[
+        "local",
+        "--preset",
+        "fast",
+        "--domain",
+        domain.to_str().unwrap(),
+        "--total-steps",
+        "1024",
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(
+        summary["env_steps"], 1024,
+        "8 environments × 128 steps: {out}"
+    );
+    assert_eq!(summary["updates"], 1, "{out}");
+    let config: toml::Table = std::fs::read_to_string(dir.join("config.toml"))
+        .unwrap()
+        .parse()
+        .unwrap();
+    let ppo = &config["ppo"];
+    assert_eq!(ppo["num_envs"].as_integer(), Some(8));
+    assert_eq!(ppo["minibatch_size"].as_integer(), Some(1024));
+    assert_eq!(ppo["gamma"].as_float(), Some(0.999));
+    assert_eq!(ppo["target_kl"].as_float(), Some(0.02));
+    assert_eq!(ppo["ent_coef"].as_float(), Some(0.01));
+    assert_eq!(ppo["ent_schedule"].as_str(), Some("linear"));
+    assert_eq!(ppo["lr_schedule"].as_str(), Some("constant"));
+    assert_eq!(config["train"]["total_steps"].as_integer(), Some(1024));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -97,6 +97,7 @@ fn easy_variant_is_learned_and_the_same_seed_gives_the_same_run() {
     let written: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(a.join("summary.json")).unwrap()).unwrap();
     assert_eq!(written["dialnav_version"], env!("CARGO_PKG_VERSION"));
+    assert_eq!(written["revision"], dialnav_proto::build_info::REVISION);
     assert_eq!(
         written["cpu"],
         dialnav_learner::device::this_cpu().as_str(),

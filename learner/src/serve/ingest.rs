@@ -45,7 +45,8 @@ pub(super) fn run(mut t: GrpcTransport, opts: &RunOptions) -> Result<Summary, Le
         env_steps_per_second: env_steps as f64 / wall_seconds.max(1e-9),
         best: None,
         run_dir: opts.run_dir.display().to_string(),
-        dialnav_version: env!("CARGO_PKG_VERSION").to_owned(),
+        dialnav_version: dialnav_proto::build_info::VERSION.to_owned(),
+        revision: dialnav_proto::build_info::REVISION.to_owned(),
         cpu: crate::device::this_cpu(),
     };
     println!(
