@@ -28,7 +28,7 @@ use crate::config::RunConfig;
 use crate::device::device_name;
 use crate::learned::{TRAINING_EVAL_SET, evaluate_model};
 use crate::ppo::scheduled_value;
-use crate::run_dir::{self, EvalRow, Log, Summary, UpdateRow};
+use crate::run_dir::{self, EvalRow, Log, Provenance, Summary, UpdateRow};
 use crate::train::{Learner, UpdateStats};
 
 /// Why the transport failed.
@@ -423,9 +423,7 @@ impl<'a, T: Transport> Engine<'a, T> {
                 / session.max(1e-9),
             best: self.state.best,
             run_dir: self.opts.run_dir.display().to_string(),
-            dialnav_version: dialnav_proto::build_info::VERSION.to_owned(),
-            revision: dialnav_proto::build_info::REVISION.to_owned(),
-            cpu: crate::device::this_cpu(),
+            provenance: Provenance::here(),
         };
         let line = run_dir::write_summary(&self.opts.run_dir, &summary)?;
         writeln!(out, "{line}")?;

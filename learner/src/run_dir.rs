@@ -31,13 +31,32 @@ pub struct Summary {
     pub best: Option<Best>,
     /// The run directory.
     pub run_dir: String,
-    /// The dialnav version that wrote this summary.
+    /// What wrote it and where.
+    #[serde(flatten)]
+    pub provenance: Provenance,
+}
+
+/// The build and the machine a summary came from.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Provenance {
+    /// The dialnav version that wrote the summary.
     pub dialnav_version: String,
     /// The git commit the binary was built from (`learner --version`).
     pub revision: String,
     /// The CPU this session ran on ([`crate::device::this_cpu`]): its speed,
     /// and bf16's, depend on it.
     pub cpu: String,
+}
+
+impl Provenance {
+    /// This binary on this machine.
+    pub fn here() -> Self {
+        Provenance {
+            dialnav_version: dialnav_proto::build_info::VERSION.to_owned(),
+            revision: dialnav_proto::build_info::REVISION.to_owned(),
+            cpu: crate::device::this_cpu(),
+        }
+    }
 }
 
 /// One evaluation row of `evals.jsonl`.

@@ -103,7 +103,7 @@ fn easy_variant_is_learned_and_the_same_seed_gives_the_same_run() {
         dialnav_learner::device::this_cpu().as_str(),
         "summary.json records the CPU as `learner info` names it"
     );
-    assert!(!first.cpu.is_empty());
+    assert!(!first.provenance.cpu.is_empty());
     let second = train(&config, &domain, &b, false);
     assert_eq!(first.best, second.best);
     assert_eq!(weights(&a.join("last")), weights(&b.join("last")));

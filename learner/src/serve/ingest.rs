@@ -11,7 +11,7 @@ use dialnav_common::agent::rollout::PolicyVersion;
 use super::transport::GrpcTransport;
 use crate::LearnerError;
 use crate::engine::{RunOptions, Transport};
-use crate::run_dir::Summary;
+use crate::run_dir::{Provenance, Summary};
 
 /// Runs the benchmark on the serve's transport; prints and returns the
 /// summary (no run directory is written).
@@ -45,9 +45,7 @@ pub(super) fn run(mut t: GrpcTransport, opts: &RunOptions) -> Result<Summary, Le
         env_steps_per_second: env_steps as f64 / wall_seconds.max(1e-9),
         best: None,
         run_dir: opts.run_dir.display().to_string(),
-        dialnav_version: dialnav_proto::build_info::VERSION.to_owned(),
-        revision: dialnav_proto::build_info::REVISION.to_owned(),
-        cpu: crate::device::this_cpu(),
+        provenance: Provenance::here(),
     };
     println!(
         "{}",
