@@ -301,6 +301,16 @@ pub struct RunArgs {
     /// logs start empty (without it such a directory is refused).
     #[arg(long, conflicts_with = "resume")]
     pub overwrite: bool,
+    /// Start this fresh run from the policy weights of a checkpoint
+    /// directory (`RUN_DIR/best`, `RUN_DIR/last`): a curriculum, or
+    /// fine-tuning under other `[env]`, `[ppo]` or `[train]` values. Its
+    /// method and `[policy]` must be this run's and its domain give the same
+    /// input width and action count; Adam's moments, the counters and the
+    /// schedules start fresh. Recorded in `RUN_DIR/init_from.json`. A
+    /// resumed run (`--resume`, or `--resume auto` finding a checkpoint)
+    /// continues from its own weights instead.
+    #[arg(long, value_name = "CHECKPOINT")]
+    pub init_from: Option<PathBuf>,
     /// Domain file; default: the paper's domain.
     #[arg(long, value_name = "FILE")]
     pub domain: Option<PathBuf>,

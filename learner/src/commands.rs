@@ -585,6 +585,12 @@ pub fn resolve_run(
             (config, domain, run_dir, false)
         }
         Some(Resume::Always) => {
+            if args.init_from.is_some() {
+                return Err(LearnerError::Option {
+                    option: "--init-from",
+                    message: "starts a fresh run; a resumed run continues from its own weights (drop --init-from, or use --resume auto)".into(),
+                });
+            }
             if args.config.is_some()
                 || args.preset.is_some()
                 || args.domain.is_some()
@@ -642,6 +648,7 @@ pub fn resolve_run(
             overwrite: args.overwrite,
             domain_toml,
             device,
+            init_from: if resume { None } else { args.init_from.clone() },
         },
     ))
 }

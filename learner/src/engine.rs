@@ -103,6 +103,10 @@ pub struct RunOptions {
     /// resolved). Weights still leave the engine as CPU `FlatWeights`,
     /// checkpoints hold CPU tensors, evaluation runs on a CPU copy.
     pub device: Device,
+    /// A fresh run's starting weights: the policy of this checkpoint
+    /// directory (`--init-from`); `None`: the seed's initialisation.
+    /// Ignored on resume.
+    pub init_from: Option<PathBuf>,
 }
 
 impl RunOptions {
@@ -115,6 +119,43 @@ impl RunOptions {
             "run config [env]",
         )?))
     }
+}
+
+/// Loads the policy of the checkpoint `source` into a fresh run's `learner`
+/// (`--init-from`), once its method and `[policy]` are the run's; the
+/// weights' names and shapes are checked by the loader (another domain's
+/// input width or action count is refused there).
+fn init_from(
+    source: &Path,
+    config: &RunConfig,
+    learner: &mut Learner,
+) -> Result<run_dir::InitFrom, LearnerError> {
+    let refused = |message: String| LearnerError::Option {
+        option: "--init-from",
+        message: format!("{}: {message}", source.display()),
+    };
+    let (trained, _) = checkpoint::read_config(source).map_err(|e| refused(e.to_string()))?;
+    if trained.train.method != config.train.method {
+        return Err(refused(format!(
+            "the checkpoint is a {} policy, this run trains {}",
+            trained.train.method.name(),
+            config.train.method.name()
+        )));
+    }
+    if trained.policy != config.policy {
+        return Err(refused(
+            "the checkpoint's [policy] differs from this run's: the networks would not match"
+                .into(),
+        ));
+    }
+    checkpoint::load_model(source, learner.model_mut()).map_err(|e| refused(e.to_string()))?;
+    let state = checkpoint::read_state(source).map_err(|e| refused(e.to_string()))?;
+    tracing::info!(checkpoint = %source.display(), env_steps = state.env_steps, "initialised from a checkpoint");
+    Ok(run_dir::InitFrom {
+        checkpoint: source.display().to_string(),
+        env_steps: state.env_steps,
+        policy_version: state.updates,
+    })
 }
 
 /// How the engine was started, for building its transport.
@@ -236,7 +277,14 @@ impl<'a, T: Transport> Engine<'a, T> {
                 ),
             });
         }
+        let init = match (&opts.init_from, opts.resume) {
+            (Some(source), false) => Some(init_from(source, config, &mut learner)?),
+            _ => None,
+        };
         run_dir::prepare(run_dir, config)?;
+        if let Some(init) = &init {
+            run_dir::write_init_from(run_dir, init)?;
+        }
 
         let transport = make_transport(EngineStart {
             sim: sim.clone(),

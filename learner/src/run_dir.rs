@@ -159,7 +159,7 @@ pub fn contents(run_dir: &Path) -> Result<RunDirContents, LearnerError> {
 /// and the summary, so nothing of the old run is taken for the new one's.
 /// The logs are truncated when opened; `config.toml` is rewritten; other
 /// files (the user's) are left alone.
-pub const OLD_RUN_ENTRIES: [&str; 7] = [
+pub const OLD_RUN_ENTRIES: [&str; 8] = [
     "best",
     "last",
     "best.prev",
@@ -167,7 +167,29 @@ pub const OLD_RUN_ENTRIES: [&str; 7] = [
     ".best.tmp",
     ".last.tmp",
     "summary.json",
+    INIT_FROM_FILE,
 ];
+
+/// The file that records a fresh run's starting weights (`--init-from`).
+pub const INIT_FROM_FILE: &str = "init_from.json";
+
+/// Where a run's starting weights came from (`RUN_DIR/init_from.json`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct InitFrom {
+    /// The checkpoint directory, as given.
+    pub checkpoint: String,
+    /// Env steps the checkpoint's run had trained for.
+    pub env_steps: u64,
+    /// The checkpoint's policy version (its updates).
+    pub policy_version: u64,
+}
+
+/// Writes `RUN_DIR/init_from.json`.
+pub fn write_init_from(run_dir: &Path, init: &InitFrom) -> Result<(), LearnerError> {
+    let path = run_dir.join(INIT_FROM_FILE);
+    let line = serde_json::to_string(init).expect("InitFrom serializes");
+    std::fs::write(&path, format!("{line}\n")).map_err(write_err(&path))
+}
 
 /// Removes [`OLD_RUN_ENTRIES`] from `run_dir` (`--overwrite`).
 pub fn clear_run(run_dir: &Path) -> Result<(), LearnerError> {

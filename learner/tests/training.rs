@@ -59,12 +59,34 @@ fn try_train(
     resume: bool,
     overwrite: bool,
 ) -> Result<Summary, LearnerError> {
-    let opts = RunOptions {
+    run_local(
+        config,
+        &options(domain, dir, resume, overwrite),
+        &mut std::io::sink(),
+    )
+}
+
+fn options(domain: &str, dir: &Path, resume: bool, overwrite: bool) -> RunOptions {
+    RunOptions {
         run_dir: dir.to_path_buf(),
         resume,
         overwrite,
         domain_toml: domain.to_owned(),
         device: Device::Cpu,
+        init_from: None,
+    }
+}
+
+/// A fresh run whose weights start as `init`'s (`--init-from`).
+fn train_from(
+    config: &RunConfig,
+    domain: &str,
+    dir: &Path,
+    init: &Path,
+) -> Result<Summary, LearnerError> {
+    let opts = RunOptions {
+        init_from: Some(init.to_path_buf()),
+        ..options(domain, dir, false, false)
     };
     run_local(config, &opts, &mut std::io::sink())
 }
@@ -109,6 +131,59 @@ fn easy_variant_is_learned_and_the_same_seed_gives_the_same_run() {
     assert_eq!(weights(&a.join("last")), weights(&b.join("last")));
     let evals = |d: &Path| std::fs::read_to_string(d.join("evals.csv")).unwrap();
     assert_eq!(evals(&a), evals(&b));
+}
+
+#[test]
+fn a_fresh_run_started_from_a_checkpoint_begins_with_its_policy() {
+    let (config, domain) = easy();
+    let source = temp_dir("init-source");
+    let trained = train(&config, &domain, &source, false).best.unwrap();
+    assert!(trained.success_rate >= 0.9, "{}", trained.success_rate);
+    let best = source.join("best");
+    // One update of 512 env steps, then an evaluation of 100 episodes.
+    let (short, _) = easy_short(512, 512, 100);
+    let (from, fresh) = (temp_dir("init-from"), temp_dir("init-fresh"));
+    let started = train_from(&short, &domain, &from, &best).unwrap();
+    let unstarted = train(&short, &domain, &fresh, false);
+    let success = |s: &Summary| s.best.unwrap().success_rate;
+    assert!(
+        success(&started) >= 0.9 && success(&unstarted) < 0.5,
+        "after one update: {} from the checkpoint, {} from the seed's weights",
+        success(&started),
+        success(&unstarted)
+    );
+    let init: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(from.join("init_from.json")).unwrap())
+            .unwrap();
+    assert_eq!(init["checkpoint"], best.display().to_string());
+    assert_eq!(init["env_steps"], trained.env_steps);
+
+    // Refused before the run directory is made: another method, another
+    // [policy], another domain's input width.
+    let mut dpp = short.clone();
+    dpp.train.method = dialnav_learner::config::Method::DpP;
+    let mut smaller = short.clone();
+    smaller.policy.lstm_hidden = 32;
+    let paper = dialnav_common::env::domain::PAPER_DOMAIN_TOML;
+    for (name, config, domain, says) in [
+        ("method", &dpp, domain.as_str(), "dp-p"),
+        ("policy", &smaller, domain.as_str(), "[policy]"),
+        ("domain", &short, paper, "shape"),
+    ] {
+        let dir = temp_dir(&format!("init-refused-{name}"));
+        let err = train_from(config, domain, &dir, &best)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("--init-from") && err.contains(says),
+            "{name}: {err}"
+        );
+        assert!(
+            !dir.exists(),
+            "{name}: a refused run made {}",
+            dir.display()
+        );
+    }
 }
 
 #[test]

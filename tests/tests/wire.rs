@@ -93,6 +93,7 @@ async fn start_with(options: ServeOptions, tag: &str) -> Running {
         overwrite: false,
         domain_toml: data("two_rooms.toml"),
         device: tch::Device::Cpu,
+        init_from: None,
     };
     let task = tokio::spawn(serve(
         Listeners {

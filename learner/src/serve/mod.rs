@@ -642,6 +642,7 @@ mod tests {
             overwrite: true,
             domain_toml: PAPER_DOMAIN_TOML.to_owned(),
             device: tch::Device::Cpu,
+            init_from: None,
         };
         let options = ServeOptions {
             engine_stop_grace: Duration::from_millis(300),

@@ -205,6 +205,7 @@ mod tests {
             overwrite: false,
             domain_toml: String::new(),
             device: tch::Device::Cpu,
+            init_from: None,
         };
         let shape = RunShape::new(InputKind::Joint, &Sim::paper());
         let metrics = Arc::new(LearnerMetrics::new());
