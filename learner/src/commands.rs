@@ -328,6 +328,12 @@ pub fn serve(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerE
             "must be at least 2 (an actor keeps its weights stream open beside a push)".into(),
         ));
     }
+    if args.ingest_only && args.run.init_from.is_some() {
+        return Err(option(
+            "--init-from",
+            "--ingest-only trains no policy; drop one of them".into(),
+        ));
+    }
     if args.ingest_only && args.mode == ModeName::Sync {
         return Err(option(
             "--ingest-only",
@@ -634,6 +640,9 @@ pub fn resolve_run(
             }
         }
     };
+    if resume && let Some(init) = &args.init_from {
+        tracing::warn!(init_from = %init.display(), run_dir = %run_dir.display(), "continuing the run from its own weights; --init-from applies only to a fresh start and is not used");
+    }
     config.ppo.resolve_for(chunks);
     if let Some(n) = args.total_steps {
         config.train.total_steps = n;

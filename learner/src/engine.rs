@@ -124,7 +124,9 @@ impl RunOptions {
 /// Loads the policy of the checkpoint `source` into a fresh run's `learner`
 /// (`--init-from`), once its method and `[policy]` are the run's; the
 /// weights' names and shapes are checked by the loader (another domain's
-/// input width or action count is refused there).
+/// input width or action count is refused there). `source` is resolved
+/// once (to `<source>.prev` where `source` fails its manifest), so the
+/// config, the weights and the recorded counters come from one checkpoint.
 fn init_from(
     source: &Path,
     config: &RunConfig,
@@ -134,7 +136,8 @@ fn init_from(
         option: "--init-from",
         message: format!("{}: {message}", source.display()),
     };
-    let (trained, _) = checkpoint::read_config(source).map_err(|e| refused(e.to_string()))?;
+    let dir = checkpoint::resolve(source).map_err(|e| refused(e.to_string()))?;
+    let (trained, _) = checkpoint::read_config(&dir).map_err(|e| refused(e.to_string()))?;
     if trained.train.method != config.train.method {
         return Err(refused(format!(
             "the checkpoint is a {} policy, this run trains {}",
@@ -143,16 +146,16 @@ fn init_from(
         )));
     }
     if trained.policy != config.policy {
-        return Err(refused(
-            "the checkpoint's [policy] differs from this run's: the networks would not match"
-                .into(),
-        ));
+        return Err(refused(format!(
+            "the checkpoint's [policy] ({:?}) differs from this run's ({:?}): the networks would not match",
+            trained.policy, config.policy
+        )));
     }
-    checkpoint::load_model(source, learner.model_mut()).map_err(|e| refused(e.to_string()))?;
-    let state = checkpoint::read_state(source).map_err(|e| refused(e.to_string()))?;
-    tracing::info!(checkpoint = %source.display(), env_steps = state.env_steps, "initialised from a checkpoint");
+    checkpoint::load_model(&dir, learner.model_mut()).map_err(|e| refused(e.to_string()))?;
+    let state = checkpoint::read_state(&dir).map_err(|e| refused(e.to_string()))?;
+    tracing::info!(checkpoint = %dir.display(), env_steps = state.env_steps, "initialised from a checkpoint");
     Ok(run_dir::InitFrom {
-        checkpoint: source.display().to_string(),
+        checkpoint: dir.display().to_string(),
         env_steps: state.env_steps,
         policy_version: state.updates,
     })
@@ -262,25 +265,31 @@ impl<'a, T: Transport> Engine<'a, T> {
                 tracing::warn!(checkpoint = %run_dir.join(name).display(), "removed the temporary directory of an unfinished save");
             }
         }
+        let mut init = None;
         if opts.resume {
             checkpoint::load_model(&last_dir, learner.model_mut())?;
             state = checkpoint::load_training(&last_dir, learner.optimizer_mut())?;
             learner.restore_counters(PolicyVersion(state.updates), state.learner_rng.clone());
-        } else if opts.overwrite {
-            run_dir::clear_run(run_dir)?;
-        } else if run_dir::is_non_empty(run_dir)? {
-            return Err(LearnerError::Option {
-                option: "--run-dir",
-                message: format!(
-                    "{} is not empty; pass --resume to continue it, --overwrite to start over, or choose another directory",
-                    run_dir.display()
-                ),
-            });
+        } else {
+            if !opts.overwrite && run_dir::is_non_empty(run_dir)? {
+                return Err(LearnerError::Option {
+                    option: "--run-dir",
+                    message: format!(
+                        "{} is not empty; pass --resume to continue it, --overwrite to start over, or choose another directory",
+                        run_dir.display()
+                    ),
+                });
+            }
+            // Read before --overwrite clears anything: a refused checkpoint
+            // leaves the old run as it was, and one inside the run directory
+            // (`--init-from RUN_DIR/best`) is read before it is removed.
+            if let Some(source) = &opts.init_from {
+                init = Some(init_from(source, config, &mut learner)?);
+            }
+            if opts.overwrite {
+                run_dir::clear_run(run_dir)?;
+            }
         }
-        let init = match (&opts.init_from, opts.resume) {
-            (Some(source), false) => Some(init_from(source, config, &mut learner)?),
-            _ => None,
-        };
         run_dir::prepare(run_dir, config)?;
         if let Some(init) = &init {
             run_dir::write_init_from(run_dir, init)?;

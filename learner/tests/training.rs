@@ -83,10 +83,11 @@ fn train_from(
     domain: &str,
     dir: &Path,
     init: &Path,
+    overwrite: bool,
 ) -> Result<Summary, LearnerError> {
     let opts = RunOptions {
         init_from: Some(init.to_path_buf()),
-        ..options(domain, dir, false, false)
+        ..options(domain, dir, false, overwrite)
     };
     run_local(config, &opts, &mut std::io::sink())
 }
@@ -143,7 +144,7 @@ fn a_fresh_run_started_from_a_checkpoint_begins_with_its_policy() {
     // One update of 512 env steps, then an evaluation of 100 episodes.
     let (short, _) = easy_short(512, 512, 100);
     let (from, fresh) = (temp_dir("init-from"), temp_dir("init-fresh"));
-    let started = train_from(&short, &domain, &from, &best).unwrap();
+    let started = train_from(&short, &domain, &from, &best, false).unwrap();
     let unstarted = train(&short, &domain, &fresh, false);
     let success = |s: &Summary| s.best.unwrap().success_rate;
     assert!(
@@ -171,7 +172,7 @@ fn a_fresh_run_started_from_a_checkpoint_begins_with_its_policy() {
         ("domain", &short, paper, "shape"),
     ] {
         let dir = temp_dir(&format!("init-refused-{name}"));
-        let err = train_from(config, domain, &dir, &best)
+        let err = train_from(config, domain, &dir, &best, false)
             .unwrap_err()
             .to_string();
         assert!(
@@ -184,6 +185,19 @@ fn a_fresh_run_started_from_a_checkpoint_begins_with_its_policy() {
             dir.display()
         );
     }
+
+    // With --overwrite, the checkpoint is read before the old run is
+    // cleared: a refused one leaves that run whole, and one inside the run
+    // directory being overwritten still starts the new run.
+    let err = train_from(&dpp, &domain, &source, &best, true).unwrap_err();
+    assert!(err.to_string().contains("--init-from"), "{err}");
+    assert!(
+        best.join("model.safetensors").exists(),
+        "a refused --init-from cleared the old run"
+    );
+    let over = train_from(&short, &domain, &source, &best, true).unwrap();
+    assert!(success(&over) >= 0.9, "{}", success(&over));
+    assert!(source.join("init_from.json").exists());
 }
 
 #[test]
