@@ -657,7 +657,7 @@ pub fn resolve_run(
             overwrite: args.overwrite,
             domain_toml,
             device,
-            init_from: if resume { None } else { args.init_from.clone() },
+            init_from: args.init_from.clone(),
         },
     ))
 }

@@ -176,7 +176,8 @@ pub const INIT_FROM_FILE: &str = "init_from.json";
 /// Where a run's starting weights came from (`RUN_DIR/init_from.json`).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct InitFrom {
-    /// The checkpoint directory, as given.
+    /// The checkpoint directory read: as given, or its `.prev` copy where
+    /// the given one failed its manifest.
     pub checkpoint: String,
     /// Env steps the checkpoint's run had trained for.
     pub env_steps: u64,
