@@ -53,7 +53,7 @@ fn update(c: &mut Criterion) {
     for (method, bf16) in variants {
         let ppo = PpoConfig {
             sequence: method,
-            bf16,
+            bf16: bf16.into(),
             ..base.clone()
         };
         let mut learner = Learner::new(&policy, &ppo, 79, 20, 0, Device::Cpu);

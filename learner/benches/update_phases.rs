@@ -105,7 +105,7 @@ fn main() {
     for bf16 in [false, true] {
         for (threads, parallel) in [(2, false), (1, false), (2, true)] {
             let ppo = PpoConfig {
-                bf16,
+                bf16: bf16.into(),
                 torch_threads: threads,
                 parallel_networks: parallel,
                 ..base.clone()
@@ -150,7 +150,7 @@ fn main() {
     let bounds: Vec<f64> = variants
         .iter()
         .map(|v| {
-            let kind = if v.ppo.bf16 {
+            let kind = if v.learner.model().bf16() {
                 Kind::BFloat16
             } else {
                 Kind::Float

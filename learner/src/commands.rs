@@ -932,7 +932,8 @@ fn step_lines(sim: &Sim, house: HouseId, s: &StepRecord) -> String {
 
 /// `learner info`: the libtorch this binary loaded, a tensor computed with
 /// it, the CPU and its instruction sets, whether the CUDA library is loaded
-/// and the devices it sees, and the device `--device auto` trains on here.
+/// and the devices it sees, the device `--device auto` trains on here and
+/// the precision `ppo.bf16 = "auto"` picks on it.
 pub fn info(out: &mut impl Write) -> Result<(), LearnerError> {
     let t = tch::Tensor::from_slice(&[1.0f32, 2.0, 3.0]);
     let sum = t.f_sum(tch::Kind::Float)?.f_double_value(&[])?;
@@ -964,5 +965,11 @@ pub fn info(out: &mut impl Write) -> Result<(), LearnerError> {
     )?;
     let auto = DeviceChoice::Auto.resolve()?;
     writeln!(out, "device: --device auto trains on {}", device_name(auto))?;
+    let bf16 = crate::ppo::Bf16::Auto.resolve_with(auto, crate::device::this_cpu_has_bf16());
+    writeln!(
+        out,
+        "bf16: ppo.bf16 = \"auto\" computes the update in {} here",
+        if bf16 { "bf16" } else { "f32" }
+    )?;
     Ok(())
 }

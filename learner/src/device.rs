@@ -153,12 +153,7 @@ pub const CPU_FLAGS: [&str; 5] = ["avx2", "fma", "avx512f", "avx512_bf16", "amx_
 /// without bf16 instructions a bf16 update is emulated and much slower than
 /// f32 (docs/RESULTS.md). `None` when the text names no processor.
 pub fn cpu_summary(cpuinfo: &str) -> Option<String> {
-    let field = |key: &str| {
-        cpuinfo.lines().find_map(|l| {
-            let (k, v) = l.split_once(':')?;
-            (k.trim() == key).then(|| v.trim().to_owned())
-        })
-    };
+    let field = |key: &str| cpu_field(cpuinfo, key);
     let logical = cpuinfo
         .lines()
         .filter(|l| {
@@ -190,6 +185,30 @@ pub fn cpu_summary(cpuinfo: &str) -> Option<String> {
         "{model}{numbers}, {logical} logical CPU(s); {}",
         listed.join(", ")
     ))
+}
+
+/// The first value of `key` in `/proc/cpuinfo`'s text.
+fn cpu_field(cpuinfo: &str, key: &str) -> Option<String> {
+    cpuinfo.lines().find_map(|l| {
+        let (k, v) = l.split_once(':')?;
+        (k.trim() == key).then(|| v.trim().to_owned())
+    })
+}
+
+/// Whether the CPU `/proc/cpuinfo`'s text describes has bf16 instructions
+/// (AVX-512 BF16 or AMX BF16): what `ppo.bf16 = "auto"` turns bf16 on by.
+pub fn cpu_has_bf16(cpuinfo: &str) -> bool {
+    cpu_field(cpuinfo, "flags").is_some_and(|flags| {
+        flags
+            .split_whitespace()
+            .any(|f| f == "avx512_bf16" || f == "amx_bf16")
+    })
+}
+
+/// [`cpu_has_bf16`] of this machine (false where `/proc/cpuinfo` cannot be
+/// read).
+pub fn this_cpu_has_bf16() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|text| cpu_has_bf16(&text))
 }
 
 /// [`cpu_summary`] of this machine's `/proc/cpuinfo`, or a line saying why
@@ -231,6 +250,11 @@ mod tests {
             "Xeon, 1 logical CPU(s); no avx2, no fma, avx512f, avx512_bf16, amx_bf16"
         );
         assert_eq!(cpu_summary("no cpus here"), None);
+        assert!(!cpu_has_bf16(text));
+        assert!(cpu_has_bf16(bf16));
+        assert!(cpu_has_bf16("flags : avx2 amx_bf16\n"));
+        assert!(!cpu_has_bf16("flags : avx2 avx512_bf16x\n"));
+        assert!(!cpu_has_bf16("no flags line"));
     }
 
     #[test]

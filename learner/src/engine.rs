@@ -315,10 +315,15 @@ impl<'a, T: Transport> Engine<'a, T> {
         );
         progress.set_position(state.env_steps.min(total));
         let device = device_name(opts.device);
-        tracing::info!(method = method.name(), mode, device = %device, "training");
+        let precision = if learner.model().bf16() {
+            "bf16"
+        } else {
+            "f32"
+        };
+        tracing::info!(method = method.name(), mode, device = %device, precision, "training");
         writeln!(
             out,
-            "training {} in {mode} mode on {device}; run directory {}",
+            "training {} in {mode} mode on {device} ({precision} update); run directory {}",
             method.name(),
             run_dir.display()
         )?;

@@ -69,10 +69,11 @@ pub struct PpoConfig {
     /// exact; `bucketed` measured fastest).
     pub sequence: SequenceMethod,
     /// Compute the update's forward and backward passes in bfloat16 (the
-    /// weights, Adam and the losses stay f32). Its speed depends on the CPU
-    /// (README, "Performance": faster than f32 where the CPU has bf16
-    /// instructions, far slower on one without); off.
-    pub bf16: bool,
+    /// weights, Adam and the losses stay f32): `true`, `false`, or `"auto"`
+    /// ([`Bf16::resolve_with`]). Its speed depends on the CPU (README,
+    /// "Performance": faster than f32 where the CPU has bf16 instructions,
+    /// far slower on one without); off.
+    pub bf16: Bf16,
     /// The advantages and value targets of an update: `gae` (GAE over the
     /// behaviour critic's values, as sb3) or `vtrace` (IMPALA's V-trace over
     /// the current critic's values, with truncated importance weights of the
@@ -141,12 +142,80 @@ impl Default for PpoConfig {
             torch_threads: 2,
             parallel_networks: true,
             sequence: SequenceMethod::Bucketed,
-            bf16: false,
+            bf16: Bf16::Off,
             advantages: None,
             ratio: None,
             vtrace_rho_bar: 1.0,
             vtrace_c_bar: 1.0,
         }
+    }
+}
+
+/// Whether an update computes in bfloat16, as `ppo.bf16` spells it: `true`,
+/// `false`, or `"auto"`. The run's config keeps the choice, not what it
+/// resolved to, since that depends on the machine: a run resumed on
+/// another CPU resolves `auto` again there.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bf16 {
+    /// bf16 where it is fast: on a CPU with AVX-512 BF16 or AMX BF16
+    /// instructions; f32 on any other CPU and on CUDA (not yet measured
+    /// on a GPU).
+    Auto,
+    /// Always bf16 (emulated, and far slower than f32, on a CPU without
+    /// bf16 instructions).
+    On,
+    /// Always f32.
+    Off,
+}
+
+impl From<bool> for Bf16 {
+    fn from(on: bool) -> Bf16 {
+        if on { Bf16::On } else { Bf16::Off }
+    }
+}
+
+impl Bf16 {
+    /// Whether an update on `device` computes in bf16, `cpu_has_bf16`
+    /// saying whether this CPU has bf16 instructions
+    /// ([`crate::device::this_cpu_has_bf16`]).
+    pub fn resolve_with(self, device: tch::Device, cpu_has_bf16: bool) -> bool {
+        match self {
+            Bf16::On => true,
+            Bf16::Off => false,
+            Bf16::Auto => device == tch::Device::Cpu && cpu_has_bf16,
+        }
+    }
+}
+
+impl Serialize for Bf16 {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Bf16::Auto => s.serialize_str("auto"),
+            Bf16::On => s.serialize_bool(true),
+            Bf16::Off => s.serialize_bool(false),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Bf16 {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Bf16, D::Error> {
+        struct Visitor;
+        impl serde::de::Visitor<'_> for Visitor {
+            type Value = Bf16;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(r#"true, false or "auto""#)
+            }
+            fn visit_bool<E: serde::de::Error>(self, on: bool) -> Result<Bf16, E> {
+                Ok(Bf16::from(on))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Bf16, E> {
+                match v {
+                    "auto" => Ok(Bf16::Auto),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
+                }
+            }
+        }
+        d.deserialize_any(Visitor)
     }
 }
 
@@ -569,6 +638,35 @@ mod tests {
         assert!(!one.networks_in_parallel());
         let parsed: PpoConfig = toml::from_str("parallel_networks = true").unwrap();
         assert!(parsed.parallel_networks);
+    }
+
+    #[test]
+    fn bf16_is_true_false_or_auto_and_auto_follows_the_cpu() {
+        let parse = |text: &str| toml::from_str::<PpoConfig>(text).map(|c| c.bf16);
+        assert_eq!(parse("bf16 = true").unwrap(), Bf16::On);
+        assert_eq!(parse("bf16 = false").unwrap(), Bf16::Off);
+        assert_eq!(parse("bf16 = \"auto\"").unwrap(), Bf16::Auto);
+        for bad in ["bf16 = \"yes\"", "bf16 = 1"] {
+            let e = parse(bad).unwrap_err().to_string();
+            assert!(e.contains("bf16") && e.contains("\"auto\""), "{bad}: {e}");
+        }
+        // What a run directory's config.toml holds reads back the same.
+        for choice in [Bf16::On, Bf16::Off, Bf16::Auto] {
+            let c = PpoConfig {
+                bf16: choice,
+                ..PpoConfig::default()
+            };
+            let text = toml::to_string(&c).unwrap();
+            assert_eq!(toml::from_str::<PpoConfig>(&text).unwrap(), c, "{text}");
+        }
+        let cuda = tch::Device::Cuda(0);
+        let cpu = tch::Device::Cpu;
+        assert!(Bf16::Auto.resolve_with(cpu, true));
+        assert!(!Bf16::Auto.resolve_with(cpu, false));
+        assert!(!Bf16::Auto.resolve_with(cuda, true));
+        assert!(Bf16::On.resolve_with(cpu, false));
+        assert!(Bf16::On.resolve_with(cuda, false));
+        assert!(!Bf16::Off.resolve_with(cpu, true));
     }
 
     #[test]

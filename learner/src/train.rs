@@ -185,7 +185,10 @@ impl Learner {
         if device != Device::Cpu {
             model.var_store_mut().set_device(device);
         }
-        model.set_bf16(ppo.bf16);
+        model.set_bf16(
+            ppo.bf16
+                .resolve_with(device, crate::device::this_cpu_has_bf16()),
+        );
         let params = model.var_store().variables().into_iter().collect();
         Learner {
             opt: Adam::new(params, ppo.learning_rate, ppo.adam_eps),

@@ -326,6 +326,22 @@ fn info_finds_libtorch_without_ld_library_path() {
             cpu.contains("logical CPU(s)") && cpu.contains("avx512_bf16"),
             "{cpu}"
         );
+        // `bf16 = "auto"` picks bf16 exactly where the CPU line lists bf16
+        // instructions (and `--device auto` trains on the CPU).
+        let flags = cpu.rsplit_once("; ").map_or("", |(_, flags)| flags);
+        let has_bf16 = flags
+            .split(", ")
+            .any(|f| f == "avx512_bf16" || f == "amx_bf16");
+        let cpu_device = info_line(&out, "device: ").ends_with("trains on cpu");
+        let want = if has_bf16 && cpu_device {
+            "bf16"
+        } else {
+            "f32"
+        };
+        assert_eq!(
+            info_line(&out, "bf16: "),
+            format!("bf16: ppo.bf16 = \"auto\" computes the update in {want} here")
+        );
     }
 }
 

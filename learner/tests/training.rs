@@ -351,6 +351,43 @@ fn linear_schedules_move_the_learning_rate_and_the_entropy_weight_per_update() {
     );
 }
 
+#[test]
+fn bf16_auto_computes_in_bf16_exactly_where_the_cpu_has_bf16_and_the_config_keeps_auto() {
+    use dialnav_learner::ppo::Bf16;
+    let (mut config, domain) = easy_short(512, 512, 10); // one update
+    config.ppo.bf16 = Bf16::Auto;
+    let dir = temp_dir("bf16-auto");
+    let mut out = Vec::new();
+    run_local(&config, &options(&domain, &dir, false, false), &mut out).unwrap();
+    let out = String::from_utf8(out).unwrap();
+    let here = if dialnav_learner::device::this_cpu_has_bf16() {
+        "bf16"
+    } else {
+        "f32"
+    };
+    assert!(
+        out.contains(&format!(
+            "training joint in local mode on cpu ({here} update)"
+        )),
+        "{out}"
+    );
+    // The run keeps the choice, not this machine's answer to it.
+    let written = RunConfig::load(&dir.join("config.toml")).unwrap();
+    assert_eq!(written.ppo.bf16, Bf16::Auto);
+    for forced in [Bf16::On, Bf16::Off] {
+        config.ppo.bf16 = forced;
+        let mut out = Vec::new();
+        run_local(&config, &options(&domain, &dir, false, true), &mut out).unwrap();
+        let want = if forced == Bf16::On { "bf16" } else { "f32" };
+        assert!(
+            String::from_utf8(out)
+                .unwrap()
+                .contains(&format!("on cpu ({want} update)")),
+            "{forced:?}"
+        );
+    }
+}
+
 /// Why this machine cannot run the full-disk test, if it cannot: it needs
 /// root and a mount namespace of its own (`unshare --mount`).
 fn mount_namespace_unavailable() -> Option<String> {

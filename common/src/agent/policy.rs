@@ -455,6 +455,11 @@ impl ActorCritic {
         self.compute_kind = if bf16 { Kind::BFloat16 } else { Kind::Float };
     }
 
+    /// Whether the forward pass computes in bfloat16 ([`Self::set_bf16`]).
+    pub fn bf16(&self) -> bool {
+        self.compute_kind == Kind::BFloat16
+    }
+
     /// The number of actions.
     pub fn num_actions(&self) -> usize {
         self.num_actions as usize
