@@ -30,7 +30,7 @@ use crate::config::{Method, RunConfig};
 use crate::device::{DeviceChoice, cuda_device_count, cuda_library_loaded, device_name};
 use crate::engine::RunOptions;
 use crate::learned::{evaluate_model, load_policy, model_episodes};
-use crate::local::run_local;
+use crate::local::{StopRequest, run_local_until};
 use crate::policy_server::client::RemoteAgent;
 use crate::policy_server::{PolicyServerOptions, ServedPolicy};
 use crate::ppo::Chunks;
@@ -280,10 +280,31 @@ pub fn eval(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
     Ok(())
 }
 
-/// `learner local`: trains in local mode; prints progress and the summary.
+/// `learner local`: trains in local mode until the total steps or SIGTERM /
+/// Ctrl-C (then a final checkpoint, as `serve`); prints progress and the
+/// summary.
 pub fn local(args: &RunArgs, out: &mut impl Write) -> Result<Summary, LearnerError> {
     let (config, opts) = resolve_run(args, "local", Chunks::OnPolicy)?;
-    run_local(&config, &opts, out)
+    // The signal is watched on a runtime thread of its own; training stays
+    // on this one.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
+    let stop = StopRequest::new();
+    let watcher = runtime.spawn({
+        let stop = stop.clone();
+        async move {
+            dialnav_proto::shutdown::shutdown_signal().await;
+            tracing::info!("stop requested: the run ends after this update");
+            stop.request();
+        }
+    });
+    let result = run_local_until(&config, &opts, &stop, out);
+    watcher.abort();
+    // Aborted, or done after setting the flag: either way it has ended.
+    let _ = runtime.block_on(watcher);
+    result
 }
 
 /// `learner serve`: binds the listeners, prints their addresses, trains

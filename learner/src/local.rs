@@ -2,9 +2,12 @@
 //! rollout worker on its own thread, talking through in-process channels —
 //! the [`Transport`] the distributed mode implements over gRPC. Sync: each
 //! rollout is collected with the current policy version, so a run with a
-//! fixed seed is reproducible.
+//! fixed seed is reproducible. A [`StopRequest`] (SIGTERM or Ctrl-C, in
+//! `learner local`) ends the run at the next update boundary with a final
+//! checkpoint, from which `--resume` goes on exactly.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::thread::JoinHandle;
 
@@ -31,17 +34,46 @@ enum FromWorker {
     Failed(RolloutError),
 }
 
+/// A request that a local run stop: set from another thread (the signal
+/// watcher), read by the transport before it hands the worker a policy.
+#[derive(Debug, Clone, Default)]
+pub struct StopRequest(Arc<AtomicBool>);
+
+impl StopRequest {
+    /// No stop requested yet.
+    pub fn new() -> StopRequest {
+        StopRequest::default()
+    }
+
+    /// Asks the run to stop at its next update boundary.
+    pub fn request(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether a stop was asked for.
+    pub fn is_requested(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+}
+
 /// One rollout worker on its own thread.
 pub struct LocalTransport {
     to: Option<Sender<ToWorker>>,
     from: Receiver<FromWorker>,
     thread: Option<JoinHandle<()>>,
+    stop: StopRequest,
+    /// A stop was seen at `publish`: the worker was given nothing to
+    /// collect, so its state is the last chunk's end, which the engine's
+    /// final checkpoint records.
+    stopping: bool,
 }
 
 impl LocalTransport {
-    /// Starts the worker thread with a worker built (on that thread) by `make`.
+    /// Starts the worker thread with a worker built (on that thread) by
+    /// `make`; `stop` ends the run at the next [`Transport::publish`].
     pub fn spawn(
         make: impl FnOnce() -> Result<RolloutWorker, RolloutError> + Send + 'static,
+        stop: StopRequest,
     ) -> LocalTransport {
         let (to, rx) = channel::<ToWorker>();
         let (tx, from) = channel::<FromWorker>();
@@ -72,6 +104,8 @@ impl LocalTransport {
             to: Some(to),
             from,
             thread: Some(thread),
+            stop,
+            stopping: false,
         }
     }
 
@@ -97,10 +131,17 @@ impl Transport for LocalTransport {
         version: PolicyVersion,
         weights: Arc<FlatWeights>,
     ) -> Result<(), TransportError> {
+        if self.stop.is_requested() {
+            self.stopping = true;
+            return Ok(());
+        }
         self.send(ToWorker::Weights(version, weights))
     }
 
     fn next_chunk(&mut self) -> Result<Option<TrajectoryChunk>, TransportError> {
+        if self.stopping {
+            return Ok(None);
+        }
         match self.recv()? {
             FromWorker::Chunk(c) => Ok(Some(*c)),
             _ => Err(TransportError::OutOfTurn {
@@ -136,26 +177,42 @@ pub fn run_local(
     opts: &RunOptions,
     out: &mut impl std::io::Write,
 ) -> Result<Summary, LearnerError> {
+    run_local_until(config, opts, &StopRequest::new(), out)
+}
+
+/// [`run_local`], ending early with a final `RUN_DIR/last` once `stop` is
+/// requested (at the next update boundary: the chunk being collected and
+/// the update being made when it comes are finished and kept).
+pub fn run_local_until(
+    config: &RunConfig,
+    opts: &RunOptions,
+    stop: &StopRequest,
+    out: &mut impl std::io::Write,
+) -> Result<Summary, LearnerError> {
+    let stop = stop.clone();
     let (policy, ppo, seed) = (config.policy.clone(), config.ppo.clone(), config.train.seed);
     let make = move |start: EngineStart| {
-        LocalTransport::spawn(move || {
-            // One thread: batched inference over 32 environments gains
-            // nothing from a second, and a second OpenMP team on this thread
-            // contends with the update's (measured: the update took 3.0 s
-            // instead of 1.35 s on 2 cores).
-            tch::set_num_threads(1);
-            match start.worker {
-                Some(s) => RolloutWorker::restore(start.sim, &policy, s),
-                None => Ok(RolloutWorker::new(
-                    start.sim,
-                    start.shape.kind,
-                    &policy,
-                    ppo.num_envs,
-                    ppo.n_steps,
-                    seed,
-                )),
-            }
-        })
+        LocalTransport::spawn(
+            move || {
+                // One thread: batched inference over 32 environments gains
+                // nothing from a second, and a second OpenMP team on this thread
+                // contends with the update's (measured: the update took 3.0 s
+                // instead of 1.35 s on 2 cores).
+                tch::set_num_threads(1);
+                match start.worker {
+                    Some(s) => RolloutWorker::restore(start.sim, &policy, s),
+                    None => Ok(RolloutWorker::new(
+                        start.sim,
+                        start.shape.kind,
+                        &policy,
+                        ppo.num_envs,
+                        ppo.n_steps,
+                        seed,
+                    )),
+                }
+            },
+            stop,
+        )
     };
     let hooks = EngineHooks {
         observer: &NoObserver,
