@@ -395,120 +395,130 @@ fn write_cpu_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<(), Ch
     sync_file(path)
 }
 
-/// The directory to read a checkpoint from: `dir` when its manifest holds,
-/// else the previous one (`<dir>.prev`: a crash between the two renames of
-/// a save, or a damaged `dir`) with a warning naming what failed; an error
-/// naming both when neither holds.
-pub fn resolve(dir: &Path) -> Result<PathBuf, CheckpointError> {
-    let first = match verify(dir) {
-        Ok(()) => return Ok(dir.to_path_buf()),
-        Err(e) => e,
-    };
-    let prev = prev_dir(dir);
-    if !prev.exists() {
-        return Err(first);
-    }
-    match verify(&prev) {
-        Ok(()) => {
-            tracing::warn!(checkpoint = %dir.display(), error = %first, fallback = %prev.display(), "checkpoint unusable; using the previous one");
-            Ok(prev)
-        }
-        Err(second) => Err(invalid(
-            dir,
-            format!(
-                "unusable ({first}), and so is {} ({second})",
-                prev.display()
-            ),
-        )),
-    }
+/// A checkpoint opened for reading: the directory whose manifest held when
+/// it was opened ([`Checkpoint::open`]), so the config, the weights, the
+/// optimizer and the counters read from it come from one checkpoint and the
+/// manifest is checked once.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Checkpoint {
+    dir: PathBuf,
 }
 
-/// When the checkpoint [`resolve`] reads from `dir` was written (its
-/// manifest's modification time); `None` when there is none.
-pub fn written_at(dir: &Path) -> Option<std::time::SystemTime> {
-    let dir = resolve(dir).ok()?;
-    fs::metadata(dir.join(MANIFEST)).ok()?.modified().ok()
-}
-
-/// The run config and domain text a checkpoint was trained with.
-pub fn read_config(dir: &Path) -> Result<(RunConfig, String), CheckpointError> {
-    let dir = &resolve(dir)?;
-    let config_path = dir.join("config.toml");
-    let text = fs::read_to_string(&config_path).map_err(io(&config_path))?;
-    let config = RunConfig::from_toml_str(&text, &config_path.display().to_string())
-        .map_err(|e| invalid(&config_path, e.to_string()))?;
-    let domain_path = dir.join("domain.toml");
-    let domain = fs::read_to_string(&domain_path).map_err(io(&domain_path))?;
-    Ok((config, domain))
-}
-
-/// Loads the weights into `model`, on whatever device it lives on: the
-/// file's CPU tensors are copied to each variable's device.
-pub fn load_model(dir: &Path, model: &mut ActorCritic) -> Result<(), CheckpointError> {
-    let dir = &resolve(dir)?;
-    let path = dir.join("model.safetensors");
-    if !path.exists() {
-        return Err(invalid(&path, "missing: not a checkpoint directory"));
-    }
-    let tensors = Tensor::read_safetensors(&path).map_err(|e| invalid(&path, e.to_string()))?;
-    let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t);
-    let vars = model.var_store().variables();
-    for (name, var) in &vars {
-        let Some(t) = find(name) else {
-            return Err(invalid(&path, format!("lacks the weight `{name}`")));
+impl Checkpoint {
+    /// `dir` when its manifest holds, else the previous one (`<dir>.prev`:
+    /// a crash between the two renames of a save, or a damaged `dir`) with
+    /// a warning naming what failed; an error naming both when neither
+    /// holds.
+    pub fn open(dir: &Path) -> Result<Checkpoint, CheckpointError> {
+        let first = match verify(dir) {
+            Ok(()) => {
+                return Ok(Checkpoint {
+                    dir: dir.to_path_buf(),
+                });
+            }
+            Err(e) => e,
         };
-        if t.size() != var.size() {
-            return Err(invalid(
-                &path,
+        let prev = prev_dir(dir);
+        if !prev.exists() {
+            return Err(first);
+        }
+        match verify(&prev) {
+            Ok(()) => {
+                tracing::warn!(checkpoint = %dir.display(), error = %first, fallback = %prev.display(), "checkpoint unusable; using the previous one");
+                Ok(Checkpoint { dir: prev })
+            }
+            Err(second) => Err(invalid(
+                dir,
                 format!(
-                    "weight `{name}` has shape {:?}, the model {:?}",
-                    t.size(),
-                    var.size()
+                    "unusable ({first}), and so is {} ({second})",
+                    prev.display()
                 ),
-            ));
+            )),
         }
     }
-    tch::no_grad(|| {
+
+    /// The directory read: the one asked for, or its `.prev`.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// When it was written (its manifest's modification time).
+    pub fn written_at(&self) -> Option<std::time::SystemTime> {
+        fs::metadata(self.dir.join(MANIFEST)).ok()?.modified().ok()
+    }
+
+    /// The run config and domain text it was trained with.
+    pub fn read_config(&self) -> Result<(RunConfig, String), CheckpointError> {
+        let config_path = self.dir.join("config.toml");
+        let text = fs::read_to_string(&config_path).map_err(io(&config_path))?;
+        let config = RunConfig::from_toml_str(&text, &config_path.display().to_string())
+            .map_err(|e| invalid(&config_path, e.to_string()))?;
+        let domain_path = self.dir.join("domain.toml");
+        let domain = fs::read_to_string(&domain_path).map_err(io(&domain_path))?;
+        Ok((config, domain))
+    }
+
+    /// Loads the weights into `model`, on whatever device it lives on: the
+    /// file's CPU tensors are copied to each variable's device.
+    pub fn load_model(&self, model: &mut ActorCritic) -> Result<(), CheckpointError> {
+        let path = self.dir.join("model.safetensors");
+        if !path.exists() {
+            return Err(invalid(&path, "missing: not a checkpoint directory"));
+        }
+        let tensors = Tensor::read_safetensors(&path).map_err(|e| invalid(&path, e.to_string()))?;
+        let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t);
+        let vars = model.var_store().variables();
         for (name, var) in &vars {
-            let src = find(name).expect("checked above");
-            var.shallow_clone()
-                .copy_(&src.to_kind(var.kind()).to_device(var.device()));
+            let Some(t) = find(name) else {
+                return Err(invalid(&path, format!("lacks the weight `{name}`")));
+            };
+            if t.size() != var.size() {
+                return Err(invalid(
+                    &path,
+                    format!(
+                        "weight `{name}` has shape {:?}, the model {:?}",
+                        t.size(),
+                        var.size()
+                    ),
+                ));
+            }
         }
-    });
-    Ok(())
-}
-
-/// The run state alone (counters, generators), without the optimiser.
-pub fn read_state(dir: &Path) -> Result<RunState, CheckpointError> {
-    read_state_in(&resolve(dir)?)
-}
-
-/// The run state of the checkpoint directory `dir`, already resolved.
-fn read_state_in(dir: &Path) -> Result<RunState, CheckpointError> {
-    let state_path = dir.join("state.json");
-    let text = fs::read(&state_path).map_err(io(&state_path))?;
-    let FormatOnly { format } =
-        serde_json::from_slice(&text).map_err(|e| invalid(&state_path, e.to_string()))?;
-    if format != FORMAT {
-        return Err(format_error(&state_path, format));
+        tch::no_grad(|| {
+            for (name, var) in &vars {
+                let src = find(name).expect("checked above");
+                var.shallow_clone()
+                    .copy_(&src.to_kind(var.kind()).to_device(var.device()));
+            }
+        });
+        Ok(())
     }
-    serde_json::from_slice(&text).map_err(|e| invalid(&state_path, e.to_string()))
-}
 
-/// Loads Adam's moments (onto their parameters' device) and the run state.
-pub fn load_training(dir: &Path, opt: &mut Adam) -> Result<RunState, CheckpointError> {
-    // Resolved once: the state and the moments come from one checkpoint.
-    let dir = &resolve(dir)?;
-    let state = read_state_in(dir)?;
-    let opt_path = dir.join("optimizer.safetensors");
-    let tensors =
-        Tensor::read_safetensors(&opt_path).map_err(|e| invalid(&opt_path, e.to_string()))?;
-    opt.load_state(&tensors, state.adam_steps)
-        .map_err(|source| CheckpointError::Optimizer {
-            path: opt_path.clone(),
-            source,
-        })?;
-    Ok(state)
+    /// The run state alone (counters, generators), without the optimiser.
+    pub fn read_state(&self) -> Result<RunState, CheckpointError> {
+        let state_path = self.dir.join("state.json");
+        let text = fs::read(&state_path).map_err(io(&state_path))?;
+        let FormatOnly { format } =
+            serde_json::from_slice(&text).map_err(|e| invalid(&state_path, e.to_string()))?;
+        if format != FORMAT {
+            return Err(format_error(&state_path, format));
+        }
+        serde_json::from_slice(&text).map_err(|e| invalid(&state_path, e.to_string()))
+    }
+
+    /// Loads Adam's moments (onto their parameters' device) and the run
+    /// state.
+    pub fn load_training(&self, opt: &mut Adam) -> Result<RunState, CheckpointError> {
+        let state = self.read_state()?;
+        let opt_path = self.dir.join("optimizer.safetensors");
+        let tensors =
+            Tensor::read_safetensors(&opt_path).map_err(|e| invalid(&opt_path, e.to_string()))?;
+        opt.load_state(&tensors, state.adam_steps)
+            .map_err(|source| CheckpointError::Optimizer {
+                path: opt_path.clone(),
+                source,
+            })?;
+        Ok(state)
+    }
 }
 
 #[cfg(test)]
@@ -586,8 +596,9 @@ mod tests {
             for to in devices() {
                 let mut loaded = learner(&config, 2, to);
                 assert_ne!(loaded.model().to_flat(), saved.model().to_flat());
-                load_model(&dir, loaded.model_mut()).unwrap();
-                let run = load_training(&dir, loaded.optimizer_mut()).unwrap();
+                let checkpoint = Checkpoint::open(&dir).unwrap();
+                checkpoint.load_model(loaded.model_mut()).unwrap();
+                let run = checkpoint.load_training(loaded.optimizer_mut()).unwrap();
                 assert_eq!(run, state(), "{from:?} → {to:?}");
                 assert_eq!(loaded.model().to_flat(), saved.model().to_flat());
                 for (_, v) in loaded.model().var_store().variables() {
@@ -631,7 +642,10 @@ mod tests {
         )
         .unwrap();
         let mut other = learner(&config, 1, Device::Cpu);
-        let e = load_model(&dir, other.model_mut()).unwrap_err();
+        let e = Checkpoint::open(&dir)
+            .unwrap()
+            .load_model(other.model_mut())
+            .unwrap_err();
         assert!(matches!(e, CheckpointError::Invalid { .. }), "{e}");
         assert!(e.to_string().contains("has shape"), "{e}");
         let _ = fs::remove_dir_all(&dir);
@@ -653,14 +667,19 @@ mod tests {
             PAPER_DOMAIN_TOML,
         )
         .unwrap();
-        assert_eq!(read_state(&dir).unwrap(), state());
+        assert_eq!(
+            Checkpoint::open(&dir).unwrap().read_state().unwrap(),
+            state()
+        );
         // Format 1 had no manifest and one sampling generator per worker.
         fs::remove_file(dir.join("manifest.json")).unwrap();
         let mut old = serde_json::to_value(state()).unwrap();
         old["format"] = 1.into();
         old["worker"] = serde_json::json!({"rng": [1, 2, 3, 4]});
         fs::write(dir.join("state.json"), old.to_string()).unwrap();
-        let e = read_state(&dir).unwrap_err();
+        let e = Checkpoint::open(&dir)
+            .and_then(|c| c.read_state())
+            .unwrap_err();
         assert!(matches!(e, CheckpointError::Invalid { .. }), "{e}");
         assert!(
             e.to_string().contains("format 1 (this build reads 2"),
@@ -701,9 +720,16 @@ mod tests {
     /// The seed of the checkpoint `dir` resolves to, read back from both
     /// its state and its weights: they must agree (never a mix).
     fn loaded_seed(dir: &Path) -> u64 {
-        let seed = read_state(dir).unwrap().env_steps;
+        let seed = Checkpoint::open(dir)
+            .unwrap()
+            .read_state()
+            .unwrap()
+            .env_steps;
         let (_, mut l) = small(999);
-        load_model(dir, l.model_mut()).unwrap();
+        Checkpoint::open(dir)
+            .unwrap()
+            .load_model(l.model_mut())
+            .unwrap();
         assert_eq!(
             l.model().to_flat(),
             small(seed).1.model().to_flat(),
@@ -743,11 +769,16 @@ mod tests {
             }
             assert_eq!(loaded_seed(&last), 1, "{damage}: the previous checkpoint");
             let mut opt = small(1).1;
-            load_training(&last, opt.optimizer_mut()).unwrap();
+            Checkpoint::open(&last)
+                .unwrap()
+                .load_training(opt.optimizer_mut())
+                .unwrap();
         }
         // Both damaged: an error naming both (bad input, exit 2).
         flip_a_byte(&root.join("last.prev").join("state.json"));
-        let e = read_state(&last).unwrap_err();
+        let e = Checkpoint::open(&last)
+            .and_then(|c| c.read_state())
+            .unwrap_err();
         let text = e.to_string();
         assert!(matches!(e, CheckpointError::Invalid { .. }), "{e}");
         assert!(

@@ -686,7 +686,8 @@ pub fn resolve_run(
 /// The run in `run_dir`'s checkpoint: its config and domain, checked
 /// against --method and --seed.
 fn resumed_run(args: &RunArgs, run_dir: &Path) -> Result<(RunConfig, String), LearnerError> {
-    let (config, domain) = crate::checkpoint::read_config(&run_dir.join("last"))?;
+    let (config, domain) =
+        crate::checkpoint::Checkpoint::open(&run_dir.join("last"))?.read_config()?;
     for (option, differs) in [
         (
             "--method",

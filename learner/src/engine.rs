@@ -23,7 +23,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use tch::Device;
 
 use crate::LearnerError;
-use crate::checkpoint::{self, Best, RunState};
+use crate::checkpoint::{self, Best, Checkpoint, RunState};
 use crate::config::RunConfig;
 use crate::device::device_name;
 use crate::learned::{TRAINING_EVAL_SET, evaluate_model};
@@ -136,8 +136,8 @@ fn init_from(
         option: "--init-from",
         message: format!("{}: {message}", source.display()),
     };
-    let dir = checkpoint::resolve(source).map_err(|e| refused(e.to_string()))?;
-    let (trained, _) = checkpoint::read_config(&dir).map_err(|e| refused(e.to_string()))?;
+    let opened = Checkpoint::open(source).map_err(|e| refused(e.to_string()))?;
+    let (trained, _) = opened.read_config().map_err(|e| refused(e.to_string()))?;
     if trained.train.method != config.train.method {
         return Err(refused(format!(
             "the checkpoint is a {} policy, this run trains {}",
@@ -151,8 +151,11 @@ fn init_from(
             trained.policy, config.policy
         )));
     }
-    checkpoint::load_model(&dir, learner.model_mut()).map_err(|e| refused(e.to_string()))?;
-    let state = checkpoint::read_state(&dir).map_err(|e| refused(e.to_string()))?;
+    opened
+        .load_model(learner.model_mut())
+        .map_err(|e| refused(e.to_string()))?;
+    let state = opened.read_state().map_err(|e| refused(e.to_string()))?;
+    let dir = opened.dir();
     tracing::info!(checkpoint = %dir.display(), env_steps = state.env_steps, "initialised from a checkpoint");
     Ok(run_dir::InitFrom {
         checkpoint: dir.display().to_string(),
@@ -267,8 +270,9 @@ impl<'a, T: Transport> Engine<'a, T> {
         }
         let mut init = None;
         if opts.resume {
-            checkpoint::load_model(&last_dir, learner.model_mut())?;
-            state = checkpoint::load_training(&last_dir, learner.optimizer_mut())?;
+            let last = Checkpoint::open(&last_dir)?;
+            last.load_model(learner.model_mut())?;
+            state = last.load_training(learner.optimizer_mut())?;
             learner.restore_counters(PolicyVersion(state.updates), state.learner_rng.clone());
         } else {
             if !opts.overwrite && run_dir::is_non_empty(run_dir)? {

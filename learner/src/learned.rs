@@ -16,7 +16,7 @@ use dialnav_common::env::stats::EvalReport;
 use tch::Device;
 
 use crate::LearnerError;
-use crate::checkpoint;
+use crate::checkpoint::Checkpoint;
 use crate::config::{Method, RunConfig};
 
 /// The evaluation set learned policies are evaluated on during training.
@@ -55,7 +55,9 @@ pub fn model_episodes(
 /// run evaluated on (`RunConfig::eval_env`: the held-out houses of a run
 /// that holds some out).
 pub fn load_policy(dir: &Path) -> Result<(RunConfig, Sim, ActorCritic), LearnerError> {
-    let (config, domain_toml) = checkpoint::read_config(dir)?;
+    let checkpoint = Checkpoint::open(dir)?;
+    let dir = checkpoint.dir();
+    let (config, domain_toml) = checkpoint.read_config()?;
     let domain =
         Domain::from_toml_str(&domain_toml, &dir.join("domain.toml").display().to_string())?;
     let sim = Sim::new(
@@ -70,6 +72,6 @@ pub fn load_policy(dir: &Path) -> Result<(RunConfig, Sim, ActorCritic), LearnerE
         shape.num_actions,
         Device::Cpu,
     );
-    checkpoint::load_model(dir, &mut model)?;
+    checkpoint.load_model(&mut model)?;
     Ok((config, sim, model))
 }

@@ -312,19 +312,18 @@ pub async fn serve(
     let sim = opts.sim(&config)?;
     let shape = RunShape::new(config.train.method.input_kind(), &sim);
     let metrics = Arc::new(LearnerMetrics::new());
+    metrics.checkpoint_interval.set(options.checkpoint_seconds);
     if opts.resume {
         // The counters continue from the checkpoint from the first scrape on.
-        let state = crate::checkpoint::read_state(&opts.run_dir.join("last"))?;
+        let last = crate::checkpoint::Checkpoint::open(&opts.run_dir.join("last"))?;
+        let state = last.read_state()?;
         metrics.started(
             state.env_steps,
             dialnav_common::agent::rollout::PolicyVersion(state.updates),
         );
-    }
-    metrics.checkpoint_interval.set(options.checkpoint_seconds);
-    if opts.resume
-        && let Some(at) = crate::checkpoint::written_at(&opts.run_dir.join("last"))
-    {
-        metrics.checkpoint_written(at);
+        if let Some(at) = last.written_at() {
+            metrics.checkpoint_written(at);
+        }
     }
     let (hub, queue_rx) = Hub::new(&config, &opts, &options, shape, metrics.clone());
 
