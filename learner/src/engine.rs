@@ -435,6 +435,7 @@ impl<'a, T: Transport> Engine<'a, T> {
         self.evals_log.write(&EvalRow {
             env_steps: self.state.env_steps,
             policy_version: self.learner.version().0,
+            wall_seconds: self.wall_seconds(),
             report: &report,
         })?;
         self.progress.set_message(format!(
@@ -496,9 +497,14 @@ impl<'a, T: Transport> Engine<'a, T> {
         Ok(summary)
     }
 
+    /// The run's wall-clock seconds so far, earlier sessions included.
+    fn wall_seconds(&self) -> f64 {
+        self.wall_before + self.session_start.elapsed().as_secs_f64()
+    }
+
     /// The counters a checkpoint records, brought up to now.
     fn record_counters(&mut self) {
-        self.state.wall_seconds = self.wall_before + self.session_start.elapsed().as_secs_f64();
+        self.state.wall_seconds = self.wall_seconds();
         self.state.adam_steps = self.learner.optimizer().steps();
         self.state.learner_rng = self.learner.rng().clone();
     }

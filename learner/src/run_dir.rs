@@ -66,6 +66,10 @@ pub struct EvalRow<'a> {
     pub env_steps: u64,
     /// The policy version evaluated.
     pub policy_version: u64,
+    /// The run's wall-clock seconds when the evaluation ended, earlier
+    /// sessions of a resumed run included (time to a success rate is read
+    /// from it).
+    pub wall_seconds: f64,
     /// The evaluation.
     #[serde(flatten)]
     pub report: &'a EvalReport,

@@ -130,8 +130,36 @@ fn easy_variant_is_learned_and_the_same_seed_gives_the_same_run() {
     let second = train(&config, &domain, &b, false);
     assert_eq!(first.best, second.best);
     assert_eq!(weights(&a.join("last")), weights(&b.join("last")));
-    let evals = |d: &Path| std::fs::read_to_string(d.join("evals.csv")).unwrap();
+    // The same evaluations, apart from when they ended.
+    let evals = |d: &Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(d.join("evals.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let mut row: serde_json::Value = serde_json::from_str(l).unwrap();
+                row.as_object_mut().unwrap().remove("wall_seconds");
+                row
+            })
+            .collect()
+    };
     assert_eq!(evals(&a), evals(&b));
+    assert_wall_seconds_rise_to(&a, first.wall_seconds);
+}
+
+/// `evals.jsonl`'s `wall_seconds` are positive, rise row by row, and end
+/// within the run's `wall_seconds` (summary.json's).
+fn assert_wall_seconds_rise_to(dir: &Path, run_wall_seconds: f64) {
+    let walls: Vec<f64> = column(dir, "evals.jsonl", "wall_seconds")
+        .iter()
+        .map(|v| v.as_f64().expect("wall_seconds"))
+        .collect();
+    assert!(!walls.is_empty());
+    assert!(walls[0] > 0.0, "{walls:?}");
+    assert!(walls.windows(2).all(|w| w[0] < w[1]), "{walls:?}");
+    assert!(
+        *walls.last().unwrap() <= run_wall_seconds,
+        "{walls:?} vs {run_wall_seconds}"
+    );
 }
 
 #[test]
@@ -222,6 +250,8 @@ fn stop_and_resume_equals_a_straight_run() {
         .unwrap();
     std::io::Write::write_all(&mut log, b"{\"env_steps\":2560}\n").unwrap();
     let summary = train(&config, &domain, &resumed, true);
+    // Across the two sessions the evaluations' wall-clock time goes on rising.
+    assert_wall_seconds_rise_to(&resumed, summary.wall_seconds);
     assert_eq!(summary.env_steps, 4096);
     assert_eq!(summary.updates, 8);
     assert_eq!(

@@ -58,8 +58,10 @@ fn serve_with_one_actor_in_sync_mode_equals_local_mode() {
         weights(&serve_dir.join("last")),
         "local mode and serve + one actor (sync, same seeds) give the same weights"
     );
-    let evals = |d: &Path| std::fs::read_to_string(d.join("evals.csv")).unwrap();
-    assert_eq!(evals(&local_dir), evals(&serve_dir));
+    assert_eq!(
+        evals_but_wall_time(&local_dir),
+        evals_but_wall_time(&serve_dir)
+    );
 }
 
 /// 16 env slots among `k` actors of 16 / k environments each, until at
@@ -167,8 +169,7 @@ fn two_sync_runs_with_two_actors_give_identical_weights() {
         weights(&b.join("last")),
         "serve + two actors in sync mode with one seed gives one set of weights"
     );
-    let evals = |d: &Path| std::fs::read_to_string(d.join("evals.csv")).unwrap();
-    assert_eq!(evals(&a), evals(&b));
+    assert_eq!(evals_but_wall_time(&a), evals_but_wall_time(&b));
 }
 
 /// `--when-done hold`: once the run is complete its actor exits 0, and the
