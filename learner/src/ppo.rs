@@ -70,9 +70,11 @@ pub struct PpoConfig {
     pub sequence: SequenceMethod,
     /// Compute the update's forward and backward passes in bfloat16 (the
     /// weights, Adam and the losses stay f32): `true`, `false`, or `"auto"`
-    /// ([`Bf16::resolve_with`]). Its speed depends on the CPU (README,
-    /// "Performance": faster than f32 where the CPU has bf16 instructions,
-    /// far slower on one without); off.
+    /// ([`Bf16::resolve_with`]), the default: bf16 where the CPU has bf16
+    /// instructions (1.4–1.5 × faster there, and within noise of f32's
+    /// success on three seeds of the tuned preset: docs/RESULTS.md, "Does
+    /// bf16 learn as well?"), f32 elsewhere, where bf16 is emulated and far
+    /// slower.
     pub bf16: Bf16,
     /// The advantages and value targets of an update: `gae` (GAE over the
     /// behaviour critic's values, as sb3) or `vtrace` (IMPALA's V-trace over
@@ -142,7 +144,7 @@ impl Default for PpoConfig {
             torch_threads: 2,
             parallel_networks: true,
             sequence: SequenceMethod::Bucketed,
-            bf16: Bf16::Off,
+            bf16: Bf16::Auto,
             advantages: None,
             ratio: None,
             vtrace_rho_bar: 1.0,
@@ -643,6 +645,8 @@ mod tests {
     #[test]
     fn bf16_is_true_false_or_auto_and_auto_follows_the_cpu() {
         let parse = |text: &str| toml::from_str::<PpoConfig>(text).map(|c| c.bf16);
+        // The default: bf16 where it is fast, f32 elsewhere.
+        assert_eq!(parse("").unwrap(), Bf16::Auto);
         assert_eq!(parse("bf16 = true").unwrap(), Bf16::On);
         assert_eq!(parse("bf16 = false").unwrap(), Bf16::Off);
         assert_eq!(parse("bf16 = \"auto\"").unwrap(), Bf16::Auto);

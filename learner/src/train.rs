@@ -749,6 +749,9 @@ mod tests {
             n_steps: 16,
             minibatch_size: 32,
             n_epochs: 2,
+            // The same precision on every device (`auto` is bf16 on a CPU
+            // with bf16 instructions only).
+            bf16: crate::ppo::Bf16::Off,
             ..PpoConfig::default()
         };
         let (mut learner, chunk) = learner_and_chunk_with(ppo, device, 3);
@@ -763,13 +766,16 @@ mod tests {
     }
 
     /// The small update of these tests: 4 environments × 32 steps, two
-    /// minibatches of 64, 4 epochs.
+    /// minibatches of 64, 4 epochs, in f32 — the rollout's precision, so an
+    /// on-policy chunk's log-probabilities and values are the learner's to
+    /// the last bit, which the identities below need.
     fn small_ppo() -> PpoConfig {
         PpoConfig {
             num_envs: 4,
             n_steps: 32,
             minibatch_size: 64,
             n_epochs: 4,
+            bf16: crate::ppo::Bf16::Off,
             ..PpoConfig::default()
         }
     }
