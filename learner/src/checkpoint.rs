@@ -6,7 +6,8 @@
 //! (`.<name>.tmp`), every file fsynced, the manifest last, then renamed into
 //! place, the previous checkpoint kept as `<name>.prev`.
 //!
-//! Every read checks the manifest first: a checkpoint whose files are
+//! Every read opens the checkpoint first ([`Checkpoint::open`]), which
+//! checks the manifest once: a checkpoint whose files are
 //! missing, truncated or altered falls back to `<name>.prev` (a warning
 //! names what failed), and when both fail the error names both. A crash at
 //! any point of a save leaves the new checkpoint or the previous one
@@ -86,6 +87,12 @@ pub struct RunState {
     pub next_eval_at: u64,
     /// The best evaluation so far.
     pub best: Option<Best>,
+    /// Whether the update computed in bf16 when this was written (what
+    /// `ppo.bf16` resolved to on that machine; absent in checkpoints
+    /// written before `bf16 = "auto"`): a resume that resolves otherwise is
+    /// warned of.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bf16: Option<bool>,
 }
 
 /// Why a checkpoint could not be written or read.
@@ -554,6 +561,7 @@ mod tests {
             wall_seconds: 0.0,
             next_eval_at: 10,
             best: None,
+            bf16: Some(false),
         }
     }
 
@@ -720,16 +728,10 @@ mod tests {
     /// The seed of the checkpoint `dir` resolves to, read back from both
     /// its state and its weights: they must agree (never a mix).
     fn loaded_seed(dir: &Path) -> u64 {
-        let seed = Checkpoint::open(dir)
-            .unwrap()
-            .read_state()
-            .unwrap()
-            .env_steps;
+        let checkpoint = Checkpoint::open(dir).unwrap();
+        let seed = checkpoint.read_state().unwrap().env_steps;
         let (_, mut l) = small(999);
-        Checkpoint::open(dir)
-            .unwrap()
-            .load_model(l.model_mut())
-            .unwrap();
+        checkpoint.load_model(l.model_mut()).unwrap();
         assert_eq!(
             l.model().to_flat(),
             small(seed).1.model().to_flat(),

@@ -296,7 +296,9 @@ pub fn local(args: &RunArgs, out: &mut impl Write) -> Result<Summary, LearnerErr
         let stop = stop.clone();
         async move {
             dialnav_proto::shutdown::shutdown_signal().await;
-            tracing::info!("stop requested: the run ends after this update");
+            tracing::warn!(
+                "stop requested: the run ends after the update in progress, with a final checkpoint"
+            );
             stop.request();
         }
     });

@@ -112,9 +112,10 @@ impl Preset {
     /// The preset a run's config was made from: the one whose learning
     /// settings it has — everything but the method, the `[train]` length,
     /// seed and evaluation schedule, and what changes speed only (torch
-    /// threads, the networks' layout, the sequence method) or follows the
-    /// mode (the correction async mode resolves). `None`: a config of its
-    /// own.
+    /// threads, the networks' layout, the sequence method, the update's
+    /// precision: runs written before `bf16 = "auto"` became the default say
+    /// `false`) or follows the mode (the correction async mode resolves).
+    /// `None`: a config of its own.
     pub fn of(config: &RunConfig) -> Option<Preset> {
         let learning = |c: &RunConfig| {
             let mut c = c.clone();
@@ -123,6 +124,7 @@ impl Preset {
             c.ppo.torch_threads = base.torch_threads;
             c.ppo.parallel_networks = base.parallel_networks;
             c.ppo.sequence = base.sequence;
+            c.ppo.bf16 = base.bf16;
             c.ppo.advantages = None;
             c.ppo.ratio = None;
             c
@@ -346,6 +348,12 @@ mod tests {
             c.ppo.torch_threads = 1;
             c.ppo.resolve_for(crate::ppo::Chunks::Lagging);
             assert_eq!(Preset::of(&c), Some(preset), "{preset:?}");
+            // Either precision: a run of an older build says `bf16 = false`.
+            for bf16 in [crate::ppo::Bf16::Off, crate::ppo::Bf16::On] {
+                let mut other = c.clone();
+                other.ppo.bf16 = bf16;
+                assert_eq!(Preset::of(&other), Some(preset), "{preset:?} {bf16:?}");
+            }
             c.ppo.clip_range = 0.2;
             assert_eq!(Preset::of(&c), None, "{preset:?} with another clip range");
         }

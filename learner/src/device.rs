@@ -146,7 +146,11 @@ pub fn cuda_library_loaded() -> Option<bool> {
 /// The instruction-set extensions that decide the update's speed by
 /// precision (f32: AVX2 / FMA / AVX-512; bf16: AVX-512 BF16 or AMX), in the
 /// order `learner info` lists them, as `/proc/cpuinfo` spells them.
-pub const CPU_FLAGS: [&str; 5] = ["avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16"];
+pub const CPU_FLAGS: [&str; 5] = ["avx2", "fma", "avx512f", BF16_FLAGS[0], BF16_FLAGS[1]];
+
+/// The flags of bf16 instructions (AVX-512 BF16, AMX BF16): a CPU with
+/// either computes bf16 natively, one with neither emulates it.
+pub const BF16_FLAGS: [&str; 2] = ["avx512_bf16", "amx_bf16"];
 
 /// One line on the CPU from `/proc/cpuinfo`'s text: its model name, family
 /// and model numbers, logical CPUs, and which of [`CPU_FLAGS`] it has —
@@ -198,11 +202,8 @@ fn cpu_field(cpuinfo: &str, key: &str) -> Option<String> {
 /// Whether the CPU `/proc/cpuinfo`'s text describes has bf16 instructions
 /// (AVX-512 BF16 or AMX BF16): what `ppo.bf16 = "auto"` turns bf16 on by.
 pub fn cpu_has_bf16(cpuinfo: &str) -> bool {
-    cpu_field(cpuinfo, "flags").is_some_and(|flags| {
-        flags
-            .split_whitespace()
-            .any(|f| f == "avx512_bf16" || f == "amx_bf16")
-    })
+    cpu_field(cpuinfo, "flags")
+        .is_some_and(|flags| flags.split_whitespace().any(|f| BF16_FLAGS.contains(&f)))
 }
 
 /// [`cpu_has_bf16`] of this machine (false where `/proc/cpuinfo` cannot be

@@ -204,6 +204,8 @@ pub struct Engine<'a, T: Transport> {
     /// Env steps at the start of this session.
     started_steps: u64,
     last_checkpoint: Instant,
+    /// The env steps `RUN_DIR/last` was last written at, this session.
+    checkpointed_at: Option<u64>,
 }
 
 impl<'a, T: Transport> Engine<'a, T> {
@@ -254,6 +256,7 @@ impl<'a, T: Transport> Engine<'a, T> {
             wall_seconds: 0.0,
             next_eval_at: config.train.eval_interval,
             best: None,
+            bf16: None,
         };
         if opts.resume && opts.overwrite {
             return Err(LearnerError::Option {
@@ -273,6 +276,17 @@ impl<'a, T: Transport> Engine<'a, T> {
             let last = Checkpoint::open(&last_dir)?;
             last.load_model(learner.model_mut())?;
             state = last.load_training(learner.optimizer_mut())?;
+            let now = learner.model().bf16();
+            if let Some(before) = state.bf16
+                && before != now
+            {
+                let name = |bf16: bool| if bf16 { "bf16" } else { "f32" };
+                tracing::warn!(
+                    before = name(before),
+                    now = name(now),
+                    "the update's precision differs from the checkpoint's (ppo.bf16 = \"auto\" resolves by this machine's CPU): the resumed run is not the one a single machine would give"
+                );
+            }
             learner.restore_counters(PolicyVersion(state.updates), state.learner_rng.clone());
         } else {
             if !opts.overwrite && run_dir::is_non_empty(run_dir)? {
@@ -346,6 +360,7 @@ impl<'a, T: Transport> Engine<'a, T> {
             progress,
             session_start: Instant::now(),
             last_checkpoint: Instant::now(),
+            checkpointed_at: None,
         })
     }
 
@@ -472,6 +487,7 @@ impl<'a, T: Transport> Engine<'a, T> {
         self.state.worker = None;
         self.hooks.observer.checkpointed();
         self.last_checkpoint = Instant::now();
+        self.checkpointed_at = Some(self.state.env_steps);
         Ok(())
     }
 
@@ -479,13 +495,15 @@ impl<'a, T: Transport> Engine<'a, T> {
     /// it as the output's last line.
     pub fn finish(self, out: &mut impl std::io::Write) -> Result<Summary, LearnerError> {
         self.progress.finish_and_clear();
+        let (complete, wall_seconds) = (self.done(), self.wall_seconds());
         drop(self.transport);
         let session = self.session_start.elapsed().as_secs_f64();
         let summary = Summary {
             method: self.config.train.method.name().to_owned(),
             env_steps: self.state.env_steps,
+            complete,
             updates: self.state.updates,
-            wall_seconds: self.wall_before + session,
+            wall_seconds,
             env_steps_per_second: (self.state.env_steps - self.started_steps) as f64
                 / session.max(1e-9),
             best: self.state.best,
@@ -507,6 +525,7 @@ impl<'a, T: Transport> Engine<'a, T> {
         self.state.wall_seconds = self.wall_seconds();
         self.state.adam_steps = self.learner.optimizer().steps();
         self.state.learner_rng = self.learner.rng().clone();
+        self.state.bf16 = Some(self.learner.model().bf16());
     }
 
     fn save(&self, dir: &Path) -> Result<(), LearnerError> {
@@ -536,11 +555,15 @@ pub fn run_engine<T: Transport>(
     let mut engine = Engine::start(config, opts, sim, mode, make_transport, hooks, out)?;
     while !engine.done() {
         let Some(chunk) = engine.collect()? else {
-            tracing::info!(
+            tracing::warn!(
                 env_steps = engine.state.env_steps,
                 "stop requested: final checkpoint"
             );
-            engine.checkpoint()?;
+            // Not twice at one step: a second save would rotate the first
+            // into `last.prev`, losing the older fallback.
+            if engine.checkpointed_at != Some(engine.state.env_steps) {
+                engine.checkpoint()?;
+            }
             break;
         };
         engine.update(&chunk)?;

@@ -21,6 +21,9 @@ pub struct Summary {
     pub method: String,
     /// Environment steps trained on.
     pub env_steps: u64,
+    /// Whether the run reached `train.total_steps` (false: stopped early by
+    /// SIGTERM or Ctrl-C; `--resume` goes on from `last/`).
+    pub complete: bool,
     /// Updates done.
     pub updates: u64,
     /// Wall-clock seconds of training (all sessions of a resumed run).
@@ -226,7 +229,12 @@ pub struct Log {
     jsonl: std::fs::File,
     csv: std::fs::File,
     tb: EventWriter,
-    header: bool,
+    /// The CSV's columns, from the first row written (`None` until then):
+    /// every later row is written in that order, a column it lacks left
+    /// empty and a key the header lacks left out (it stays in the JSONL),
+    /// so the CSV stays aligned when a resumed run of an older build adds
+    /// a field.
+    columns: Option<Vec<String>>,
     jsonl_path: std::path::PathBuf,
 }
 
@@ -266,7 +274,7 @@ impl Log {
             jsonl: open(&jsonl_path)?,
             csv: open(&csv_path)?,
             tb: EventWriter::create(dir, name, tb_prefix)?,
-            header: true,
+            columns: None,
             jsonl_path,
         };
         for row in &kept {
@@ -288,18 +296,54 @@ impl Log {
         let Some(map) = value.as_object() else {
             return Ok(());
         };
-        if self.header {
-            writeln!(
-                self.csv,
-                "{}",
-                map.keys().cloned().collect::<Vec<_>>().join(",")
-            )?;
-            self.header = false;
-        }
-        let cells: Vec<String> = map
-            .values()
-            .map(|v| v.to_string().trim_matches('"').to_owned())
+        let columns = match &self.columns {
+            Some(columns) => columns,
+            None => {
+                let columns: Vec<String> = map.keys().cloned().collect();
+                writeln!(self.csv, "{}", columns.join(","))?;
+                self.columns.insert(columns)
+            }
+        };
+        let cells: Vec<String> = columns
+            .iter()
+            .map(|k| {
+                map.get(k)
+                    .map_or_else(String::new, |v| v.to_string().trim_matches('"').to_owned())
+            })
             .collect();
         writeln!(self.csv, "{}", cells.join(","))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_csv_keeps_the_first_rows_columns_when_later_rows_differ() {
+        let dir = std::env::temp_dir().join(format!("dialnav-log-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut log = Log::open(&dir, "evals", "eval", None).unwrap();
+        // As a run of an older build resumed by this one: its kept rows lack
+        // a field the new rows have.
+        log.write(&serde_json::json!({"env_steps": 1, "success_rate": 0.5}))
+            .unwrap();
+        log.write(&serde_json::json!({"env_steps": 2, "success_rate": 0.75, "wall_seconds": 9.0}))
+            .unwrap();
+        log.write(&serde_json::json!({"env_steps": 3})).unwrap();
+        drop(log);
+        let csv = std::fs::read_to_string(dir.join("evals.csv")).unwrap();
+        assert_eq!(csv, "env_steps,success_rate\n1,0.5\n2,0.75\n3,\n");
+        let jsonl = std::fs::read_to_string(dir.join("evals.jsonl")).unwrap();
+        assert!(
+            jsonl
+                .lines()
+                .nth(1)
+                .unwrap()
+                .contains("\"wall_seconds\":9.0"),
+            "{jsonl}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

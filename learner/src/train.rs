@@ -172,7 +172,10 @@ impl Learner {
     /// A fresh learner on `device`; the weights are drawn from torch's CPU
     /// generator seeded with `seed` (so the same seed starts from the same
     /// weights on every device), then moved to `device`, where Adam's
-    /// moments are created.
+    /// moments are created. `ppo.bf16 = "auto"` is resolved here, against
+    /// `device` and this machine's CPU flags ([`Bf16::resolve_with`]).
+    ///
+    /// [`Bf16::resolve_with`]: crate::ppo::Bf16::resolve_with
     pub fn new(
         policy: &PolicyConfig,
         ppo: &PpoConfig,

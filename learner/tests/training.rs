@@ -253,6 +253,7 @@ fn stop_and_resume_equals_a_straight_run() {
     // Across the two sessions the evaluations' wall-clock time goes on rising.
     assert_wall_seconds_rise_to(&resumed, summary.wall_seconds);
     assert_eq!(summary.env_steps, 4096);
+    assert!(summary.complete);
     assert_eq!(summary.updates, 8);
     assert_eq!(
         weights(&straight.join("last")),

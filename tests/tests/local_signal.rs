@@ -68,6 +68,7 @@ fn sigterm_ends_a_local_run_with_a_final_checkpoint_that_resumes_exactly() {
         serde_json::from_str(&std::fs::read_to_string(stopped.join("summary.json")).unwrap())
             .unwrap();
     assert_eq!(summary["env_steps"].as_u64(), Some(saved));
+    assert_eq!(summary["complete"], false, "stopped short of its total");
 
     // A resumed run keeps its own config, domain and seed.
     let resume: Vec<String> = ["local", "--resume", "--run-dir", stopped.to_str().unwrap()]
@@ -85,6 +86,10 @@ fn sigterm_ends_a_local_run_with_a_final_checkpoint_that_resumes_exactly() {
         assert!(status.is_some_and(|s| s.success()), "{name}: {status:?}");
     }
     assert_eq!(checkpoint_steps(&stopped), Some(40_960));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(stopped.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["complete"], true);
     assert_eq!(
         weights(&stopped.join("last")),
         weights(&straight.join("last")),

@@ -40,6 +40,7 @@ pub(super) fn run(mut t: GrpcTransport, opts: &RunOptions) -> Result<Summary, Le
     let summary = Summary {
         method: c.train.method.name().to_owned(),
         env_steps,
+        complete: env_steps >= c.train.total_steps,
         updates: 0,
         wall_seconds,
         env_steps_per_second: env_steps as f64 / wall_seconds.max(1e-9),

@@ -1,5 +1,5 @@
 //! Learner and actor processes for the process tests (`distributed.rs`,
-//! `faults.rs`): spawned from the built binaries, their stdout lines on a
+//! `faults.rs`, `local_signal.rs`): spawned from the built binaries, their stdout lines on a
 //! channel, `/metrics` scraped; every wait polls a condition up to a
 //! deadline.
 #![allow(dead_code)]
