@@ -57,7 +57,7 @@ fn update(c: &mut Criterion) {
             ..base.clone()
         };
         let mut learner = Learner::new(&policy, &ppo, 79, 20, 0, Device::Cpu);
-        let precision = if bf16 { "bf16" } else { "f32" };
+        let precision = dialnav_learner::ppo::precision_name(bf16);
         group.bench_function(
             format!("{method:?} {precision} (about {episodes} episodes end in a rollout)"),
             |b| {

@@ -115,7 +115,7 @@ fn main() {
             } else {
                 format!("{threads} thread{}", if threads == 1 { "" } else { "s" })
             };
-            let precision = if bf16 { "bf16" } else { "f32" };
+            let precision = dialnav_learner::ppo::precision_name(bf16);
             let name = format!("{precision}, {layout}");
             if !name.contains(&filter) {
                 continue;

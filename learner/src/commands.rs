@@ -993,7 +993,7 @@ pub fn info(out: &mut impl Write) -> Result<(), LearnerError> {
     writeln!(
         out,
         "bf16: ppo.bf16 = \"auto\" computes the update in {} here",
-        if bf16 { "bf16" } else { "f32" }
+        crate::ppo::precision_name(bf16)
     )?;
     Ok(())
 }

@@ -27,7 +27,7 @@ use crate::checkpoint::{self, Best, Checkpoint, RunState};
 use crate::config::RunConfig;
 use crate::device::device_name;
 use crate::learned::{TRAINING_EVAL_SET, evaluate_model};
-use crate::ppo::scheduled_value;
+use crate::ppo::{precision_name, scheduled_value};
 use crate::run_dir::{self, EvalRow, Log, Provenance, Summary, UpdateRow};
 use crate::train::{Learner, UpdateStats};
 
@@ -280,10 +280,9 @@ impl<'a, T: Transport> Engine<'a, T> {
             if let Some(before) = state.bf16
                 && before != now
             {
-                let name = |bf16: bool| if bf16 { "bf16" } else { "f32" };
                 tracing::warn!(
-                    before = name(before),
-                    now = name(now),
+                    before = precision_name(before),
+                    now = precision_name(now),
                     "the update's precision differs from the checkpoint's (ppo.bf16 = \"auto\" resolves by this machine's CPU): the resumed run is not the one a single machine would give"
                 );
             }
@@ -333,11 +332,7 @@ impl<'a, T: Transport> Engine<'a, T> {
         );
         progress.set_position(state.env_steps.min(total));
         let device = device_name(opts.device);
-        let precision = if learner.model().bf16() {
-            "bf16"
-        } else {
-            "f32"
-        };
+        let precision = precision_name(learner.model().bf16());
         tracing::info!(method = method.name(), mode, device = %device, precision, "training");
         writeln!(
             out,

@@ -189,6 +189,12 @@ impl Bf16 {
     }
 }
 
+/// How logs, benchmarks and `learner info` name an update's resolved
+/// precision: `bf16` or `f32`.
+pub fn precision_name(bf16: bool) -> &'static str {
+    if bf16 { "bf16" } else { "f32" }
+}
+
 impl Serialize for Bf16 {
     fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
         match self {
