@@ -89,9 +89,9 @@ pub enum Preset {
     /// Ours, not the paper's: for a 1,000,000-step budget (its
     /// `train.total_steps`). `tuned`'s discount with a constant learning
     /// rate, 8 environments and minibatches of 1,024 (four times the
-    /// updates per env step), a target KL of 0.02 and an entropy bonus of
-    /// 0.01 annealed linearly to 0 (docs/RESULTS.md, "Toward `--preset
-    /// fast`").
+    /// updates per env step), a target KL of 0.02, an entropy bonus of
+    /// 0.01 annealed linearly to 0 and GAE's λ = 0.9 instead of 0.95
+    /// (docs/RESULTS.md, "Toward `--preset fast`").
     Fast,
 }
 
@@ -150,6 +150,7 @@ impl Preset {
             c.ppo.target_kl = Some(0.02);
             c.ppo.ent_coef = 0.01;
             c.ppo.ent_schedule = crate::ppo::Schedule::Linear;
+            c.ppo.gae_lambda = 0.9;
             c.train.total_steps = 1_000_000;
         }
         c
@@ -394,6 +395,7 @@ mod tests {
                     target_kl: None,
                     ent_coef: paper.ppo.ent_coef,
                     ent_schedule: paper.ppo.ent_schedule,
+                    gae_lambda: paper.ppo.gae_lambda,
                     ..fast.ppo.clone()
                 },
                 train: TrainConfig::default(),
@@ -403,6 +405,7 @@ mod tests {
         );
         assert_eq!(fast.train.total_steps, 1_000_000);
         assert_eq!(fast.ppo.target_kl, Some(0.02));
+        assert_eq!(fast.ppo.gae_lambda, 0.9);
         for preset in Preset::ALL {
             preset.config().validate("preset").unwrap();
         }

@@ -906,6 +906,7 @@ fn preset_fast_trains_with_its_settings() {
     assert_eq!(ppo["num_envs"].as_integer(), Some(8));
     assert_eq!(ppo["minibatch_size"].as_integer(), Some(1024));
     assert_eq!(ppo["gamma"].as_float(), Some(0.999));
+    assert_eq!(ppo["gae_lambda"].as_float(), Some(0.9));
     assert_eq!(ppo["target_kl"].as_float(), Some(0.02));
     assert_eq!(ppo["ent_coef"].as_float(), Some(0.01));
     assert_eq!(ppo["ent_schedule"].as_str(), Some("linear"));
