@@ -44,6 +44,8 @@ fn update(c: &mut Criterion) {
     let mut group = c.benchmark_group("ppo_update_32x128_10_epochs");
     group.sample_size(10);
     let variants = [
+        (SequenceMethod::Chunked, false),
+        (SequenceMethod::Chunked, true),
         (SequenceMethod::Bucketed, false),
         (SequenceMethod::Bucketed, true),
         (SequenceMethod::Packed, false),

@@ -5,8 +5,9 @@
 //! (`UpdatePhases`: preparation, each network's forward and backward, the
 //! optimizer step), the update's matrix-product FLOPs (`flops::update_flops`)
 //! per second, and that rate against the bound of the same precision on the
-//! same cores — the best of a few 2048³ matrix products, measured here (two
-//! at once, one per thread, for the parallel layout). Variants alternate
+//! same cores — the best 2048³ matrix product measured here between every
+//! round of updates (on two cores the faster of one product on two threads
+//! and two at once on one thread each, whichever the layout). Variants alternate
 //! update by update (one warm-up each), each update on a rollout it has not
 //! seen, collected untimed. The paper's hyperparameters (10 epochs over a
 //! 32 × 128 rollout, minibatch 4096). Run it on an idle machine.
@@ -14,19 +15,25 @@
 //! `cargo bench -p dialnav-learner --bench update_phases`
 //! (`DIALNAV_BENCH_UPDATES=N` timed updates per variant, 4 when unset;
 //! `DIALNAV_BENCH_FILTER=TEXT` only the variants whose name holds TEXT;
+//! `DIALNAV_BENCH_SEQUENCES=bucketed,chunked` each variant with each of
+//! these `ppo.sequence` methods, alternated too — the default's alone when
+//! unset;
 //! `DIALNAV_BENCH_JSON=FILE` also writes the table as JSON, for
 //! `scripts/bench-contention`).
 
-use std::sync::Arc;
+use std::sync::{Arc, Barrier};
 use std::time::Instant;
 
 use dialnav_common::agent::policy::PolicyConfig;
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
+use dialnav_common::agent::sequence::SequenceMethod;
 use dialnav_common::env::input::{InputKind, RunShape};
 use dialnav_common::env::sim::Sim;
 use dialnav_learner::flops::update_flops;
 use dialnav_learner::ppo::PpoConfig;
 use dialnav_learner::train::{Learner, UpdatePhases};
+use serde::Deserialize;
+use serde::de::IntoDeserializer;
 use tch::{Device, Kind, Tensor};
 
 /// One way of running the update.
@@ -39,35 +46,55 @@ struct Variant {
 }
 
 /// The best rate, in FLOP/s, of a 2048³ matrix product in `kind` on
-/// `threads` torch threads, or of `at_once` such products on as many
-/// threads of one torch thread each.
+/// `threads` torch threads, or of `at_once` such products started together
+/// (a barrier before each) on as many threads of `threads` torch threads
+/// each: the fastest of a few repetitions, a repetition of products at once
+/// lasting until the last of them ends.
 fn gemm_bound(kind: Kind, threads: i32, at_once: usize) -> f64 {
     const N: i64 = 2048;
-    let one = || {
+    const REPETITIONS: usize = 4;
+    let barrier = Barrier::new(at_once);
+    let one = || -> Vec<f64> {
         tch::set_num_threads(threads);
         let a = Tensor::randn([N, N], (Kind::Float, Device::Cpu)).to_kind(kind);
         let b = Tensor::randn([N, N], (Kind::Float, Device::Cpu)).to_kind(kind);
         let _ = a.matmul(&b);
-        (0..3)
+        (0..REPETITIONS)
             .map(|_| {
+                barrier.wait();
                 let start = Instant::now();
                 let _ = a.matmul(&b);
                 start.elapsed().as_secs_f64()
             })
-            .fold(f64::INFINITY, f64::min)
+            .collect()
     };
-    let seconds = if at_once == 1 {
-        one()
+    let per_thread: Vec<Vec<f64>> = if at_once == 1 {
+        vec![one()]
     } else {
         std::thread::scope(|s| {
             let handles: Vec<_> = (0..at_once).map(|_| s.spawn(one)).collect();
             handles
                 .into_iter()
                 .map(|h| h.join().expect("a matrix-product thread"))
-                .fold(0.0, f64::max)
+                .collect()
         })
     };
-    at_once as f64 * 2.0 * (N * N * N) as f64 / seconds
+    let fastest = (0..REPETITIONS)
+        .map(|r| per_thread.iter().map(|t| t[r]).fold(0.0, f64::max))
+        .fold(f64::INFINITY, f64::min);
+    at_once as f64 * 2.0 * (N * N * N) as f64 / fastest
+}
+
+/// The compute bound of `kind` on the cores a variant uses: one core's
+/// for one thread; for two (two torch threads, or the two networks at once
+/// on one each) the faster of a product on two threads and two products at
+/// once on one thread each.
+fn bound(kind: Kind, cores: i32) -> f64 {
+    if cores == 1 {
+        gemm_bound(kind, 1, 1)
+    } else {
+        gemm_bound(kind, cores, 1).max(gemm_bound(kind, 1, cores as usize))
+    }
 }
 
 fn main() {
@@ -101,13 +128,34 @@ fn main() {
         .set_weights(PolicyVersion(0), &new_learner(&base).model().to_flat())
         .expect("the bench's own weights");
     let filter = std::env::var("DIALNAV_BENCH_FILTER").unwrap_or_default();
+    let sequences: Vec<SequenceMethod> = match std::env::var("DIALNAV_BENCH_SEQUENCES") {
+        Err(_) => vec![base.sequence],
+        Ok(list) => list
+            .split(',')
+            .map(|name| {
+                SequenceMethod::deserialize(name.trim().into_deserializer()).unwrap_or_else(
+                    |e: serde::de::value::Error| {
+                        eprintln!("update_phases: DIALNAV_BENCH_SEQUENCES: {e}");
+                        std::process::exit(2);
+                    },
+                )
+            })
+            .collect(),
+    };
     let mut variants = Vec::new();
-    for bf16 in [false, true] {
-        for (threads, parallel) in [(2, false), (1, false), (2, true)] {
+    for (sequence, bf16, (threads, parallel)) in sequences.iter().flat_map(|&sequence| {
+        [false, true].into_iter().flat_map(move |bf16| {
+            [(2, false), (1, false), (2, true)]
+                .into_iter()
+                .map(move |layout| (sequence, bf16, layout))
+        })
+    }) {
+        {
             let ppo = PpoConfig {
                 bf16: bf16.into(),
                 torch_threads: threads,
                 parallel_networks: parallel,
+                sequence,
                 ..base.clone()
             };
             let layout = if parallel {
@@ -116,7 +164,11 @@ fn main() {
                 format!("{threads} thread{}", if threads == 1 { "" } else { "s" })
             };
             let precision = dialnav_learner::ppo::precision_name(bf16);
-            let name = format!("{precision}, {layout}");
+            let name = if sequences.len() > 1 {
+                format!("{precision}, {layout}, {sequence:?}")
+            } else {
+                format!("{precision}, {layout}")
+            };
             if !name.contains(&filter) {
                 continue;
             }
@@ -134,6 +186,22 @@ fn main() {
         variants.len(),
         flops / 1e9
     );
+    let kind_of = |v: &Variant| {
+        if v.learner.model().bf16() {
+            Kind::BFloat16
+        } else {
+            Kind::Float
+        }
+    };
+    // The bound of each (precision, cores), measured in every round between
+    // the updates (the machine drifts), the best kept.
+    let mut bounds: Vec<((Kind, i32), f64)> = Vec::new();
+    for v in &variants {
+        let key = (kind_of(v), v.ppo.torch_threads);
+        if !bounds.iter().any(|(k, _)| *k == key) {
+            bounds.push((key, 0.0));
+        }
+    }
     for round in 0..=updates {
         for v in &mut variants {
             let chunk = worker.collect();
@@ -146,20 +214,15 @@ fn main() {
             }
             eprintln!("  round {round}/{updates}: {:<36} {seconds:.2} s", v.name);
         }
+        for ((kind, cores), best) in &mut bounds {
+            *best = best.max(bound(*kind, *cores));
+        }
     }
     let bounds: Vec<f64> = variants
         .iter()
         .map(|v| {
-            let kind = if v.learner.model().bf16() {
-                Kind::BFloat16
-            } else {
-                Kind::Float
-            };
-            if v.ppo.networks_in_parallel() {
-                gemm_bound(kind, 1, 2)
-            } else {
-                gemm_bound(kind, v.ppo.torch_threads, 1)
-            }
+            let key = (kind_of(v), v.ppo.torch_threads);
+            bounds.iter().find(|(k, _)| *k == key).map_or(0.0, |b| b.1)
         })
         .collect();
     let mut rows = Vec::new();

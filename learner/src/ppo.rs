@@ -66,7 +66,7 @@ pub struct PpoConfig {
     /// pass has no OpenMP team to stall.
     pub parallel_networks: bool,
     /// How training runs the LSTM over sequences with episode starts (all
-    /// exact; `bucketed` measured fastest).
+    /// exact; `chunked` measured fastest, RESULTS.md "Time chunks").
     pub sequence: SequenceMethod,
     /// Compute the update's forward and backward passes in bfloat16 (the
     /// weights, Adam and the losses stay f32): `true`, `false`, or `"auto"`
@@ -143,7 +143,7 @@ impl Default for PpoConfig {
             target_kl: None,
             torch_threads: 2,
             parallel_networks: true,
-            sequence: SequenceMethod::Bucketed,
+            sequence: SequenceMethod::Chunked,
             bf16: Bf16::Auto,
             advantages: None,
             ratio: None,

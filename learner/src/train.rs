@@ -166,6 +166,11 @@ pub struct Learner {
     ent_coef: f64,
     version: PolicyVersion,
     rng: Xoshiro256PlusPlus,
+    /// With `ppo.parallel_networks`, the one long-lived thread the critic's
+    /// passes run on, so that its torch thread count and its oneDNN and
+    /// allocator caches last from pass to pass (a thread spawned per pass
+    /// started them cold: the critic ran 24–67 % slower than the actor).
+    critic_thread: Option<rayon::ThreadPool>,
 }
 
 impl Learner {
@@ -200,6 +205,10 @@ impl Learner {
             ent_coef: ppo.ent_coef,
             version: PolicyVersion(0),
             rng: Xoshiro256PlusPlus::seed_from_u64(seed ^ 0x006c_6561_726e),
+            critic_thread: ppo
+                .networks_in_parallel()
+                .then(|| critic_thread(ppo.threads_per_pass()))
+                .flatten(),
         }
     }
 
@@ -277,8 +286,7 @@ impl Learner {
         let starts = chunk.episode_starts.as_slice();
         let (critic_obs, critic_state) = (obs.shallow_clone(), handle(&init.critic));
         run_both(
-            self.ppo.networks_in_parallel(),
-            self.ppo.threads_per_pass(),
+            self.critic_thread.as_ref(),
             || {
                 tch::no_grad(|| {
                     let (logits, _) = actor.logits(obs, starts, &init.actor, method);
@@ -472,8 +480,7 @@ impl Learner {
         let starts = mb.starts.as_slice();
         let (vf_coef, method) = (p.vf_coef, p.sequence);
         run_both(
-            p.networks_in_parallel(),
-            p.threads_per_pass(),
+            self.critic_thread.as_ref(),
             || actor_pass(&actor, mb, p, ent_coef),
             move || critic_pass(&critic, &critic_inputs, starts, vf_coef, method),
         )
@@ -671,30 +678,40 @@ fn shared_pass(
     (actor, critic)
 }
 
-/// Runs `actor` on this thread and `critic` on a second one at the same
-/// time (`parallel`; the second thread's torch on `threads` threads), or
-/// the one after the other. A panic on the second thread is re-raised here.
+/// The long-lived thread of the critic's passes, its torch on `threads`
+/// threads; `None` (the passes then run one after the other, with a
+/// warning) if the system refuses a thread.
+fn critic_thread(threads: i32) -> Option<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .thread_name(|_| "critic-pass".to_string())
+        .start_handler(move |_| tch::set_num_threads(threads))
+        .build()
+        .inspect_err(|e| {
+            tracing::warn!(error = %e, "no thread for the critic's passes: the networks' passes run one after the other")
+        })
+        .ok()
+}
+
+/// Runs `actor` on this thread and `critic` on `second` at the same time,
+/// or the one after the other without it. A panic in `critic` is re-raised
+/// here once both have ended.
 fn run_both<A, C: Send>(
-    parallel: bool,
-    threads: i32,
+    second: Option<&rayon::ThreadPool>,
     actor: impl FnOnce() -> A,
     critic: impl FnOnce() -> C + Send,
 ) -> (A, C) {
-    if !parallel {
+    let Some(pool) = second else {
         let a = actor();
         return (a, critic());
-    }
-    std::thread::scope(|s| {
-        let second = s.spawn(move || {
-            tch::set_num_threads(threads);
-            critic()
-        });
-        let a = actor();
-        let c = second
-            .join()
-            .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
-        (a, c)
-    })
+    };
+    let mut c = None;
+    let a = pool.in_place_scope(|s| {
+        let slot = &mut c;
+        s.spawn(move |_| *slot = Some(critic()));
+        actor()
+    });
+    (a, c.expect("the scope ends after the critic's pass"))
 }
 
 #[cfg(test)]

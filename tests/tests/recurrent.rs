@@ -87,6 +87,7 @@ fn a_sequence_split_across_two_chunks_trains_as_one() {
         SequenceMethod::StepLoop,
         SequenceMethod::Packed,
         SequenceMethod::Bucketed,
+        SequenceMethod::Chunked,
     ] {
         let (w, a, b) = (
             run(&whole, method),

@@ -720,6 +720,7 @@ mod tests {
             SequenceMethod::StepLoop,
             SequenceMethod::Packed,
             SequenceMethod::Bucketed,
+            SequenceMethod::Chunked,
         ] {
             let (out, _) = m.forward_with(&obs, &starts, &state, method);
             assert_eq!(out.logits.kind(), Kind::Float);

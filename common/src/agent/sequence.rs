@@ -2,7 +2,7 @@
 //! anywhere inside them, exactly: the state is zeroed before every episode
 //! start and taken from the chunk's stored initial state otherwise.
 //!
-//! Four exact ways, selectable for measurement ([`SequenceMethod`]):
+//! Five exact ways, selectable for measurement ([`SequenceMethod`]):
 //! - `StepLoop`: one fused LSTM call per time step, the state multiplied by a
 //!   keep-mask before each (what the rollout does);
 //! - `Packed`: the sequences cut at episode starts into segments, sorted by
@@ -16,8 +16,16 @@
 //!   Since the shapes recur from update to update, a long run asks oneDNN
 //!   for the same few kernels and workspace sizes instead of new ones at
 //!   every update (which grew the heap without bound).
+//! - `Chunked`: the sorted segments run side by side, cut in time into
+//!   chunks ([`plan_chunks`]): a chunk is one fused call over the segments
+//!   still running at its first step, from the states the previous chunk
+//!   ended with. Every step of every segment is one row of one call; the
+//!   padding is only the ends of the segments that stop inside a chunk, and
+//!   the calls run as many steps one after the other as the longest segment
+//!   has (the buckets run their lengths' sum), each step on more rows.
+//!   Shapes from the same small set as the buckets'.
 //!
-//! All four return outputs `[T, B, H]` in the input's order; the step loop
+//! All five return outputs `[T, B, H]` in the input's order; the step loop
 //! and the packed run also return the state after the last step.
 
 use serde::{Deserialize, Serialize};
@@ -34,9 +42,13 @@ pub enum SequenceMethod {
     /// Segments cut at episode starts, padded to the longest.
     Padded,
     /// Segments cut at episode starts, grouped by length into buckets, each
-    /// padded to its longest (the training default, `ppo.sequence`).
-    #[default]
+    /// padded to its longest.
     Bucketed,
+    /// Segments cut at episode starts, sorted by length, run in time chunks
+    /// over the segments still running, the state carried from chunk to
+    /// chunk (the training default, `ppo.sequence`).
+    #[default]
+    Chunked,
 }
 
 /// Segments of `[T, B]` sequences cut at episode starts, sorted by length
@@ -205,6 +217,7 @@ pub fn run_lstm(
             padded_buckets(&params, z, starts, h0, c0, Buckets::LeastCost),
             None,
         ),
+        SequenceMethod::Chunked => (chunked(&params, z, starts, h0, c0), None),
     }
 }
 
@@ -231,6 +244,71 @@ pub fn bucket_rows(segments: usize) -> usize {
 /// steps, in row-steps: about 2 ms against 7–12 µs per row-step at hidden
 /// 256 on the 2-core CPU of `cargo bench -p dialnav-learner --bench lstm_call`.
 pub const BUCKET_CALL_COST: usize = 200;
+
+/// What one chunk's call costs beyond its row-steps, in row-steps, for
+/// [`plan_chunks`]. 50, 100 and 200 measured alike within the machine's
+/// noise in `cargo bench -p dialnav-learner --bench update_phases`
+/// (docs/RESULTS.md, "Time chunks"); 100 is the middle: on the untrained
+/// policy's rollouts about 8 calls per network pass with 18 % padding.
+pub const CHUNK_CALL_COST: usize = 100;
+
+/// A time chunk of the sorted segments: steps `start..start + len` (padded
+/// to `len`) of the first `segments` of them, the ones longer than
+/// `start`, padded to `rows`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Chunk {
+    /// First step.
+    pub start: usize,
+    /// Steps, from [`bucket_length`]'s set.
+    pub len: usize,
+    /// Segments running at `start`: the first ones in sorted order.
+    pub segments: usize,
+    /// Padded rows, [`bucket_rows`] of `segments`.
+    pub rows: usize,
+}
+
+/// The time chunks that cost least (each [`CHUNK_CALL_COST`] plus its padded
+/// `len × rows`) for segments whose `running[l]` is the count longer than
+/// `l` (the plan's `batch_sizes`, non-increasing, one per step of the
+/// longest): a chunk's length from [`bucket_length`]'s set, its rows
+/// [`bucket_rows`] of the segments running at its first step. Every chunk but
+/// the last ends exactly where the next begins; the last may run past the
+/// longest segment. Dynamic programming over the first steps.
+pub fn plan_chunks(running: &[i64], t_len: usize) -> Vec<Chunk> {
+    let max_len = running.len();
+    let mut lengths: Vec<usize> = (1..=t_len).map(|l| bucket_length(l, t_len)).collect();
+    lengths.dedup();
+    // cost[t]: the least cost of the steps before t; last[t]: its last chunk.
+    // Lengths include 1, so every t is reached from every earlier one.
+    let mut cost = vec![usize::MAX; max_len + 1];
+    let mut last: Vec<Option<Chunk>> = vec![None; max_len + 1];
+    cost[0] = 0;
+    for start in 0..max_len {
+        let segments = running[start] as usize;
+        let rows = bucket_rows(segments);
+        for &len in &lengths {
+            let end = (start + len).min(max_len);
+            let c = cost[start] + CHUNK_CALL_COST + len * rows;
+            if c < cost[end] {
+                cost[end] = c;
+                last[end] = Some(Chunk {
+                    start,
+                    len,
+                    segments,
+                    rows,
+                });
+            }
+        }
+    }
+    let mut chunks = Vec::new();
+    let mut t = max_len;
+    while let Some(chunk) = last[t].filter(|_| t > 0) {
+        chunks.push(chunk);
+        t = chunk.start;
+    }
+    chunks.reverse();
+    chunks
+}
 
 /// A bucket: sorted segments `start..end`, padded to `len` steps × `rows`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -374,6 +452,71 @@ fn padded_buckets(
         .view([t_len, b, hidden])
 }
 
+/// Segments sorted by length, run side by side in the time chunks of
+/// [`plan_chunks`]: each chunk one fused call over the segments still
+/// running at its first step, from the state the previous chunk ended with
+/// (the first from each segment's initial state); the outputs are gathered
+/// back to `[T, B, H]`. A segment that ends inside a chunk reads zero input
+/// rows for the rest of it and its later outputs are never read; padding
+/// rows start from a zero state; so the result is exact, and the gradients
+/// flow from chunk to chunk through the carried state.
+fn chunked(params: &[&Tensor], z: &Tensor, starts: &[bool], h0: &Tensor, c0: &Tensor) -> Tensor {
+    let size = z.size();
+    let (t_len, b, input) = (size[0], size[1], size[2]);
+    let hidden = h0.size()[2];
+    let plan = SegmentPlan::new(starts, t_len as usize, b as usize);
+    let n = t_len * b;
+    let flat = Tensor::cat(
+        &[
+            z.reshape([n, input]),
+            Tensor::zeros([1, input], (z.kind(), z.device())),
+        ],
+        0,
+    );
+    let pad_rows = |s: &Tensor, segments: usize, rows: usize| {
+        let held = s.narrow(1, 0, segments as i64);
+        if rows == segments {
+            return held;
+        }
+        let zeros = Tensor::zeros(
+            [1, (rows - segments) as i64, hidden],
+            (s.kind(), s.device()),
+        );
+        Tensor::cat(&[held, zeros], 1)
+    };
+    let (mut h, mut c) = state_per_segment(&plan, h0, c0);
+    let mut outputs = Vec::new();
+    let mut back = vec![0i64; n as usize];
+    let mut offset = 0i64;
+    for chunk in plan_chunks(&plan.batch_sizes, t_len as usize) {
+        let (l, count) = (chunk.len as i64, chunk.rows as i64);
+        // Chunk input [L, rows, in]: row t*B+b of the flat input, or the zero row n.
+        let mut gather = vec![n; (l * count) as usize];
+        for (k, &(env, first, len, _)) in plan.segments[..chunk.segments].iter().enumerate() {
+            for step in chunk.start..(chunk.start + chunk.len).min(len) {
+                let flat_index = ((first + step) * b as usize + env) as i64;
+                let pos = (step - chunk.start) as i64 * count + k as i64;
+                gather[pos as usize] = flat_index;
+                back[flat_index as usize] = offset + pos;
+            }
+        }
+        let x = flat
+            .index_select(0, &Tensor::from_slice(&gather).to_device(z.device()))
+            .view([l, count, input]);
+        let (hx, cx) = (
+            pad_rows(&h, chunk.segments, chunk.rows),
+            pad_rows(&c, chunk.segments, chunk.rows),
+        );
+        let (out, hy, cy) = x.lstm(&[&hx, &cx], params, true, 1, 0.0, true, false, false);
+        outputs.push(out.reshape([l * count, hidden]));
+        offset += l * count;
+        (h, c) = (hy, cy);
+    }
+    Tensor::cat(&outputs, 0)
+        .index_select(0, &Tensor::from_slice(&back).to_device(z.device()))
+        .view([t_len, b, hidden])
+}
+
 /// A `[T, B]` row-major boolean slice from a float tensor of 0/1.
 pub fn starts_from_tensor(starts: &Tensor) -> Vec<bool> {
     let v: Vec<f32> = Vec::try_from(
@@ -477,7 +620,85 @@ mod tests {
     }
 
     #[test]
-    fn the_four_methods_agree_on_outputs_state_and_gradients() {
+    fn plan_chunks_by_hand() {
+        let c = |start, len, segments, rows| Chunk {
+            start,
+            len,
+            segments,
+            rows,
+        };
+        // 8 segments of 64 steps and 8 of 1: one chunk of 64 steps over 16
+        // rows costs 100 + 64·16 = 1124; a chunk of 1 step over 16 rows, then
+        // one of 64 over the 8 still running, 100 + 16 + 100 + 64·8 = 728
+        // (the second padded to 64, past the longest).
+        let mut running = vec![8i64; 64];
+        running[0] = 16;
+        assert_eq!(
+            plan_chunks(&running, 128),
+            [c(0, 1, 16, 16), c(1, 64, 8, 8)]
+        );
+        // Few steps: one chunk, the length rounded up on the grid (9 → 10).
+        assert_eq!(plan_chunks(&[3; 9], 128), [c(0, 10, 3, 8)]);
+        assert!(plan_chunks(&[], 128).is_empty());
+        // Every chunk but the last ends where the next begins, over the
+        // segments running there.
+        let running: Vec<i64> = (0..50).map(|l| 300 - 6 * l).collect();
+        let chunks = plan_chunks(&running, 128);
+        assert!(chunks.len() > 2, "{chunks:?}");
+        assert_eq!(chunks[0].start, 0);
+        for pair in chunks.windows(2) {
+            assert_eq!(pair[0].start + pair[0].len, pair[1].start);
+            assert_eq!(pair[1].segments, running[pair[1].start] as usize);
+        }
+        let last = chunks.last().unwrap();
+        assert!(last.start + last.len >= 50);
+    }
+
+    /// Many short episodes in many environments: the chunked run cuts time
+    /// into several chunks, the state carried between them, and agrees with
+    /// the step loop in outputs and gradients.
+    #[test]
+    fn chunks_carry_the_state_exactly() {
+        tch::manual_seed(6);
+        let (t, b, input, hidden) = (40, 48, 5, 4);
+        let starts: Vec<bool> = (0..t * b).map(|i| (i * 2_654_435_761) % 11 == 0).collect();
+        let plan = SegmentPlan::new(&starts, t, b);
+        let chunks = plan_chunks(&plan.batch_sizes, t);
+        assert!(chunks.len() >= 3, "several chunks: {chunks:?}");
+        let z = Tensor::randn([t as i64, b as i64, input], (Kind::Float, Device::Cpu));
+        let h0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu));
+        let c0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu));
+        let p = params(input, hidden);
+        let run = |method| {
+            let leaf: Vec<Tensor> = p
+                .iter()
+                .map(|x| x.detach().set_requires_grad(true))
+                .collect();
+            let lp = [
+                leaf[0].shallow_clone(),
+                leaf[1].shallow_clone(),
+                leaf[2].shallow_clone(),
+                leaf[3].shallow_clone(),
+            ];
+            let (out, _) = run_lstm(method, &lp, &z, &starts, &h0, &c0);
+            (&out * &out).sum(Kind::Float).backward();
+            (out.detach(), leaf[1].grad(), leaf[0].grad())
+        };
+        let (o, g_hh, g_ih) = run(SequenceMethod::StepLoop);
+        let (o2, g_hh2, g_ih2) = run(SequenceMethod::Chunked);
+        assert!(o.allclose(&o2, 1e-5, 1e-6, false), "outputs");
+        assert!(
+            g_hh.allclose(&g_hh2, 1e-4, 1e-5, false),
+            "hidden weight gradients"
+        );
+        assert!(
+            g_ih.allclose(&g_ih2, 1e-4, 1e-5, false),
+            "input weight gradients"
+        );
+    }
+
+    #[test]
+    fn the_five_methods_agree_on_outputs_state_and_gradients() {
         tch::manual_seed(5);
         let (t, b, input, hidden) = (12, 5, 7, 6);
         let mut starts = vec![false; t * b];
@@ -494,6 +715,7 @@ mod tests {
             SequenceMethod::Packed,
             SequenceMethod::Padded,
             SequenceMethod::Bucketed,
+            SequenceMethod::Chunked,
         ] {
             let leaf: Vec<Tensor> = p
                 .iter()
