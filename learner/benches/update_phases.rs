@@ -10,7 +10,9 @@
 //! and two at once on one thread each, whichever the layout). Variants alternate
 //! update by update (one warm-up each), each update on a rollout it has not
 //! seen, collected untimed. The paper's hyperparameters (10 epochs over a
-//! 32 × 128 rollout, minibatch 4096). Run it on an idle machine.
+//! 32 × 128 rollout, minibatch 4096). Run it on an idle machine. Last, what
+//! the rollouts asked of the LSTM under each padding segment method: fused
+//! calls, padding, steps one after the other.
 //!
 //! `cargo bench -p dialnav-learner --bench update_phases`
 //! (`DIALNAV_BENCH_UPDATES=N` timed updates per variant, 4 when unset;
@@ -19,14 +21,15 @@
 //! these `ppo.sequence` methods, alternated too — the default's alone when
 //! unset;
 //! `DIALNAV_BENCH_JSON=FILE` also writes the table as JSON, for
-//! `scripts/bench-contention`).
+//! `scripts/bench-contention`; a relative FILE is taken from `learner/`,
+//! where cargo runs benches).
 
 use std::sync::{Arc, Barrier};
 use std::time::Instant;
 
 use dialnav_common::agent::policy::PolicyConfig;
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
-use dialnav_common::agent::sequence::SequenceMethod;
+use dialnav_common::agent::sequence::{SegmentPlan, SequenceMethod, plan_buckets, plan_chunks};
 use dialnav_common::env::input::{InputKind, RunShape};
 use dialnav_common::env::sim::Sim;
 use dialnav_learner::flops::update_flops;
@@ -43,6 +46,71 @@ struct Variant {
     learner: Learner,
     /// Seconds of each timed update, and its phases.
     runs: Vec<(f64, UpdatePhases)>,
+}
+
+/// What the bench's rollouts ask of the LSTM under each segment method
+/// that pads (one network pass over a whole rollout, the paper's
+/// minibatch): fused calls, padded row-steps against the valid ones, and
+/// steps run one after the other — summed over the rollouts.
+#[derive(Default)]
+struct Plans {
+    rollouts: usize,
+    valid: usize,
+    /// (calls, padded row-steps, steps one after the other) of one bucket,
+    /// the least-cost buckets, and the time chunks.
+    padded: [(usize, usize, usize); 3],
+}
+
+impl Plans {
+    fn add(&mut self, starts: &[bool], t_len: usize, b: usize) {
+        let plan = SegmentPlan::new(starts, t_len, b);
+        let lengths: Vec<usize> = plan.segments.iter().map(|s| s.2).collect();
+        let buckets = plan_buckets(&lengths, t_len);
+        let chunks = plan_chunks(&plan.batch_sizes, t_len);
+        let one = (1, plan.max_len * plan.segments.len(), plan.max_len);
+        let bucketed = (
+            buckets.len(),
+            buckets.iter().map(|b| b.len * b.rows).sum(),
+            buckets.iter().map(|b| b.len).sum(),
+        );
+        let chunked = (
+            chunks.len(),
+            chunks.iter().map(|c| c.len * c.rows).sum(),
+            chunks.iter().map(|c| c.len).sum(),
+        );
+        for (total, (calls, padded, steps)) in self.padded.iter_mut().zip([one, bucketed, chunked])
+        {
+            total.0 += calls;
+            total.1 += padded;
+            total.2 += steps;
+        }
+        self.rollouts += 1;
+        self.valid += t_len * b;
+    }
+
+    fn print(&self) {
+        let n = self.rollouts.max(1) as f64;
+        println!();
+        println!(
+            "LSTM calls per network pass over a rollout (mean of the bench's {} rollouts):",
+            self.rollouts
+        );
+        println!();
+        println!(
+            "| `ppo.sequence` | fused calls | padded row-steps / valid | steps one after the other |"
+        );
+        println!("| --- | --- | --- | --- |");
+        for (name, (calls, padded, steps)) in
+            ["padded", "bucketed", "chunked"].iter().zip(self.padded)
+        {
+            println!(
+                "| {name} | {:.1} | {:.3} | {:.0} |",
+                calls as f64 / n,
+                padded as f64 / self.valid.max(1) as f64,
+                steps as f64 / n
+            );
+        }
+    }
 }
 
 /// The best rate, in FLOP/s, of a 2048³ matrix product in `kind` on
@@ -202,9 +270,11 @@ fn main() {
             bounds.push((key, 0.0));
         }
     }
+    let mut plans = Plans::default();
     for round in 0..=updates {
         for v in &mut variants {
             let chunk = worker.collect();
+            plans.add(&chunk.episode_starts, base.n_steps, base.num_envs);
             tch::set_num_threads(v.ppo.threads_per_pass());
             let start = Instant::now();
             let stats = v.learner.update(&chunk);
@@ -261,6 +331,7 @@ fn main() {
             "bound_flops_per_second": bound,
         }));
     }
+    plans.print();
     if let Ok(path) = std::env::var("DIALNAV_BENCH_JSON") {
         let text = serde_json::to_string_pretty(&rows).expect("JSON of numbers and names");
         if let Err(e) = std::fs::write(&path, text + "\n") {
