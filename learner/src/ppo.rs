@@ -66,7 +66,8 @@ pub struct PpoConfig {
     /// pass has no OpenMP team to stall.
     pub parallel_networks: bool,
     /// How training runs the LSTM over sequences with episode starts (all
-    /// exact; `chunked` measured fastest, RESULTS.md "Time chunks").
+    /// exact; `chunked` measured fastest in f32 and as fast in bf16,
+    /// RESULTS.md "The update on 2026-12-20").
     pub sequence: SequenceMethod,
     /// Compute the update's forward and backward passes in bfloat16 (the
     /// weights, Adam and the losses stay f32): `true`, `false`, or `"auto"`

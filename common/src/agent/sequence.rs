@@ -246,10 +246,12 @@ pub fn bucket_rows(segments: usize) -> usize {
 pub const BUCKET_CALL_COST: usize = 200;
 
 /// What one chunk's call costs beyond its row-steps, in row-steps, for
-/// [`plan_chunks`]. 50, 100 and 200 measured alike within the machine's
-/// noise in `cargo bench -p dialnav-learner --bench update_phases`
-/// (docs/RESULTS.md, "Time chunks"); 100 is the middle: on the untrained
-/// policy's rollouts about 8 calls per network pass with 18 % padding.
+/// [`plan_chunks`]. 50, 100 and 200 were compared on 2026-12-20 by changing
+/// it and rerunning `DIALNAV_BENCH_FILTER=critic cargo bench -p
+/// dialnav-learner --bench update_phases`, alternated twice: alike within
+/// that day's noise (docs/RESULTS.md, "The update on 2026-12-20"). 100 is
+/// the middle: on the untrained policy's rollouts about 8 calls per network
+/// pass, 18 % padding.
 pub const CHUNK_CALL_COST: usize = 100;
 
 /// A time chunk of the sorted segments: steps `start..start + len` (padded
