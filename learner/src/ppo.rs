@@ -66,8 +66,9 @@ pub struct PpoConfig {
     /// pass has no OpenMP team to stall.
     pub parallel_networks: bool,
     /// How training runs the LSTM over sequences with episode starts (all
-    /// exact; `chunked` measured fastest in f32 and as fast in bf16,
-    /// RESULTS.md "The update on 2026-12-20").
+    /// exact in f32; `bucketed` the default: `chunked` is 1.05–1.07 × faster
+    /// in f32 but learned worse with the bf16 update, RESULTS.md "The update
+    /// on 2026-12-20").
     pub sequence: SequenceMethod,
     /// Compute the update's forward and backward passes in bfloat16 (the
     /// weights, Adam and the losses stay f32): `true`, `false`, or `"auto"`
@@ -144,7 +145,7 @@ impl Default for PpoConfig {
             target_kl: None,
             torch_threads: 2,
             parallel_networks: true,
-            sequence: SequenceMethod::Chunked,
+            sequence: SequenceMethod::Bucketed,
             bf16: Bf16::Auto,
             advantages: None,
             ratio: None,

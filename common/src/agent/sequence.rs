@@ -23,7 +23,10 @@
 //!   padding is only the ends of the segments that stop inside a chunk, and
 //!   the calls run as many steps one after the other as the longest segment
 //!   has (the buckets run their lengths' sum), each step on more rows.
-//!   Shapes from the same small set as the buckets'.
+//!   Shapes from the same small set as the buckets'. Not the default: with
+//!   the bf16 update it learned worse (docs/RESULTS.md, "The update on
+//!   2026-12-20"), the carried state being rounded to bf16 between chunks
+//!   being the likely reason.
 //!
 //! All five return outputs `[T, B, H]` in the input's order; the step loop
 //! and the packed run also return the state after the last step.
@@ -42,12 +45,12 @@ pub enum SequenceMethod {
     /// Segments cut at episode starts, padded to the longest.
     Padded,
     /// Segments cut at episode starts, grouped by length into buckets, each
-    /// padded to its longest.
+    /// padded to its longest (the training default, `ppo.sequence`).
+    #[default]
     Bucketed,
     /// Segments cut at episode starts, sorted by length, run in time chunks
     /// over the segments still running, the state carried from chunk to
-    /// chunk (the training default, `ppo.sequence`).
-    #[default]
+    /// chunk (in bf16 the state is rounded to bf16 at every chunk's end).
     Chunked,
 }
 
