@@ -66,9 +66,9 @@ pub struct PpoConfig {
     /// pass has no OpenMP team to stall.
     pub parallel_networks: bool,
     /// How training runs the LSTM over sequences with episode starts (all
-    /// exact in f32; `bucketed` the default: `chunked` is 1.05–1.07 × faster
-    /// in f32 but learned worse with the bf16 update, RESULTS.md "The update
-    /// on 2026-12-20").
+    /// exact; `bucketed` the default: `chunked` is 1.05–1.07 × faster in
+    /// f32 but the fast preset learned worse with it on three seeds,
+    /// RESULTS.md "The update on 2026-12-20").
     pub sequence: SequenceMethod,
     /// Compute the update's forward and backward passes in bfloat16 (the
     /// weights, Adam and the losses stay f32): `true`, `false`, or `"auto"`
