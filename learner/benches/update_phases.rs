@@ -218,35 +218,33 @@ fn main() {
                 .map(move |layout| (sequence, bf16, layout))
         })
     }) {
-        {
-            let ppo = PpoConfig {
-                bf16: bf16.into(),
-                torch_threads: threads,
-                parallel_networks: parallel,
-                sequence,
-                ..base.clone()
-            };
-            let layout = if parallel {
-                "actor ∥ critic, 1 thread each".to_string()
-            } else {
-                format!("{threads} thread{}", if threads == 1 { "" } else { "s" })
-            };
-            let precision = dialnav_learner::ppo::precision_name(bf16);
-            let name = if sequences.len() > 1 {
-                format!("{precision}, {layout}, {sequence:?}")
-            } else {
-                format!("{precision}, {layout}")
-            };
-            if !name.contains(&filter) {
-                continue;
-            }
-            variants.push(Variant {
-                name,
-                learner: new_learner(&ppo),
-                ppo,
-                runs: Vec::new(),
-            });
+        let ppo = PpoConfig {
+            bf16: bf16.into(),
+            torch_threads: threads,
+            parallel_networks: parallel,
+            sequence,
+            ..base.clone()
+        };
+        let layout = if parallel {
+            "actor ∥ critic, 1 thread each".to_string()
+        } else {
+            format!("{threads} thread{}", if threads == 1 { "" } else { "s" })
+        };
+        let precision = dialnav_learner::ppo::precision_name(bf16);
+        let name = if sequences.len() > 1 {
+            format!("{precision}, {layout}, {sequence:?}")
+        } else {
+            format!("{precision}, {layout}")
+        };
+        if !name.contains(&filter) {
+            continue;
         }
+        variants.push(Variant {
+            name,
+            learner: new_learner(&ppo),
+            ppo,
+            runs: Vec::new(),
+        });
     }
     let flops = update_flops(&policy, &base, shape.input_dim, shape.num_actions);
     eprintln!(
