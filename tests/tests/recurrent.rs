@@ -1,13 +1,15 @@
 //! Recurrent state across chunks: a sequence collected as two chunks trains
 //! to the same outputs and gradients as the same sequence in one chunk, cut
 //! where the chunks meet (training never propagates gradients across a chunk
-//! boundary: the second chunk starts from its stored state).
+//! boundary: the second chunk starts from its stored state). And the LSTM
+//! run in time chunks (`SequenceMethod::Chunked`) in bf16 errs against f32
+//! no more than in buckets.
 
 use std::sync::Arc;
 
 use dialnav_common::agent::policy::{ActorCritic, PolicyConfig, RecurrentState};
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, TrajectoryChunk};
-use dialnav_common::agent::sequence::SequenceMethod;
+use dialnav_common::agent::sequence::{SegmentPlan, SequenceMethod, plan_chunks, run_lstm};
 use dialnav_common::env::input::InputKind;
 use dialnav_common::env::sim::Sim;
 use tch::{Device, Kind, Tensor};
@@ -150,4 +152,68 @@ fn a_sequence_split_across_two_chunks_trains_as_one() {
         });
         same(&g_cut, &g_second, "second half");
     }
+}
+
+/// In bf16 the chunks carry the state between calls as bf16 outputs,
+/// where a bucket carries it inside one call: their error against the
+/// f32 run is no larger than the buckets' (2026-12-20: about 0.3 % in the
+/// outputs and 0.3–0.4 % in the hidden weights' gradient for both; the
+/// draws vary with the other tests sharing torch's generator).
+/// `--nocapture` prints the errors.
+#[test]
+fn chunks_in_bf16_err_no_more_than_buckets() {
+    tch::manual_seed(9);
+    let (t, b, input, hidden) = (64usize, 24usize, 16i64, 64i64);
+    let starts: Vec<bool> = (0..t * b)
+        .map(|i| i < b || (i * 2_654_435_761) % 13 == 0)
+        .collect();
+    let plan = SegmentPlan::new(&starts, t, b);
+    assert!(
+        plan_chunks(&plan.batch_sizes, t).len() >= 2,
+        "several chunks"
+    );
+    let z = Tensor::randn([t as i64, b as i64, input], (Kind::Float, Device::Cpu));
+    let h0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu)) * 0.5;
+    let c0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu));
+    let k = 1.0 / (hidden as f64).sqrt();
+    let uniform = |shape: &[i64]| (Tensor::rand(shape, (Kind::Float, Device::Cpu)) * 2.0 - 1.0) * k;
+    let p = [
+        uniform(&[4 * hidden, input]),
+        uniform(&[4 * hidden, hidden]),
+        uniform(&[4 * hidden]),
+        uniform(&[4 * hidden]),
+    ];
+    let run = |method, kind: Kind| {
+        let leaf: Vec<Tensor> = p
+            .iter()
+            .map(|x| x.detach().set_requires_grad(true))
+            .collect();
+        let lp = [
+            leaf[0].to_kind(kind),
+            leaf[1].to_kind(kind),
+            leaf[2].to_kind(kind),
+            leaf[3].to_kind(kind),
+        ];
+        let (h, c) = (h0.to_kind(kind), c0.to_kind(kind));
+        let (out, _) = run_lstm(method, &lp, &z.to_kind(kind), &starts, &h, &c);
+        let out = out.to_kind(Kind::Float);
+        (&out * &out).sum(Kind::Float).backward();
+        (out.detach(), leaf[1].grad())
+    };
+    let relative = |a: &Tensor, b: &Tensor| {
+        f64::try_from((a - b).norm()).unwrap() / f64::try_from(b.norm()).unwrap()
+    };
+    let (out, grad) = run(SequenceMethod::StepLoop, Kind::Float);
+    let errors = |method| {
+        let (o, g) = run(method, Kind::BFloat16);
+        (relative(&o, &out), relative(&g, &grad))
+    };
+    let (bucket_out, bucket_grad) = errors(SequenceMethod::Bucketed);
+    let (chunk_out, chunk_grad) = errors(SequenceMethod::Chunked);
+    eprintln!(
+        "bf16 against f32: buckets outputs {bucket_out:.4}, hidden-weight gradient {bucket_grad:.4}; chunks {chunk_out:.4}, {chunk_grad:.4}"
+    );
+    assert!(bucket_out < 0.05 && bucket_grad < 0.05, "bf16 near f32");
+    assert!(chunk_out <= 1.5 * bucket_out + 1e-3, "outputs");
+    assert!(chunk_grad <= 1.5 * bucket_grad + 1e-3, "gradients");
 }

@@ -26,7 +26,8 @@
 //!   Shapes from the same small set as the buckets'. Not the default: the
 //!   fast preset learned worse with it on three seeds (docs/RESULTS.md,
 //!   "The update on 2026-12-20"), for a reason not found yet — its bf16
-//!   error is the buckets' (`chunks_in_bf16_err_no_more_than_buckets`).
+//!   error is the buckets' (tests/tests/recurrent.rs,
+//!   `chunks_in_bf16_err_no_more_than_buckets`).
 //!
 //! All five return outputs `[T, B, H]` in the input's order; the step loop
 //! and the packed run also return the state after the last step.
@@ -622,62 +623,6 @@ mod tests {
         // Lengths 9 round up to 10; 3 segments take 8 rows.
         assert_eq!(plan_buckets(&[9, 9, 9], 128), [b(0, 3, 10, 8)]);
         assert!(plan_buckets(&[], 128).is_empty());
-    }
-
-    /// In bf16 the chunks carry the state between calls as bf16 outputs,
-    /// where a bucket carries it inside one call: their error against the
-    /// f32 run is no larger than the buckets' (2026-12-20: both 0.29 % in
-    /// the outputs and 0.34 % in the hidden weights' gradient). `--nocapture`
-    /// prints the errors.
-    #[test]
-    fn chunks_in_bf16_err_no_more_than_buckets() {
-        tch::manual_seed(9);
-        let (t, b, input, hidden) = (64usize, 24usize, 16i64, 64i64);
-        let starts: Vec<bool> = (0..t * b)
-            .map(|i| i < b || (i * 2_654_435_761) % 13 == 0)
-            .collect();
-        let plan = SegmentPlan::new(&starts, t, b);
-        assert!(
-            plan_chunks(&plan.batch_sizes, t).len() >= 2,
-            "several chunks"
-        );
-        let z = Tensor::randn([t as i64, b as i64, input], (Kind::Float, Device::Cpu));
-        let h0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu)) * 0.5;
-        let c0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu));
-        let p = params(input, hidden);
-        let run = |method, kind: Kind| {
-            let leaf: Vec<Tensor> = p
-                .iter()
-                .map(|x| x.detach().set_requires_grad(true))
-                .collect();
-            let lp = [
-                leaf[0].to_kind(kind),
-                leaf[1].to_kind(kind),
-                leaf[2].to_kind(kind),
-                leaf[3].to_kind(kind),
-            ];
-            let (h, c) = (h0.to_kind(kind), c0.to_kind(kind));
-            let (out, _) = run_lstm(method, &lp, &z.to_kind(kind), &starts, &h, &c);
-            let out = out.to_kind(Kind::Float);
-            (&out * &out).sum(Kind::Float).backward();
-            (out.detach(), leaf[1].grad())
-        };
-        let relative = |a: &Tensor, b: &Tensor| {
-            f64::try_from((a - b).norm()).unwrap() / f64::try_from(b.norm()).unwrap()
-        };
-        let (out, grad) = run(SequenceMethod::StepLoop, Kind::Float);
-        let errors = |method| {
-            let (o, g) = run(method, Kind::BFloat16);
-            (relative(&o, &out), relative(&g, &grad))
-        };
-        let (bucket_out, bucket_grad) = errors(SequenceMethod::Bucketed);
-        let (chunk_out, chunk_grad) = errors(SequenceMethod::Chunked);
-        eprintln!(
-            "bf16 against f32: buckets outputs {bucket_out:.4}, hidden-weight gradient {bucket_grad:.4}; chunks {chunk_out:.4}, {chunk_grad:.4}"
-        );
-        assert!(bucket_out < 0.05 && bucket_grad < 0.05, "bf16 near f32");
-        assert!(chunk_out <= 1.5 * bucket_out + 1e-3, "outputs");
-        assert!(chunk_grad <= 1.5 * bucket_grad + 1e-3, "gradients");
     }
 
     #[test]
