@@ -32,6 +32,8 @@
 //! All five return outputs `[T, B, H]` in the input's order; the step loop
 //! and the packed run also return the state after the last step.
 
+use std::ops::Range;
+
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
@@ -395,19 +397,9 @@ fn padded_buckets(
     c0: &Tensor,
     buckets: Buckets,
 ) -> Tensor {
-    let size = z.size();
-    let (t_len, b, input) = (size[0], size[1], size[2]);
-    let hidden = h0.size()[2];
-    let plan = SegmentPlan::new(starts, t_len as usize, b as usize);
-    let n = t_len * b;
-    let flat = Tensor::cat(
-        &[
-            z.reshape([n, input]),
-            Tensor::zeros([1, input], (z.kind(), z.device())),
-        ],
-        0,
-    );
-    let (hs, cs) = state_per_segment(&plan, h0, c0);
+    let mut calls = PaddedCalls::new(z, starts, h0);
+    let plan = &calls.plan;
+    let (hs, cs) = state_per_segment(plan, h0, c0);
     let buckets = match buckets {
         Buckets::One => vec![Bucket {
             start: 0,
@@ -417,45 +409,20 @@ fn padded_buckets(
         }],
         Buckets::LeastCost => {
             let lengths: Vec<usize> = plan.segments.iter().map(|s| s.2).collect();
-            plan_buckets(&lengths, t_len as usize)
+            plan_buckets(&lengths, calls.t_len)
         }
     };
-    let mut outputs = Vec::new();
-    let mut back = vec![0i64; n as usize];
-    let mut offset = 0i64;
     for bucket in buckets {
-        let (first, end) = (bucket.start, bucket.end);
-        let segments = (end - first) as i64;
-        let (l, count) = (bucket.len as i64, bucket.rows as i64);
-        // Bucket input [L, rows, in]: row t*B+b of the flat input, or the zero row n.
-        let mut gather = vec![n; (l * count) as usize];
-        for (k, &(env, start, len, _)) in plan.segments[first..end].iter().enumerate() {
-            for step in 0..len {
-                let flat_index = ((start + step) * b as usize + env) as i64;
-                let pos = step as i64 * count + k as i64;
-                gather[pos as usize] = flat_index;
-                back[flat_index as usize] = offset + pos;
-            }
-        }
-        let x = flat
-            .index_select(0, &Tensor::from_slice(&gather).to_device(z.device()))
-            .view([l, count, input]);
-        let state = |s: &Tensor| {
-            let held = s.narrow(1, first as i64, segments);
-            if count == segments {
-                return held;
-            }
-            let zeros = Tensor::zeros([1, count - segments, hidden], (s.kind(), s.device()));
-            Tensor::cat(&[held, zeros], 1)
-        };
-        let (h, c) = (state(&hs), state(&cs));
+        let segments = bucket.start..bucket.end;
+        let x = calls.input(segments.clone(), 0, bucket.len, bucket.rows);
+        let (h, c) = (
+            padded_state(&hs, segments.clone(), bucket.rows),
+            padded_state(&cs, segments, bucket.rows),
+        );
         let (out, _, _) = x.lstm(&[&h, &c], params, true, 1, 0.0, true, false, false);
-        outputs.push(out.reshape([l * count, hidden]));
-        offset += l * count;
+        calls.output(&out);
     }
-    Tensor::cat(&outputs, 0)
-        .index_select(0, &Tensor::from_slice(&back).to_device(z.device()))
-        .view([t_len, b, hidden])
+    calls.gather_back()
 }
 
 /// Segments sorted by length, run side by side in the time chunks of
@@ -467,60 +434,115 @@ fn padded_buckets(
 /// rows start from a zero state; so the result is exact, and the gradients
 /// flow from chunk to chunk through the carried state.
 fn chunked(params: &[&Tensor], z: &Tensor, starts: &[bool], h0: &Tensor, c0: &Tensor) -> Tensor {
-    let size = z.size();
-    let (t_len, b, input) = (size[0], size[1], size[2]);
-    let hidden = h0.size()[2];
-    let plan = SegmentPlan::new(starts, t_len as usize, b as usize);
-    let n = t_len * b;
-    let flat = Tensor::cat(
-        &[
-            z.reshape([n, input]),
-            Tensor::zeros([1, input], (z.kind(), z.device())),
-        ],
-        0,
-    );
-    let pad_rows = |s: &Tensor, segments: usize, rows: usize| {
-        let held = s.narrow(1, 0, segments as i64);
-        if rows == segments {
-            return held;
-        }
-        let zeros = Tensor::zeros(
-            [1, (rows - segments) as i64, hidden],
-            (s.kind(), s.device()),
-        );
-        Tensor::cat(&[held, zeros], 1)
-    };
-    let (mut h, mut c) = state_per_segment(&plan, h0, c0);
-    let mut outputs = Vec::new();
-    let mut back = vec![0i64; n as usize];
-    let mut offset = 0i64;
-    for chunk in plan_chunks(&plan.batch_sizes, t_len as usize) {
-        let (l, count) = (chunk.len as i64, chunk.rows as i64);
-        // Chunk input [L, rows, in]: row t*B+b of the flat input, or the zero row n.
-        let mut gather = vec![n; (l * count) as usize];
-        for (k, &(env, first, len, _)) in plan.segments[..chunk.segments].iter().enumerate() {
-            for step in chunk.start..(chunk.start + chunk.len).min(len) {
-                let flat_index = ((first + step) * b as usize + env) as i64;
-                let pos = (step - chunk.start) as i64 * count + k as i64;
-                gather[pos as usize] = flat_index;
-                back[flat_index as usize] = offset + pos;
-            }
-        }
-        let x = flat
-            .index_select(0, &Tensor::from_slice(&gather).to_device(z.device()))
-            .view([l, count, input]);
+    let mut calls = PaddedCalls::new(z, starts, h0);
+    let (mut h, mut c) = state_per_segment(&calls.plan, h0, c0);
+    for chunk in plan_chunks(&calls.plan.batch_sizes, calls.t_len) {
+        let segments = 0..chunk.segments;
+        let x = calls.input(segments.clone(), chunk.start, chunk.len, chunk.rows);
         let (hx, cx) = (
-            pad_rows(&h, chunk.segments, chunk.rows),
-            pad_rows(&c, chunk.segments, chunk.rows),
+            padded_state(&h, segments.clone(), chunk.rows),
+            padded_state(&c, segments, chunk.rows),
         );
         let (out, hy, cy) = x.lstm(&[&hx, &cx], params, true, 1, 0.0, true, false, false);
-        outputs.push(out.reshape([l * count, hidden]));
-        offset += l * count;
+        calls.output(&out);
         (h, c) = (hy, cy);
     }
-    Tensor::cat(&outputs, 0)
-        .index_select(0, &Tensor::from_slice(&back).to_device(z.device()))
-        .view([t_len, b, hidden])
+    calls.gather_back()
+}
+
+/// The padded fused calls of [`padded_buckets`] and [`chunked`]: each
+/// call's input gathered from the sorted segments, and every call's outputs
+/// gathered back to `[T, B, H]` in the input's order.
+struct PaddedCalls {
+    plan: SegmentPlan,
+    t_len: usize,
+    b: usize,
+    hidden: i64,
+    /// `z` as `[T·B + 1, in]`: its rows, then the zero row that padding reads.
+    flat: Tensor,
+    /// For each flat index `t·B + b`, its row in the calls' outputs, concatenated.
+    back: Vec<i64>,
+    outputs: Vec<Tensor>,
+    /// Rows of the calls so far.
+    offset: i64,
+}
+
+impl PaddedCalls {
+    fn new(z: &Tensor, starts: &[bool], h0: &Tensor) -> PaddedCalls {
+        let size = z.size();
+        let (t_len, b, input) = (size[0], size[1], size[2]);
+        let n = t_len * b;
+        let flat = Tensor::cat(
+            &[
+                z.reshape([n, input]),
+                Tensor::zeros([1, input], (z.kind(), z.device())),
+            ],
+            0,
+        );
+        PaddedCalls {
+            plan: SegmentPlan::new(starts, t_len as usize, b as usize),
+            t_len: t_len as usize,
+            b: b as usize,
+            hidden: h0.size()[2],
+            flat,
+            back: vec![0; n as usize],
+            outputs: Vec::new(),
+            offset: 0,
+        }
+    }
+
+    /// The input `[len, rows, in]` of a call over the sorted `segments`,
+    /// their steps `first..first + len` (a step past a segment's end, and a
+    /// padding row, read the zero row); records where its outputs go.
+    fn input(&mut self, segments: Range<usize>, first: usize, len: usize, rows: usize) -> Tensor {
+        let n = (self.t_len * self.b) as i64;
+        let (l, count) = (len as i64, rows as i64);
+        let mut gather = vec![n; (l * count) as usize];
+        for (k, &(env, start, seg_len, _)) in self.plan.segments[segments].iter().enumerate() {
+            for step in first..(first + len).min(seg_len) {
+                let flat_index = ((start + step) * self.b + env) as i64;
+                let pos = (step - first) as i64 * count + k as i64;
+                gather[pos as usize] = flat_index;
+                self.back[flat_index as usize] = self.offset + pos;
+            }
+        }
+        self.flat
+            .index_select(
+                0,
+                &Tensor::from_slice(&gather).to_device(self.flat.device()),
+            )
+            .view([l, count, -1])
+    }
+
+    /// A call's output `[len, rows, H]`, in the order of its input.
+    fn output(&mut self, out: &Tensor) {
+        let flat = out.reshape([-1, self.hidden]);
+        self.offset += flat.size()[0];
+        self.outputs.push(flat);
+    }
+
+    /// Every step's output, `[T, B, H]`.
+    fn gather_back(self) -> Tensor {
+        let device = self.flat.device();
+        Tensor::cat(&self.outputs, 0)
+            .index_select(0, &Tensor::from_slice(&self.back).to_device(device))
+            .view([self.t_len as i64, self.b as i64, self.hidden])
+    }
+}
+
+/// The state `[1, rows, H]` of a call over the sorted `segments`: their rows
+/// of `state` (`[1, S, H]`, per sorted segment), then zero rows to `rows`.
+fn padded_state(state: &Tensor, segments: Range<usize>, rows: usize) -> Tensor {
+    let held = state.narrow(1, segments.start as i64, segments.len() as i64);
+    if rows == segments.len() {
+        return held;
+    }
+    let hidden = state.size()[2];
+    let zeros = Tensor::zeros(
+        [1, (rows - segments.len()) as i64, hidden],
+        (state.kind(), state.device()),
+    );
+    Tensor::cat(&[held, zeros], 1)
 }
 
 /// A `[T, B]` row-major boolean slice from a float tensor of 0/1.
