@@ -12,7 +12,11 @@
 //! seen, collected untimed. The paper's hyperparameters (10 epochs over a
 //! 32 × 128 rollout, minibatch 4096). Run it on an idle machine. Last, what
 //! the rollouts asked of the LSTM under each padding segment method: fused
-//! calls, padding, steps one after the other.
+//! calls, padding, steps one after the other; and the ceiling that the
+//! fused LSTM kernel itself sets — the same calls (the shapes the bench's
+//! rollouts gave), forward and backward on random inputs with nothing
+//! around them, alone on one thread and two at once on one thread each,
+//! their rate on the valid row-steps against the same bound.
 //!
 //! `cargo bench -p dialnav-learner --bench update_phases`
 //! (`DIALNAV_BENCH_UPDATES=N` timed updates per variant, 4 when unset;
@@ -21,8 +25,9 @@
 //! these `ppo.sequence` methods, alternated too — the default's alone when
 //! unset;
 //! `DIALNAV_BENCH_JSON=FILE` also writes the table as JSON, for
-//! `scripts/bench-contention`; a relative FILE is taken from `learner/`,
-//! where cargo runs benches).
+//! `scripts/bench-contention`, and `DIALNAV_BENCH_CEILING_JSON=FILE` the
+//! LSTM calls' table; a relative FILE is taken from `learner/`, where cargo
+//! runs benches).
 
 use std::sync::{Arc, Barrier};
 use std::time::Instant;
@@ -59,6 +64,9 @@ struct Plans {
     /// (calls, padded row-steps, steps one after the other) of one bucket,
     /// the least-cost buckets, and the time chunks.
     padded: [(usize, usize, usize); 3],
+    /// Each rollout's fused calls as `(steps, rows)`: the least-cost
+    /// buckets', and the time chunks'.
+    calls: Vec<[Vec<(i64, i64)>; 2]>,
 }
 
 impl Plans {
@@ -84,6 +92,16 @@ impl Plans {
             total.1 += padded;
             total.2 += steps;
         }
+        self.calls.push([
+            buckets
+                .iter()
+                .map(|b| (b.len as i64, b.rows as i64))
+                .collect(),
+            chunks
+                .iter()
+                .map(|c| (c.len as i64, c.rows as i64))
+                .collect(),
+        ]);
         self.rollouts += 1;
         self.valid += t_len * b;
     }
@@ -153,6 +171,93 @@ fn gemm_bound(kind: Kind, threads: i32, at_once: usize) -> f64 {
     at_once as f64 * 2.0 * (N * N * N) as f64 / fastest
 }
 
+/// The fused LSTM's `[4H, in]`, `[4H, H]` weights and two `[4H]` biases
+/// in `kind`, leaves that collect gradients, drawn as torch's LSTM draws
+/// them.
+fn lstm_params(input: i64, hidden: i64, kind: Kind) -> Vec<Tensor> {
+    let k = 1.0 / (hidden as f64).sqrt();
+    [
+        vec![4 * hidden, input],
+        vec![4 * hidden, hidden],
+        vec![4 * hidden],
+        vec![4 * hidden],
+    ]
+    .iter()
+    .map(|shape| {
+        ((Tensor::rand(shape.as_slice(), (Kind::Float, Device::Cpu)) * 2.0 - 1.0) * k)
+            .to_kind(kind)
+            .set_requires_grad(true)
+    })
+    .collect()
+}
+
+/// Seconds of one network pass's fused LSTM calls with nothing around
+/// them: for each `(steps, rows)` of `calls`, forward from a zero state on
+/// a random input whose gradient is asked for (as the MLP output's is),
+/// then backward from the outputs' sum.
+fn lstm_pass(params: &[Tensor], calls: &[(i64, i64)], input: i64, hidden: i64, kind: Kind) -> f64 {
+    let inputs: Vec<(Tensor, Tensor)> = calls
+        .iter()
+        .map(|&(len, rows)| {
+            (
+                Tensor::randn([len, rows, input], (Kind::Float, Device::Cpu))
+                    .to_kind(kind)
+                    .set_requires_grad(true),
+                Tensor::zeros([1, rows, hidden], (kind, Device::Cpu)),
+            )
+        })
+        .collect();
+    let params: Vec<&Tensor> = params.iter().collect();
+    let start = Instant::now();
+    for (x, state) in &inputs {
+        let (out, _, _) = x.lstm(&[state, state], &params, true, 1, 0.0, true, false, false);
+        out.sum(Kind::Float).backward();
+    }
+    start.elapsed().as_secs_f64()
+}
+
+/// Mean seconds of [`lstm_pass`] over `passes` (one rollout's calls each),
+/// after all of them once as a warm-up: on this thread alone, or with
+/// `at_once` above 1 on this thread and on `helper` at the same time (each with
+/// its own weights, as the actor's and the critic's passes run), a pass
+/// lasting until the later of the two ends. Both threads are long-lived and
+/// on one torch thread each, as the update's are: a thread started for the
+/// measurement would begin with cold oneDNN and allocator caches.
+fn lstm_passes(
+    passes: &[Vec<(i64, i64)>],
+    kind: Kind,
+    at_once: usize,
+    helper: &rayon::ThreadPool,
+) -> f64 {
+    let policy = PolicyConfig::default();
+    let (input, hidden) = (policy.mlp_hidden, policy.lstm_hidden);
+    let first = lstm_params(input, hidden, kind);
+    // The helper's weights, moved to it for each pass and back.
+    let mut second = (at_once > 1).then(|| lstm_params(input, hidden, kind));
+    tch::set_num_threads(1);
+    let mut pass = |calls: &[(i64, i64)]| -> f64 {
+        let Some(weights) = second.take() else {
+            return lstm_pass(&first, calls, input, hidden, kind);
+        };
+        let mut other = None;
+        let mine = helper.in_place_scope(|s| {
+            let slot = &mut other;
+            s.spawn(move |_| {
+                let seconds = lstm_pass(&weights, calls, input, hidden, kind);
+                *slot = Some((seconds, weights));
+            });
+            lstm_pass(&first, calls, input, hidden, kind)
+        });
+        let (theirs, weights) = other.expect("the scope ends after the helper's pass");
+        second = Some(weights);
+        mine.max(theirs)
+    };
+    for calls in passes {
+        pass(calls);
+    }
+    passes.iter().map(|calls| pass(calls)).sum::<f64>() / passes.len() as f64
+}
+
 /// The compute bound of `kind` on the cores a variant uses: one core's
 /// for one thread; for two (two torch threads, or the two networks at once
 /// on one each) the faster of a product on two threads and two products at
@@ -163,6 +268,146 @@ fn bound(kind: Kind, cores: i32) -> f64 {
     } else {
         gemm_bound(kind, cores, 1).max(gemm_bound(kind, 1, cores as usize))
     }
+}
+
+/// The ceiling that the fused LSTM kernel sets: each padding method's calls
+/// from the bench's first rollouts run alone ([`lstm_passes`]) in f32 and
+/// bf16, on one thread and two at once, three rounds alternated, the bound
+/// measured in every round (best kept); beside each, the update's actor
+/// pass (forward and backward, per epoch and minibatch) of the variant with
+/// the same method, precision and layout, where there is one. Prints the
+/// table; returns its rows.
+fn lstm_ceiling(
+    plans: &Plans,
+    sequences: &[SequenceMethod],
+    variants: &[Variant],
+    base: &PpoConfig,
+) -> Vec<serde_json::Value> {
+    const ROLLOUTS: usize = 8;
+    const ROUNDS: usize = 3;
+    let policy = PolicyConfig::default();
+    let (input, hidden) = (policy.mlp_hidden as f64, policy.lstm_hidden as f64);
+    let rows = (base.n_steps * base.num_envs) as f64;
+    // Forward and backward (with the input's gradient) of every valid row-step.
+    let flops_per_pass = 3.0 * 2.0 * 4.0 * hidden * (input + hidden) * rows;
+    let rollouts = plans.calls.len().min(ROLLOUTS);
+    let mut configs = Vec::new();
+    for &sequence in sequences {
+        let index = match sequence {
+            SequenceMethod::Bucketed => 0,
+            SequenceMethod::Chunked => 1,
+            _ => continue,
+        };
+        let passes: Vec<Vec<(i64, i64)>> = plans.calls[..rollouts]
+            .iter()
+            .map(|c| c[index].clone())
+            .collect();
+        for kind in [Kind::Float, Kind::BFloat16] {
+            for at_once in [1usize, 2] {
+                configs.push((sequence, kind, at_once, passes.clone(), Vec::new()));
+            }
+        }
+    }
+    if rollouts == 0 || configs.is_empty() {
+        return Vec::new();
+    }
+    let helper = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .start_handler(|_| tch::set_num_threads(1))
+        .build()
+        .expect("a thread for the second LSTM pass");
+    let mut bounds: Vec<((Kind, usize), f64)> = Vec::new();
+    for round in 0..ROUNDS {
+        for (sequence, kind, at_once, passes, seconds) in &mut configs {
+            let s = lstm_passes(passes, *kind, *at_once, &helper);
+            eprintln!(
+                "  LSTM calls alone, round {round}: {sequence:?} {kind:?} ×{at_once}: {s:.4} s"
+            );
+            seconds.push(s);
+        }
+        for key in [
+            (Kind::Float, 1),
+            (Kind::Float, 2),
+            (Kind::BFloat16, 1),
+            (Kind::BFloat16, 2),
+        ] {
+            let b = bound(key.0, key.1 as i32);
+            match bounds.iter_mut().find(|(k, _)| *k == key) {
+                Some((_, best)) => *best = best.max(b),
+                None => bounds.push((key, b)),
+            }
+        }
+    }
+    println!();
+    println!(
+        "The fused LSTM calls of one network pass alone — forward and backward, the shapes of the bench's first {rollouts} rollouts, random inputs; rates on the valid row-steps ({:.2} GFLOP per pass) and on the padded ones, against the bound of the same precision and cores; beside them the update's actor pass (forward and backward per epoch) with the same method, precision and layout:",
+        flops_per_pass / 1e9
+    );
+    println!();
+    println!(
+        "| `ppo.sequence` | precision | layout | LSTM calls s per pass | share of bound, valid | share of bound, padded | update's actor pass s | the calls' share of it |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    let passes_per_update =
+        (base.n_epochs * (base.n_steps * base.num_envs / base.minibatch_size)) as f64;
+    let mut out = Vec::new();
+    for (sequence, kind, at_once, passes, seconds) in &configs {
+        let mean = seconds.iter().sum::<f64>() / seconds.len() as f64;
+        let bound = bounds
+            .iter()
+            .find(|(k, _)| *k == (*kind, *at_once))
+            .map_or(0.0, |b| b.1);
+        let padded = passes
+            .iter()
+            .map(|p| p.iter().map(|&(l, r)| (l * r) as f64).sum::<f64>())
+            .sum::<f64>()
+            / (passes.len() as f64 * rows);
+        let rate = *at_once as f64 * flops_per_pass / mean;
+        let bf16 = *kind == Kind::BFloat16;
+        let update_pass = variants
+            .iter()
+            .find(|v| {
+                v.ppo.sequence == *sequence
+                    && v.learner.model().bf16() == bf16
+                    && if *at_once == 1 {
+                        !v.ppo.parallel_networks && v.ppo.torch_threads == 1
+                    } else {
+                        v.ppo.parallel_networks
+                    }
+            })
+            .map(|v| {
+                v.runs
+                    .iter()
+                    .map(|r| r.1.actor_forward_seconds + r.1.actor_backward_seconds)
+                    .sum::<f64>()
+                    / (v.runs.len() as f64 * passes_per_update)
+            });
+        let layout = if *at_once == 1 {
+            "1 thread"
+        } else {
+            "two at once, 1 thread each"
+        };
+        let precision = dialnav_learner::ppo::precision_name(bf16);
+        println!(
+            "| {sequence:?} | {precision} | {layout} | {mean:.4} | {:.0} % | {:.0} % | {} | {} |",
+            100.0 * rate / bound,
+            100.0 * rate * padded / bound,
+            update_pass.map_or("–".into(), |p| format!("{p:.4}")),
+            update_pass.map_or("–".into(), |p| format!("{:.0} %", 100.0 * mean / p)),
+        );
+        out.push(serde_json::json!({
+            "sequence": format!("{sequence:?}"),
+            "precision": precision,
+            "at_once": at_once,
+            "lstm_seconds_per_pass": mean,
+            "rounds": seconds,
+            "valid_flops_per_pass": flops_per_pass,
+            "padded_per_valid": padded,
+            "bound_flops_per_second": bound,
+            "update_actor_pass_seconds": update_pass,
+        }));
+    }
+    out
 }
 
 fn main() {
@@ -330,6 +575,14 @@ fn main() {
         }));
     }
     plans.print();
+    let ceiling = lstm_ceiling(&plans, &sequences, &variants, &base);
+    if let Ok(path) = std::env::var("DIALNAV_BENCH_CEILING_JSON") {
+        let text = serde_json::to_string_pretty(&ceiling).expect("JSON of numbers and names");
+        if let Err(e) = std::fs::write(&path, text + "\n") {
+            eprintln!("update_phases: cannot write {path}: {e}");
+            std::process::exit(1);
+        }
+    }
     if let Ok(path) = std::env::var("DIALNAV_BENCH_JSON") {
         let text = serde_json::to_string_pretty(&rows).expect("JSON of numbers and names");
         if let Err(e) = std::fs::write(&path, text + "\n") {

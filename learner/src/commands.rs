@@ -989,7 +989,7 @@ pub fn info(out: &mut impl Write) -> Result<(), LearnerError> {
     )?;
     let auto = DeviceChoice::Auto.resolve()?;
     writeln!(out, "device: --device auto trains on {}", device_name(auto))?;
-    let bf16 = crate::ppo::Bf16::Auto.resolve_with(auto, crate::device::this_cpu_has_bf16());
+    let bf16 = crate::ppo::Bf16::Auto.resolve_with(auto, crate::device::this_cpu_has_bf16);
     writeln!(
         out,
         "bf16: ppo.bf16 = \"auto\" computes the update in {} here",

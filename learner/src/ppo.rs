@@ -181,12 +181,13 @@ impl From<bool> for Bf16 {
 impl Bf16 {
     /// Whether an update on `device` computes in bf16, `cpu_has_bf16`
     /// saying whether this CPU has bf16 instructions
-    /// ([`crate::device::this_cpu_has_bf16`]).
-    pub fn resolve_with(self, device: tch::Device, cpu_has_bf16: bool) -> bool {
+    /// ([`crate::device::this_cpu_has_bf16`]) — asked only for `auto` on
+    /// the CPU.
+    pub fn resolve_with(self, device: tch::Device, cpu_has_bf16: impl FnOnce() -> bool) -> bool {
         match self {
             Bf16::On => true,
             Bf16::Off => false,
-            Bf16::Auto => device == tch::Device::Cpu && cpu_has_bf16,
+            Bf16::Auto => device == tch::Device::Cpu && cpu_has_bf16(),
         }
     }
 }
@@ -673,12 +674,14 @@ mod tests {
         }
         let cuda = tch::Device::Cuda(0);
         let cpu = tch::Device::Cpu;
-        assert!(Bf16::Auto.resolve_with(cpu, true));
-        assert!(!Bf16::Auto.resolve_with(cpu, false));
-        assert!(!Bf16::Auto.resolve_with(cuda, true));
-        assert!(Bf16::On.resolve_with(cpu, false));
-        assert!(Bf16::On.resolve_with(cuda, false));
-        assert!(!Bf16::Off.resolve_with(cpu, true));
+        assert!(Bf16::Auto.resolve_with(cpu, || true));
+        assert!(!Bf16::Auto.resolve_with(cpu, || false));
+        // The CPU is asked about only where the answer matters.
+        let unasked = || -> bool { panic!("the CPU's bf16 support was read") };
+        assert!(!Bf16::Auto.resolve_with(cuda, unasked));
+        assert!(Bf16::On.resolve_with(cpu, unasked));
+        assert!(Bf16::On.resolve_with(cuda, unasked));
+        assert!(!Bf16::Off.resolve_with(cpu, unasked));
     }
 
     #[test]

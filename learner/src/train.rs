@@ -195,7 +195,7 @@ impl Learner {
         }
         model.set_bf16(
             ppo.bf16
-                .resolve_with(device, crate::device::this_cpu_has_bf16()),
+                .resolve_with(device, crate::device::this_cpu_has_bf16),
         );
         let params = model.var_store().variables().into_iter().collect();
         Learner {
