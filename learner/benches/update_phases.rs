@@ -16,7 +16,9 @@
 //! fused LSTM kernel itself sets — the same calls (the shapes the bench's
 //! rollouts gave), forward and backward on random inputs with nothing
 //! around them, alone on one thread and two at once on one thread each,
-//! their rate on the valid row-steps against the same bound.
+//! their rate on the valid row-steps against the same bound; and the rate
+//! of the one product each LSTM step must run after the previous one (the
+//! state by the recurrent weights) at the calls' row counts.
 //!
 //! `cargo bench -p dialnav-learner --bench update_phases`
 //! (`DIALNAV_BENCH_UPDATES=N` timed updates per variant, 4 when unset;
@@ -407,7 +409,53 @@ fn lstm_ceiling(
             "update_actor_pass_seconds": update_pass,
         }));
     }
+    recurrent_products(&bounds, hidden as i64);
     out
+}
+
+/// The product every LSTM step runs one after the other, `[rows, H] × [H,
+/// 4H]` (the state by the recurrent weights), alone on one thread, for the
+/// row counts of the calls: its rate against the one-core bound of
+/// `bounds`, the most any LSTM at these shapes can reach on its recurrent
+/// part (80 % of the forward's products at the paper's widths). Printed.
+fn recurrent_products(bounds: &[((Kind, usize), f64)], hidden: i64) {
+    const REPETITIONS: usize = 400;
+    tch::set_num_threads(1);
+    println!();
+    println!(
+        "The recurrent product `[rows, {hidden}] × [{hidden}, {}]` alone, one thread, {REPETITIONS} in a row (best of 3), against the one-core bound:",
+        4 * hidden
+    );
+    println!();
+    println!("| rows | f32 share of bound | bf16 share of bound |");
+    println!("| --- | --- | --- |");
+    for rows in [16i64, 32, 64, 128, 256] {
+        let share = |kind: Kind| {
+            let h = Tensor::randn([rows, hidden], (Kind::Float, Device::Cpu)).to_kind(kind);
+            let w = Tensor::randn([hidden, 4 * hidden], (Kind::Float, Device::Cpu)).to_kind(kind);
+            let best = (0..3)
+                .map(|_| {
+                    let _ = h.matmul(&w);
+                    let start = Instant::now();
+                    for _ in 0..REPETITIONS {
+                        let _ = h.matmul(&w);
+                    }
+                    start.elapsed().as_secs_f64()
+                })
+                .fold(f64::INFINITY, f64::min);
+            let rate = (REPETITIONS as i64 * 2 * rows * hidden * 4 * hidden) as f64 / best;
+            let bound = bounds
+                .iter()
+                .find(|(k, _)| *k == (kind, 1))
+                .map_or(f64::NAN, |b| b.1);
+            100.0 * rate / bound
+        };
+        println!(
+            "| {rows} | {:.0} % | {:.0} % |",
+            share(Kind::Float),
+            share(Kind::BFloat16)
+        );
+    }
 }
 
 fn main() {
