@@ -14,16 +14,7 @@ fn lstm_call(c: &mut Criterion) {
     support::set_torch_threads();
     tch::manual_seed(0);
     let (input, hidden) = (64, 256);
-    let k = 1.0 / (hidden as f64).sqrt();
-    let uniform = |shape: &[i64]| {
-        ((Tensor::rand(shape, (Kind::Float, Device::Cpu)) * 2.0 - 1.0) * k).set_requires_grad(true)
-    };
-    let params = [
-        uniform(&[4 * hidden, input]),
-        uniform(&[4 * hidden, hidden]),
-        uniform(&[4 * hidden]),
-        uniform(&[4 * hidden]),
-    ];
+    let params = support::lstm_params(input, hidden, Kind::Float);
     let params: Vec<&Tensor> = params.iter().collect();
     let mut group = c.benchmark_group("lstm_call_forward_backward");
     group.sample_size(20);

@@ -31,6 +31,8 @@
 //! LSTM calls' table; a relative FILE is taken from `learner/`, where cargo
 //! runs benches).
 
+mod support;
+
 use std::sync::{Arc, Barrier};
 use std::time::Instant;
 
@@ -41,7 +43,7 @@ use dialnav_common::env::input::{InputKind, RunShape};
 use dialnav_common::env::sim::Sim;
 use dialnav_learner::flops::update_flops;
 use dialnav_learner::ppo::PpoConfig;
-use dialnav_learner::train::{Learner, UpdatePhases};
+use dialnav_learner::train::{Learner, UpdatePhases, critic_thread, run_both};
 use serde::Deserialize;
 use serde::de::IntoDeserializer;
 use tch::{Device, Kind, Tensor};
@@ -173,26 +175,6 @@ fn gemm_bound(kind: Kind, threads: i32, at_once: usize) -> f64 {
     at_once as f64 * 2.0 * (N * N * N) as f64 / fastest
 }
 
-/// The fused LSTM's `[4H, in]`, `[4H, H]` weights and two `[4H]` biases
-/// in `kind`, leaves that collect gradients, drawn as torch's LSTM draws
-/// them.
-fn lstm_params(input: i64, hidden: i64, kind: Kind) -> Vec<Tensor> {
-    let k = 1.0 / (hidden as f64).sqrt();
-    [
-        vec![4 * hidden, input],
-        vec![4 * hidden, hidden],
-        vec![4 * hidden],
-        vec![4 * hidden],
-    ]
-    .iter()
-    .map(|shape| {
-        ((Tensor::rand(shape.as_slice(), (Kind::Float, Device::Cpu)) * 2.0 - 1.0) * k)
-            .to_kind(kind)
-            .set_requires_grad(true)
-    })
-    .collect()
-}
-
 /// Seconds of one network pass's fused LSTM calls with nothing around
 /// them: for each `(steps, rows)` of `calls`, forward from a zero state on
 /// a random input whose gradient is asked for (as the MLP output's is),
@@ -221,36 +203,31 @@ fn lstm_pass(params: &[Tensor], calls: &[(i64, i64)], input: i64, hidden: i64, k
 /// Mean seconds of [`lstm_pass`] over `passes` (one rollout's calls each),
 /// after all of them once as a warm-up: on this thread alone, or with
 /// `at_once` above 1 on this thread and on `helper` at the same time (each with
-/// its own weights, as the actor's and the critic's passes run), a pass
-/// lasting until the later of the two ends. Both threads are long-lived and
-/// on one torch thread each, as the update's are: a thread started for the
-/// measurement would begin with cold oneDNN and allocator caches.
+/// its own weights), as the update runs the actor's and the critic's passes
+/// ([`run_both`]), a pass lasting until the later of the two ends. Both
+/// threads are long-lived and on one torch thread each, as the update's
+/// are: a thread started for the measurement would begin with cold oneDNN
+/// and allocator caches.
 fn lstm_passes(
     passes: &[Vec<(i64, i64)>],
+    (input, hidden): (i64, i64),
     kind: Kind,
     at_once: usize,
     helper: &rayon::ThreadPool,
 ) -> f64 {
-    let policy = PolicyConfig::default();
-    let (input, hidden) = (policy.mlp_hidden, policy.lstm_hidden);
-    let first = lstm_params(input, hidden, kind);
+    let first = support::lstm_params(input, hidden, kind);
     // The helper's weights, moved to it for each pass and back.
-    let mut second = (at_once > 1).then(|| lstm_params(input, hidden, kind));
+    let mut second = (at_once > 1).then(|| support::lstm_params(input, hidden, kind));
     tch::set_num_threads(1);
     let mut pass = |calls: &[(i64, i64)]| -> f64 {
         let Some(weights) = second.take() else {
             return lstm_pass(&first, calls, input, hidden, kind);
         };
-        let mut other = None;
-        let mine = helper.in_place_scope(|s| {
-            let slot = &mut other;
-            s.spawn(move |_| {
-                let seconds = lstm_pass(&weights, calls, input, hidden, kind);
-                *slot = Some((seconds, weights));
-            });
-            lstm_pass(&first, calls, input, hidden, kind)
-        });
-        let (theirs, weights) = other.expect("the scope ends after the helper's pass");
+        let (mine, (theirs, weights)) = run_both(
+            Some(helper),
+            || lstm_pass(&first, calls, input, hidden, kind),
+            move || (lstm_pass(&weights, calls, input, hidden, kind), weights),
+        );
         second = Some(weights);
         mine.max(theirs)
     };
@@ -269,6 +246,42 @@ fn bound(kind: Kind, cores: i32) -> f64 {
         gemm_bound(kind, 1, 1)
     } else {
         gemm_bound(kind, cores, 1).max(gemm_bound(kind, 1, cores as usize))
+    }
+}
+
+/// The best [`bound`] measured so far of each (precision, cores): the
+/// machine drifts, so the bench measures the bounds again between rounds.
+#[derive(Default)]
+struct Bounds(Vec<((Kind, i32), f64)>);
+
+impl Bounds {
+    /// Measures the bound of `kind` on `cores` once more; keeps the best.
+    fn measure(&mut self, kind: Kind, cores: i32) {
+        let b = bound(kind, cores);
+        match self.0.iter_mut().find(|(k, _)| *k == (kind, cores)) {
+            Some((_, best)) => *best = best.max(b),
+            None => self.0.push(((kind, cores), b)),
+        }
+    }
+
+    /// The best bound of `kind` on `cores`, if measured.
+    fn get(&self, kind: Kind, cores: i32) -> Option<f64> {
+        self.0
+            .iter()
+            .find(|(k, _)| *k == (kind, cores))
+            .map(|b| b.1)
+    }
+}
+
+/// Writes `value` as pretty JSON to the file the environment variable `var`
+/// names, if it is set; exits with a message if it cannot.
+fn write_json_to(var: &str, value: &impl serde::Serialize) {
+    if let Ok(path) = std::env::var(var) {
+        let text = serde_json::to_string_pretty(value).expect("JSON of numbers and names");
+        if let Err(e) = std::fs::write(&path, text + "\n") {
+            eprintln!("update_phases: cannot write {path}: {e}");
+            std::process::exit(1);
+        }
     }
 }
 
@@ -313,30 +326,25 @@ fn lstm_ceiling(
     if rollouts == 0 || configs.is_empty() {
         return Vec::new();
     }
-    let helper = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .start_handler(|_| tch::set_num_threads(1))
-        .build()
-        .expect("a thread for the second LSTM pass");
-    let mut bounds: Vec<((Kind, usize), f64)> = Vec::new();
+    let helper = critic_thread(1).expect("a thread for the second LSTM pass");
+    let mut bounds = Bounds::default();
     for round in 0..ROUNDS {
         for (sequence, kind, at_once, passes, seconds) in &mut configs {
-            let s = lstm_passes(passes, *kind, *at_once, &helper);
+            let s = lstm_passes(
+                passes,
+                (input as i64, hidden as i64),
+                *kind,
+                *at_once,
+                &helper,
+            );
             eprintln!(
                 "  LSTM calls alone, round {round}: {sequence:?} {kind:?} ×{at_once}: {s:.4} s"
             );
             seconds.push(s);
         }
-        for key in [
-            (Kind::Float, 1),
-            (Kind::Float, 2),
-            (Kind::BFloat16, 1),
-            (Kind::BFloat16, 2),
-        ] {
-            let b = bound(key.0, key.1 as i32);
-            match bounds.iter_mut().find(|(k, _)| *k == key) {
-                Some((_, best)) => *best = best.max(b),
-                None => bounds.push((key, b)),
+        for kind in [Kind::Float, Kind::BFloat16] {
+            for cores in [1, 2] {
+                bounds.measure(kind, cores);
             }
         }
     }
@@ -355,10 +363,7 @@ fn lstm_ceiling(
     let mut out = Vec::new();
     for (sequence, kind, at_once, passes, seconds) in &configs {
         let mean = seconds.iter().sum::<f64>() / seconds.len() as f64;
-        let bound = bounds
-            .iter()
-            .find(|(k, _)| *k == (*kind, *at_once))
-            .map_or(0.0, |b| b.1);
+        let bound = bounds.get(*kind, *at_once as i32).unwrap_or(0.0);
         let padded = passes
             .iter()
             .map(|p| p.iter().map(|&(l, r)| (l * r) as f64).sum::<f64>())
@@ -418,7 +423,7 @@ fn lstm_ceiling(
 /// row counts of the calls: its rate against the one-core bound of
 /// `bounds`, the most any LSTM at these shapes can reach on its recurrent
 /// part (80 % of the forward's products at the paper's widths). Printed.
-fn recurrent_products(bounds: &[((Kind, usize), f64)], hidden: i64) {
+fn recurrent_products(bounds: &Bounds, hidden: i64) {
     const REPETITIONS: usize = 400;
     tch::set_num_threads(1);
     println!();
@@ -444,10 +449,7 @@ fn recurrent_products(bounds: &[((Kind, usize), f64)], hidden: i64) {
                 })
                 .fold(f64::INFINITY, f64::min);
             let rate = (REPETITIONS as i64 * 2 * rows * hidden * 4 * hidden) as f64 / best;
-            let bound = bounds
-                .iter()
-                .find(|(k, _)| *k == (kind, 1))
-                .map_or(f64::NAN, |b| b.1);
+            let bound = bounds.get(kind, 1).unwrap_or(f64::NAN);
             100.0 * rate / bound
         };
         println!(
@@ -554,13 +556,14 @@ fn main() {
     };
     // The bound of each (precision, cores), measured in every round between
     // the updates (the machine drifts), the best kept.
-    let mut bounds: Vec<((Kind, i32), f64)> = Vec::new();
+    let mut keys: Vec<(Kind, i32)> = Vec::new();
     for v in &variants {
         let key = (kind_of(v), v.ppo.torch_threads);
-        if !bounds.iter().any(|(k, _)| *k == key) {
-            bounds.push((key, 0.0));
+        if !keys.contains(&key) {
+            keys.push(key);
         }
     }
+    let mut bounds = Bounds::default();
     let mut plans = Plans::default();
     for round in 0..=updates {
         for v in &mut variants {
@@ -575,16 +578,13 @@ fn main() {
             }
             eprintln!("  round {round}/{updates}: {:<36} {seconds:.2} s", v.name);
         }
-        for ((kind, cores), best) in &mut bounds {
-            *best = best.max(bound(*kind, *cores));
+        for &(kind, cores) in &keys {
+            bounds.measure(kind, cores);
         }
     }
     let bounds: Vec<f64> = variants
         .iter()
-        .map(|v| {
-            let key = (kind_of(v), v.ppo.torch_threads);
-            bounds.iter().find(|(k, _)| *k == key).map_or(0.0, |b| b.1)
-        })
+        .map(|v| bounds.get(kind_of(v), v.ppo.torch_threads).unwrap_or(0.0))
         .collect();
     let mut rows = Vec::new();
     println!(
@@ -624,18 +624,6 @@ fn main() {
     }
     plans.print();
     let ceiling = lstm_ceiling(&plans, &sequences, &variants, &base);
-    if let Ok(path) = std::env::var("DIALNAV_BENCH_CEILING_JSON") {
-        let text = serde_json::to_string_pretty(&ceiling).expect("JSON of numbers and names");
-        if let Err(e) = std::fs::write(&path, text + "\n") {
-            eprintln!("update_phases: cannot write {path}: {e}");
-            std::process::exit(1);
-        }
-    }
-    if let Ok(path) = std::env::var("DIALNAV_BENCH_JSON") {
-        let text = serde_json::to_string_pretty(&rows).expect("JSON of numbers and names");
-        if let Err(e) = std::fs::write(&path, text + "\n") {
-            eprintln!("update_phases: cannot write {path}: {e}");
-            std::process::exit(1);
-        }
-    }
+    write_json_to("DIALNAV_BENCH_CEILING_JSON", &ceiling);
+    write_json_to("DIALNAV_BENCH_JSON", &rows);
 }

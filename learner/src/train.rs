@@ -680,8 +680,9 @@ fn shared_pass(
 
 /// The long-lived thread of the critic's passes, its torch on `threads`
 /// threads; `None` (the passes then run one after the other, with a
-/// warning) if the system refuses a thread.
-fn critic_thread(threads: i32) -> Option<rayon::ThreadPool> {
+/// warning) if the system refuses a thread. (The update bench runs its
+/// second LSTM pass on one too.)
+pub fn critic_thread(threads: i32) -> Option<rayon::ThreadPool> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .thread_name(|_| "critic-pass".to_string())
@@ -696,7 +697,7 @@ fn critic_thread(threads: i32) -> Option<rayon::ThreadPool> {
 /// Runs `actor` on this thread and `critic` on `second` at the same time,
 /// or the one after the other without it. A panic in `critic` is re-raised
 /// here once both have ended.
-fn run_both<A, C: Send>(
+pub fn run_both<A, C: Send>(
     second: Option<&rayon::ThreadPool>,
     actor: impl FnOnce() -> A,
     critic: impl FnOnce() -> C + Send,
