@@ -27,8 +27,10 @@
 //! these `ppo.sequence` methods, alternated too — the default's alone when
 //! unset;
 //! `DIALNAV_BENCH_JSON=FILE` also writes the table as JSON, for
-//! `scripts/bench-contention`, and `DIALNAV_BENCH_CEILING_JSON=FILE` the
-//! LSTM calls' table; a relative FILE is taken from `learner/`, where cargo
+//! `scripts/bench-contention`, `DIALNAV_BENCH_CEILING_JSON=FILE` the
+//! LSTM calls' table, and `DIALNAV_BENCH_SEGMENTS_JSON=FILE` each rollout's
+//! segment lengths, longest first (for replicas of the calls outside the
+//! bench, as `docs/results/update/lstm_alternatives.py`); a relative FILE is taken from `learner/`, where cargo
 //! runs benches).
 
 mod support;
@@ -71,6 +73,8 @@ struct Plans {
     /// Each rollout's fused calls as `(steps, rows)`: the least-cost
     /// buckets', and the time chunks'.
     calls: Vec<[Vec<(i64, i64)>; 2]>,
+    /// Each rollout's segment lengths, longest first.
+    lengths: Vec<Vec<usize>>,
 }
 
 impl Plans {
@@ -106,6 +110,7 @@ impl Plans {
                 .map(|c| (c.len as i64, c.rows as i64))
                 .collect(),
         ]);
+        self.lengths.push(lengths);
         self.rollouts += 1;
         self.valid += t_len * b;
     }
@@ -626,4 +631,5 @@ fn main() {
     let ceiling = lstm_ceiling(&plans, &sequences, &variants, &base);
     write_json_to("DIALNAV_BENCH_CEILING_JSON", &ceiling);
     write_json_to("DIALNAV_BENCH_JSON", &rows);
+    write_json_to("DIALNAV_BENCH_SEGMENTS_JSON", &plans.lengths);
 }
