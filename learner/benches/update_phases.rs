@@ -26,6 +26,9 @@
 //! `DIALNAV_BENCH_SEQUENCES=bucketed,chunked` each variant with each of
 //! these `ppo.sequence` methods, alternated too — the default's alone when
 //! unset;
+//! `DIALNAV_BENCH_CALL_COSTS=50,100,…` the LSTM calls alone also as the
+//! planners make them with each of these call costs, in row-steps, instead
+//! of their own `BUCKET_CALL_COST` / `CHUNK_CALL_COST`;
 //! `DIALNAV_BENCH_JSON=FILE` also writes the table as JSON, for
 //! `scripts/bench-contention`, `DIALNAV_BENCH_CEILING_JSON=FILE` the
 //! LSTM calls' table, and `DIALNAV_BENCH_SEGMENTS_JSON=FILE` each rollout's
@@ -40,7 +43,10 @@ use std::time::Instant;
 
 use dialnav_common::agent::policy::PolicyConfig;
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
-use dialnav_common::agent::sequence::{SegmentPlan, SequenceMethod, plan_buckets, plan_chunks};
+use dialnav_common::agent::sequence::{
+    BUCKET_CALL_COST, CHUNK_CALL_COST, SegmentPlan, SequenceMethod, plan_buckets_costing,
+    plan_chunks_costing,
+};
 use dialnav_common::env::input::{InputKind, RunShape};
 use dialnav_common::env::sim::Sim;
 use dialnav_learner::flops::update_flops;
@@ -62,55 +68,74 @@ struct Variant {
 /// What the bench's rollouts ask of the LSTM under each segment method
 /// that pads (one network pass over a whole rollout, the paper's
 /// minibatch): fused calls, padded row-steps against the valid ones, and
-/// steps run one after the other — summed over the rollouts.
+/// steps one after the other — summed over the rollouts.
 #[derive(Default)]
 struct Plans {
     rollouts: usize,
     valid: usize,
+    t_len: usize,
     /// (calls, padded row-steps, steps one after the other) of one bucket,
     /// the least-cost buckets, and the time chunks.
     padded: [(usize, usize, usize); 3],
-    /// Each rollout's fused calls as `(steps, rows)`: the least-cost
-    /// buckets', and the time chunks'.
-    calls: Vec<[Vec<(i64, i64)>; 2]>,
     /// Each rollout's segment lengths, longest first.
     lengths: Vec<Vec<usize>>,
+    /// Each rollout's count of segments longer than each step (the
+    /// segment plan's `batch_sizes`).
+    running: Vec<Vec<i64>>,
+}
+
+/// What a fused call costs, in row-steps, in the planner of `sequence`
+/// (buckets or chunks).
+fn call_cost(sequence: SequenceMethod) -> usize {
+    match sequence {
+        SequenceMethod::Chunked => CHUNK_CALL_COST,
+        _ => BUCKET_CALL_COST,
+    }
+}
+
+/// The fused calls, `(steps, rows)`, that `sequence`'s planner makes of a
+/// rollout's segments with a call costing `cost` row-steps: the least-cost
+/// buckets, or the time chunks.
+fn planned_calls(
+    sequence: SequenceMethod,
+    (lengths, running): (&[usize], &[i64]),
+    t_len: usize,
+    cost: usize,
+) -> Vec<(i64, i64)> {
+    match sequence {
+        SequenceMethod::Chunked => plan_chunks_costing(running, t_len, cost)
+            .iter()
+            .map(|c| (c.len as i64, c.rows as i64))
+            .collect(),
+        _ => plan_buckets_costing(lengths, t_len, cost)
+            .iter()
+            .map(|b| (b.len as i64, b.rows as i64))
+            .collect(),
+    }
 }
 
 impl Plans {
     fn add(&mut self, starts: &[bool], t_len: usize, b: usize) {
         let plan = SegmentPlan::new(starts, t_len, b);
         let lengths: Vec<usize> = plan.segments.iter().map(|s| s.2).collect();
-        let buckets = plan_buckets(&lengths, t_len);
-        let chunks = plan_chunks(&plan.batch_sizes, t_len);
         let one = (1, plan.max_len * plan.segments.len(), plan.max_len);
-        let bucketed = (
-            buckets.len(),
-            buckets.iter().map(|b| b.len * b.rows).sum(),
-            buckets.iter().map(|b| b.len).sum(),
-        );
-        let chunked = (
-            chunks.len(),
-            chunks.iter().map(|c| c.len * c.rows).sum(),
-            chunks.iter().map(|c| c.len).sum(),
-        );
+        let [bucketed, chunked] = [SequenceMethod::Bucketed, SequenceMethod::Chunked].map(|m| {
+            let calls = planned_calls(m, (&lengths, &plan.batch_sizes), t_len, call_cost(m));
+            (
+                calls.len(),
+                calls.iter().map(|(l, r)| (l * r) as usize).sum(),
+                calls.iter().map(|&(l, _)| l as usize).sum(),
+            )
+        });
         for (total, (calls, padded, steps)) in self.padded.iter_mut().zip([one, bucketed, chunked])
         {
             total.0 += calls;
             total.1 += padded;
             total.2 += steps;
         }
-        self.calls.push([
-            buckets
-                .iter()
-                .map(|b| (b.len as i64, b.rows as i64))
-                .collect(),
-            chunks
-                .iter()
-                .map(|c| (c.len as i64, c.rows as i64))
-                .collect(),
-        ]);
         self.lengths.push(lengths);
+        self.running.push(plan.batch_sizes);
+        self.t_len = t_len;
         self.rollouts += 1;
         self.valid += t_len * b;
     }
@@ -290,16 +315,32 @@ fn write_json_to(var: &str, value: &impl serde::Serialize) {
     }
 }
 
+/// One way of running a network pass's fused LSTM calls alone.
+struct Calls {
+    sequence: SequenceMethod,
+    /// The planner's call cost, in row-steps.
+    cost: usize,
+    kind: Kind,
+    /// 1, or 2 at once (as the actor's and the critic's passes).
+    at_once: usize,
+    /// Each rollout's calls, `(steps, rows)`.
+    passes: Vec<Vec<(i64, i64)>>,
+    /// Mean seconds per pass, one per round.
+    seconds: Vec<f64>,
+}
+
 /// The ceiling that the fused LSTM kernel sets: each padding method's calls
-/// from the bench's first rollouts run alone ([`lstm_passes`]) in f32 and
-/// bf16, on one thread and two at once, three rounds alternated, the bound
-/// measured in every round (best kept); beside each, the update's actor
-/// pass (forward and backward, per epoch and minibatch) of the variant with
-/// the same method, precision and layout, where there is one. Prints the
-/// table; returns its rows.
+/// from the bench's first rollouts, planned with each of `costs` (each
+/// method's own call cost when empty), run alone ([`lstm_passes`]) in f32
+/// and bf16, on one thread and two at once, three rounds alternated, the
+/// bound measured in every round (best kept); beside each, for the method's
+/// own cost, the update's actor pass (forward and backward, per epoch and
+/// minibatch) of the variant with the same method, precision and layout,
+/// where there is one. Prints the table; returns its rows.
 fn lstm_ceiling(
     plans: &Plans,
     sequences: &[SequenceMethod],
+    costs: &[usize],
     variants: &[Variant],
     base: &PpoConfig,
 ) -> Vec<serde_json::Value> {
@@ -310,21 +351,35 @@ fn lstm_ceiling(
     let rows = (base.n_steps * base.num_envs) as f64;
     // Forward and backward (with the input's gradient) of every valid row-step.
     let flops_per_pass = 3.0 * 2.0 * 4.0 * hidden * (input + hidden) * rows;
-    let rollouts = plans.calls.len().min(ROLLOUTS);
+    let rollouts = plans.lengths.len().min(ROLLOUTS);
     let mut configs = Vec::new();
     for &sequence in sequences {
-        let index = match sequence {
-            SequenceMethod::Bucketed => 0,
-            SequenceMethod::Chunked => 1,
-            _ => continue,
-        };
-        let passes: Vec<Vec<(i64, i64)>> = plans.calls[..rollouts]
-            .iter()
-            .map(|c| c[index].clone())
-            .collect();
-        for kind in [Kind::Float, Kind::BFloat16] {
-            for at_once in [1usize, 2] {
-                configs.push((sequence, kind, at_once, passes.clone(), Vec::new()));
+        if !matches!(sequence, SequenceMethod::Bucketed | SequenceMethod::Chunked) {
+            continue;
+        }
+        let own = [call_cost(sequence)];
+        for &cost in if costs.is_empty() { &own[..] } else { costs } {
+            let passes: Vec<Vec<(i64, i64)>> = (0..rollouts)
+                .map(|i| {
+                    planned_calls(
+                        sequence,
+                        (&plans.lengths[i], &plans.running[i]),
+                        plans.t_len,
+                        cost,
+                    )
+                })
+                .collect();
+            for kind in [Kind::Float, Kind::BFloat16] {
+                for at_once in [1usize, 2] {
+                    configs.push(Calls {
+                        sequence,
+                        cost,
+                        kind,
+                        at_once,
+                        passes: passes.clone(),
+                        seconds: Vec::new(),
+                    });
+                }
             }
         }
     }
@@ -334,18 +389,19 @@ fn lstm_ceiling(
     let helper = critic_thread(1).expect("a thread for the second LSTM pass");
     let mut bounds = Bounds::default();
     for round in 0..ROUNDS {
-        for (sequence, kind, at_once, passes, seconds) in &mut configs {
+        for c in &mut configs {
             let s = lstm_passes(
-                passes,
+                &c.passes,
                 (input as i64, hidden as i64),
-                *kind,
-                *at_once,
+                c.kind,
+                c.at_once,
                 &helper,
             );
             eprintln!(
-                "  LSTM calls alone, round {round}: {sequence:?} {kind:?} ×{at_once}: {s:.4} s"
+                "  LSTM calls alone, round {round}: {:?} (call cost {}) {:?} ×{}: {s:.4} s",
+                c.sequence, c.cost, c.kind, c.at_once
             );
-            seconds.push(s);
+            c.seconds.push(s);
         }
         for kind in [Kind::Float, Kind::BFloat16] {
             for cores in [1, 2] {
@@ -360,28 +416,32 @@ fn lstm_ceiling(
     );
     println!();
     println!(
-        "| `ppo.sequence` | precision | layout | LSTM calls s per pass | share of bound, valid | share of bound, padded | update's actor pass s | the calls' share of it |"
+        "| `ppo.sequence` | call cost | calls per pass | precision | layout | LSTM calls s per pass | share of bound, valid | share of bound, padded | update's actor pass s | the calls' share of it |"
     );
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     let passes_per_update =
         (base.n_epochs * (base.n_steps * base.num_envs / base.minibatch_size)) as f64;
     let mut out = Vec::new();
-    for (sequence, kind, at_once, passes, seconds) in &configs {
-        let mean = seconds.iter().sum::<f64>() / seconds.len() as f64;
-        let bound = bounds.get(*kind, *at_once as i32).unwrap_or(0.0);
-        let padded = passes
+    for c in &configs {
+        let mean = c.seconds.iter().sum::<f64>() / c.seconds.len() as f64;
+        let bound = bounds.get(c.kind, c.at_once as i32).unwrap_or(0.0);
+        let n = c.passes.len() as f64;
+        let padded = c
+            .passes
             .iter()
             .map(|p| p.iter().map(|&(l, r)| (l * r) as f64).sum::<f64>())
             .sum::<f64>()
-            / (passes.len() as f64 * rows);
-        let rate = *at_once as f64 * flops_per_pass / mean;
-        let bf16 = *kind == Kind::BFloat16;
+            / (n * rows);
+        let calls = c.passes.iter().map(Vec::len).sum::<usize>() as f64 / n;
+        let rate = c.at_once as f64 * flops_per_pass / mean;
+        let bf16 = c.kind == Kind::BFloat16;
         let update_pass = variants
             .iter()
+            .filter(|_| c.cost == call_cost(c.sequence))
             .find(|v| {
-                v.ppo.sequence == *sequence
+                v.ppo.sequence == c.sequence
                     && v.learner.model().bf16() == bf16
-                    && if *at_once == 1 {
+                    && if c.at_once == 1 {
                         !v.ppo.parallel_networks && v.ppo.torch_threads == 1
                     } else {
                         v.ppo.parallel_networks
@@ -394,25 +454,29 @@ fn lstm_ceiling(
                     .sum::<f64>()
                     / (v.runs.len() as f64 * passes_per_update)
             });
-        let layout = if *at_once == 1 {
+        let layout = if c.at_once == 1 {
             "1 thread"
         } else {
             "two at once, 1 thread each"
         };
         let precision = dialnav_learner::ppo::precision_name(bf16);
         println!(
-            "| {sequence:?} | {precision} | {layout} | {mean:.4} | {:.0} % | {:.0} % | {} | {} |",
+            "| {:?} | {} | {calls:.1} | {precision} | {layout} | {mean:.4} | {:.0} % | {:.0} % | {} | {} |",
+            c.sequence,
+            c.cost,
             100.0 * rate / bound,
             100.0 * rate * padded / bound,
             update_pass.map_or("–".into(), |p| format!("{p:.4}")),
             update_pass.map_or("–".into(), |p| format!("{:.0} %", 100.0 * mean / p)),
         );
         out.push(serde_json::json!({
-            "sequence": format!("{sequence:?}"),
+            "sequence": format!("{:?}", c.sequence),
+            "call_cost": c.cost,
+            "calls_per_pass": calls,
             "precision": precision,
-            "at_once": at_once,
+            "at_once": c.at_once,
             "lstm_seconds_per_pass": mean,
-            "rounds": seconds,
+            "rounds": c.seconds,
             "valid_flops_per_pass": flops_per_pass,
             "padded_per_valid": padded,
             "bound_flops_per_second": bound,
@@ -507,6 +571,18 @@ fn main() {
                         std::process::exit(2);
                     },
                 )
+            })
+            .collect(),
+    };
+    let costs: Vec<usize> = match std::env::var("DIALNAV_BENCH_CALL_COSTS") {
+        Err(_) => Vec::new(),
+        Ok(list) => list
+            .split(',')
+            .map(|cost| {
+                cost.trim().parse().unwrap_or_else(|e| {
+                    eprintln!("update_phases: DIALNAV_BENCH_CALL_COSTS: {cost:?}: {e}");
+                    std::process::exit(2);
+                })
             })
             .collect(),
     };
@@ -628,7 +704,7 @@ fn main() {
         }));
     }
     plans.print();
-    let ceiling = lstm_ceiling(&plans, &sequences, &variants, &base);
+    let ceiling = lstm_ceiling(&plans, &sequences, &costs, &variants, &base);
     write_json_to("DIALNAV_BENCH_CEILING_JSON", &ceiling);
     write_json_to("DIALNAV_BENCH_JSON", &rows);
     write_json_to("DIALNAV_BENCH_SEGMENTS_JSON", &plans.lengths);

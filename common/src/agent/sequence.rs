@@ -247,16 +247,23 @@ pub fn bucket_rows(segments: usize) -> usize {
 }
 
 /// What one fused LSTM call (forward and backward) costs beyond its
-/// steps, in row-steps: about 2 ms against 7–12 µs per row-step at hidden
-/// 256 on the 2-core CPU of `cargo bench -p dialnav-learner --bench lstm_call`.
+/// steps, in row-steps, for [`plan_buckets`]: first about 2 ms against 7–12
+/// µs per row-step at hidden 256 (`cargo bench -p dialnav-learner --bench
+/// lstm_call` on an earlier 2-core CPU). On 2026-12-20 the buckets that 50,
+/// 100, 200 and 400 give ran alike within the machine's noise, in f32 and
+/// bf16, alone and two at once (`DIALNAV_BENCH_CALL_COSTS=50,100,200,400
+/// cargo bench -p dialnav-learner --bench update_phases`; docs/RESULTS.md,
+/// "What a call costs"), so it stays: about 6 calls per network pass, 31 %
+/// padding.
 pub const BUCKET_CALL_COST: usize = 200;
 
 /// What one chunk's call costs beyond its row-steps, in row-steps, for
 /// [`plan_chunks`]. 50, 100 and 200 were compared on 2026-12-20 by changing
 /// it and rerunning `DIALNAV_BENCH_FILTER=critic cargo bench -p
 /// dialnav-learner --bench update_phases`, alternated twice: alike within
-/// that day's noise (docs/RESULTS.md, "The update on 2026-12-20"). 100 is
-/// the middle: on the untrained policy's rollouts about 8 calls per network
+/// that day's noise (docs/RESULTS.md, "The update on 2026-12-20"), and 50
+/// to 400 with the calls alone (as for [`BUCKET_CALL_COST`]). 100 is the
+/// middle: on the untrained policy's rollouts about 8 calls per network
 /// pass, 18 % padding.
 pub const CHUNK_CALL_COST: usize = 100;
 
@@ -283,6 +290,12 @@ pub struct Chunk {
 /// the last ends exactly where the next begins; the last may run past the
 /// longest segment. Dynamic programming over the first steps.
 pub fn plan_chunks(running: &[i64], t_len: usize) -> Vec<Chunk> {
+    plan_chunks_costing(running, t_len, CHUNK_CALL_COST)
+}
+
+/// [`plan_chunks`] with a call costing `call_cost` row-steps instead of
+/// [`CHUNK_CALL_COST`] (the update bench compares costs with it).
+pub fn plan_chunks_costing(running: &[i64], t_len: usize, call_cost: usize) -> Vec<Chunk> {
     let max_len = running.len();
     let mut lengths: Vec<usize> = (1..=t_len).map(|l| bucket_length(l, t_len)).collect();
     lengths.dedup();
@@ -296,7 +309,7 @@ pub fn plan_chunks(running: &[i64], t_len: usize) -> Vec<Chunk> {
         let rows = bucket_rows(segments);
         for &len in &lengths {
             let end = (start + len).min(max_len);
-            let c = cost[start] + CHUNK_CALL_COST + len * rows;
+            let c = cost[start] + call_cost + len * rows;
             if c < cost[end] {
                 cost[end] = c;
                 last[end] = Some(Chunk {
@@ -336,6 +349,16 @@ pub struct Bucket {
 /// from [`bucket_length`] and [`bucket_rows`]; segments of one length stay
 /// in one bucket. Dynamic programming over the distinct lengths.
 pub fn plan_buckets(sorted_lengths: &[usize], t_len: usize) -> Vec<Bucket> {
+    plan_buckets_costing(sorted_lengths, t_len, BUCKET_CALL_COST)
+}
+
+/// [`plan_buckets`] with a call costing `call_cost` row-steps instead of
+/// [`BUCKET_CALL_COST`] (the update bench compares costs with it).
+pub fn plan_buckets_costing(
+    sorted_lengths: &[usize],
+    t_len: usize,
+    call_cost: usize,
+) -> Vec<Bucket> {
     // Where a new length begins, and the end.
     let mut cuts: Vec<usize> = (0..sorted_lengths.len())
         .filter(|&i| i == 0 || sorted_lengths[i] != sorted_lengths[i - 1])
@@ -356,7 +379,7 @@ pub fn plan_buckets(sorted_lengths: &[usize], t_len: usize) -> Vec<Bucket> {
         best[j] = (0..j)
             .map(|i| {
                 let b = shape(i, j);
-                (best[i].0 + BUCKET_CALL_COST + b.len * b.rows, i)
+                (best[i].0 + call_cost + b.len * b.rows, i)
             })
             .min()
             .expect("j > 0");
