@@ -33,8 +33,8 @@
 //! `scripts/bench-contention`, `DIALNAV_BENCH_CEILING_JSON=FILE` the
 //! LSTM calls' table, and `DIALNAV_BENCH_SEGMENTS_JSON=FILE` each rollout's
 //! segment lengths, longest first (for replicas of the calls outside the
-//! bench, as `docs/results/update/lstm_alternatives.py`); a relative FILE is taken from `learner/`, where cargo
-//! runs benches).
+//! bench, as `docs/results/update/lstm_alternatives.py`); a relative FILE
+//! is taken from `learner/`, where cargo runs benches).
 
 mod support;
 
