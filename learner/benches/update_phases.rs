@@ -73,7 +73,6 @@ struct Variant {
 struct Plans {
     rollouts: usize,
     valid: usize,
-    t_len: usize,
     /// (calls, padded row-steps, steps one after the other) of one bucket,
     /// the least-cost buckets, and the time chunks.
     padded: [(usize, usize, usize); 3],
@@ -135,7 +134,6 @@ impl Plans {
         }
         self.lengths.push(lengths);
         self.running.push(plan.batch_sizes);
-        self.t_len = t_len;
         self.rollouts += 1;
         self.valid += t_len * b;
     }
@@ -303,6 +301,23 @@ impl Bounds {
     }
 }
 
+/// The comma-separated items of the environment variable `var`, each
+/// trimmed and read by `parse`, if it is set; exits with a message naming
+/// the variable if an item does not read.
+fn env_list<T>(var: &str, parse: impl Fn(&str) -> Result<T, String>) -> Option<Vec<T>> {
+    let list = std::env::var(var).ok()?;
+    Some(
+        list.split(',')
+            .map(|item| {
+                parse(item.trim()).unwrap_or_else(|e| {
+                    eprintln!("update_phases: {var}: {e}");
+                    std::process::exit(2);
+                })
+            })
+            .collect(),
+    )
+}
+
 /// Writes `value` as pretty JSON to the file the environment variable `var`
 /// names, if it is set; exits with a message if it cannot.
 fn write_json_to(var: &str, value: &impl serde::Serialize) {
@@ -364,7 +379,7 @@ fn lstm_ceiling(
                     planned_calls(
                         sequence,
                         (&plans.lengths[i], &plans.running[i]),
-                        plans.t_len,
+                        base.n_steps,
                         cost,
                     )
                 })
@@ -437,9 +452,9 @@ fn lstm_ceiling(
         let bf16 = c.kind == Kind::BFloat16;
         let update_pass = variants
             .iter()
-            .filter(|_| c.cost == call_cost(c.sequence))
             .find(|v| {
-                v.ppo.sequence == c.sequence
+                c.cost == call_cost(c.sequence)
+                    && v.ppo.sequence == c.sequence
                     && v.learner.model().bf16() == bf16
                     && if c.at_once == 1 {
                         !v.ppo.parallel_networks && v.ppo.torch_threads == 1
@@ -560,32 +575,15 @@ fn main() {
         .set_weights(PolicyVersion(0), &new_learner(&base).model().to_flat())
         .expect("the bench's own weights");
     let filter = std::env::var("DIALNAV_BENCH_FILTER").unwrap_or_default();
-    let sequences: Vec<SequenceMethod> = match std::env::var("DIALNAV_BENCH_SEQUENCES") {
-        Err(_) => vec![base.sequence],
-        Ok(list) => list
-            .split(',')
-            .map(|name| {
-                SequenceMethod::deserialize(name.trim().into_deserializer()).unwrap_or_else(
-                    |e: serde::de::value::Error| {
-                        eprintln!("update_phases: DIALNAV_BENCH_SEQUENCES: {e}");
-                        std::process::exit(2);
-                    },
-                )
-            })
-            .collect(),
-    };
-    let costs: Vec<usize> = match std::env::var("DIALNAV_BENCH_CALL_COSTS") {
-        Err(_) => Vec::new(),
-        Ok(list) => list
-            .split(',')
-            .map(|cost| {
-                cost.trim().parse().unwrap_or_else(|e| {
-                    eprintln!("update_phases: DIALNAV_BENCH_CALL_COSTS: {cost:?}: {e}");
-                    std::process::exit(2);
-                })
-            })
-            .collect(),
-    };
+    let sequences = env_list("DIALNAV_BENCH_SEQUENCES", |name| {
+        SequenceMethod::deserialize(name.into_deserializer())
+            .map_err(|e: serde::de::value::Error| e.to_string())
+    })
+    .unwrap_or_else(|| vec![base.sequence]);
+    let costs = env_list("DIALNAV_BENCH_CALL_COSTS", |cost| {
+        cost.parse::<usize>().map_err(|e| format!("{cost:?}: {e}"))
+    })
+    .unwrap_or_default();
     let mut variants = Vec::new();
     for (sequence, bf16, (threads, parallel)) in sequences.iter().flat_map(|&sequence| {
         [false, true].into_iter().flat_map(move |bf16| {

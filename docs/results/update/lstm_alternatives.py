@@ -1,6 +1,6 @@
 # What else the venv's torch (2.15, CPU, one thread) offers for the update's bf16 LSTM,
 # measured on the calls the update makes: the least-cost buckets of the bench's rollouts
-# (plan_buckets of common/src/agent/sequence.rs replicated below, BUCKET_CALL_COST 200),
+# (plan_buckets of common/src/agent/sequence.rs, replicated in bucket_padding.py),
 # forward and backward with the input's gradient, input 64, hidden 256 (the paper's).
 #
 #   oneDNN bf16        torch.nn.LSTM in bf16: what Tensor::lstm runs in the update
@@ -25,32 +25,13 @@ import json, os, sys, time
 import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-ROLLOUTS, ROUNDS, H, I, T = 4, 5, 256, 64, 128
-CALL_COST = 200
+sys.path.insert(0, HERE)
+from bucket_padding import LENGTHS, plan, up  # noqa: E402 (plan_buckets' replica)
+
+ROLLOUTS, ROUNDS, H, I = 4, 5, 256, 64
+CALL_COST = 200  # BUCKET_CALL_COST
 torch.set_num_threads(1)
 torch.manual_seed(0)
-
-
-def up(x, step):
-    return -(-x // step) * step
-
-
-def coarse(x, min_step):
-    return up(x, max((1 << (x - 1).bit_length()) // 8, min_step))
-
-
-def plan_buckets(lengths):
-    cuts = [i for i in range(len(lengths)) if i == 0 or lengths[i] != lengths[i - 1]] + [len(lengths)]
-    shape = lambda i, j: (min(coarse(lengths[cuts[i]], 1), T), coarse(cuts[j] - cuts[i], 8))
-    best = [(0, 0)] * len(cuts)
-    for j in range(1, len(cuts)):
-        best[j] = min((best[i][0] + CALL_COST + shape(i, j)[0] * shape(i, j)[1], i) for i in range(j))
-    out, j = [], len(cuts) - 1
-    while j > 0:
-        i = best[j][1]
-        out.append(shape(i, j))
-        j = i
-    return out[::-1]
 
 
 def split(calls, rmax):
@@ -90,8 +71,8 @@ def bound(dtype):
     return 2 * 2048**3 / best
 
 
-lengths = json.load(open(os.path.join(HERE, "bench_segment_lengths.json")))
-plans = [plan_buckets(l) for l in lengths]
+lengths = json.load(open(LENGTHS))
+plans = [plan(l, CALL_COST) for l in lengths]
 valid_all = sum(sum(l) for l in lengths)
 print(f"replica of plan_buckets over the {len(lengths)} rollouts: "
       f"{sum(map(len, plans)) / len(plans):.1f} calls, "
