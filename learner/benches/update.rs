@@ -19,8 +19,8 @@ use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker};
 use dialnav_common::agent::sequence::SequenceMethod;
 use dialnav_common::env::input::InputKind;
 use dialnav_common::env::sim::Sim;
-use dialnav_learner::ppo::PpoConfig;
-use dialnav_learner::train::Learner;
+use dialnav_learner::train::ppo::PpoConfig;
+use dialnav_learner::train::update::Learner;
 use tch::Device;
 
 fn update(c: &mut Criterion) {
@@ -59,7 +59,7 @@ fn update(c: &mut Criterion) {
             ..base.clone()
         };
         let mut learner = Learner::new(&policy, &ppo, 79, 20, 0, Device::Cpu);
-        let precision = dialnav_learner::ppo::precision_name(bf16);
+        let precision = dialnav_learner::train::ppo::precision_name(bf16);
         group.bench_function(
             format!("{method:?} {precision} (about {episodes} episodes end in a rollout)"),
             |b| {

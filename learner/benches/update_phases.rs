@@ -49,9 +49,9 @@ use dialnav_common::agent::sequence::{
 };
 use dialnav_common::env::input::{InputKind, RunShape};
 use dialnav_common::env::sim::Sim;
-use dialnav_learner::flops::update_flops;
-use dialnav_learner::ppo::PpoConfig;
-use dialnav_learner::train::{Learner, UpdatePhases, critic_thread, run_both};
+use dialnav_learner::train::flops::update_flops;
+use dialnav_learner::train::ppo::PpoConfig;
+use dialnav_learner::train::update::{Learner, UpdatePhases, critic_thread, run_both};
 use serde::Deserialize;
 use serde::de::IntoDeserializer;
 use tch::{Device, Kind, Tensor};
@@ -474,7 +474,7 @@ fn lstm_ceiling(
         } else {
             "two at once, 1 thread each"
         };
-        let precision = dialnav_learner::ppo::precision_name(bf16);
+        let precision = dialnav_learner::train::ppo::precision_name(bf16);
         println!(
             "| {:?} | {} | {calls:.1} | {precision} | {layout} | {mean:.4} | {:.0} % | {:.0} % | {} | {} |",
             c.sequence,
@@ -604,7 +604,7 @@ fn main() {
         } else {
             format!("{threads} thread{}", if threads == 1 { "" } else { "s" })
         };
-        let precision = dialnav_learner::ppo::precision_name(bf16);
+        let precision = dialnav_learner::train::ppo::precision_name(bf16);
         let name = if sequences.len() > 1 {
             format!("{precision}, {layout}, {sequence:?}")
         } else {

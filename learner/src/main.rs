@@ -5,8 +5,8 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use dialnav_learner::LearnerError;
-use dialnav_learner::cli::Cli;
+use dialnav_learner::run::error::LearnerError;
+use dialnav_learner::cli::args::Cli;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -17,7 +17,7 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .init();
-    match dialnav_learner::commands::run(cli.command, &mut std::io::stdout()) {
+    match dialnav_learner::cli::run(cli.command, &mut std::io::stdout()) {
         Ok(()) => ExitCode::SUCCESS,
         // A closed pipe (`learner ... | head`) is the reader's choice, not a failure.
         Err(LearnerError::Output(e)) if e.kind() == std::io::ErrorKind::BrokenPipe => {

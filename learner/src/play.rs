@@ -16,7 +16,7 @@ use dialnav_common::env::seeds::eval_episode_seed;
 use dialnav_common::env::sim::{EnvState, PersonMove, PersonReply, Sim};
 use dialnav_common::env::tracker::Tracker;
 
-use crate::LearnerError;
+use crate::run::error::LearnerError;
 
 /// How a play ended.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -91,7 +91,7 @@ pub fn play(
     let mut tracker = Tracker::new(d.num_entities());
     writeln!(
         out,
-        "You are the user, touring house {} with {name} as the robot.",
+        "You are the user, touring house {}; the robot runs {name}.",
         d.house(h).name
     )?;
     writeln!(out, "Your requirements (the robot does not know them):")?;

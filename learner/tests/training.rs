@@ -3,12 +3,12 @@
 
 use std::path::{Path, PathBuf};
 
-use dialnav_learner::LearnerError;
-use dialnav_learner::config::RunConfig;
-use dialnav_learner::engine::RunOptions;
-use dialnav_learner::learned::load_policy;
-use dialnav_learner::local::run_local;
-use dialnav_learner::run_dir::Summary;
+use dialnav_learner::run::error::LearnerError;
+use dialnav_learner::train::config::RunConfig;
+use dialnav_learner::run::engine::RunOptions;
+use dialnav_learner::run::learned::load_policy;
+use dialnav_learner::run::local::run_local;
+use dialnav_learner::run::run_dir::Summary;
 use tch::Device;
 
 fn data(name: &str) -> PathBuf {
@@ -123,7 +123,7 @@ fn easy_variant_is_learned_and_the_same_seed_gives_the_same_run() {
     assert_eq!(written["revision"], dialnav_proto::build_info::REVISION);
     assert_eq!(
         written["cpu"],
-        dialnav_learner::device::this_cpu().as_str(),
+        dialnav_learner::train::device::this_cpu().as_str(),
         "summary.json records the CPU as `learner info` names it"
     );
     assert!(!first.provenance.cpu.is_empty());
@@ -190,7 +190,7 @@ fn a_fresh_run_started_from_a_checkpoint_begins_with_its_policy() {
     // Refused before the run directory is made: another method, another
     // [policy], another domain's input width.
     let mut dpp = short.clone();
-    dpp.train.method = dialnav_learner::config::Method::DpP;
+    dpp.train.method = dialnav_learner::policies::Method::DpP;
     let mut smaller = short.clone();
     smaller.policy.lstm_hidden = 32;
     let paper = dialnav_common::env::domain::PAPER_DOMAIN_TOML;
@@ -357,9 +357,9 @@ fn a_fresh_run_refuses_a_non_empty_run_directory_unless_told_to_overwrite() {
 fn linear_schedules_move_the_learning_rate_and_the_entropy_weight_per_update() {
     let (mut config, domain) = easy_short(2048, 2048, 10); // 4 updates of 512 steps
     config.ppo.learning_rate = 0.002;
-    config.ppo.lr_schedule = dialnav_learner::ppo::Schedule::Linear;
+    config.ppo.lr_schedule = dialnav_learner::train::ppo::Schedule::Linear;
     config.ppo.ent_coef = 0.01;
-    config.ppo.ent_schedule = dialnav_learner::ppo::Schedule::Linear;
+    config.ppo.ent_schedule = dialnav_learner::train::ppo::Schedule::Linear;
     let dir = temp_dir("schedules");
     train(&config, &domain, &dir, false);
     let update_column = |key: &str| -> Vec<f64> {
@@ -384,14 +384,14 @@ fn linear_schedules_move_the_learning_rate_and_the_entropy_weight_per_update() {
 
 #[test]
 fn bf16_auto_computes_in_bf16_exactly_where_the_cpu_has_bf16_and_the_config_keeps_auto() {
-    use dialnav_learner::ppo::Bf16;
+    use dialnav_learner::train::ppo::Bf16;
     let (mut config, domain) = easy_short(512, 512, 10); // one update
     config.ppo.bf16 = Bf16::Auto;
     let dir = temp_dir("bf16-auto");
     let mut out = Vec::new();
     run_local(&config, &options(&domain, &dir, false, false), &mut out).unwrap();
     let out = String::from_utf8(out).unwrap();
-    let here = if dialnav_learner::device::this_cpu_has_bf16() {
+    let here = if dialnav_learner::train::device::this_cpu_has_bf16() {
         "bf16"
     } else {
         "f32"

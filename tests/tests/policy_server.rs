@@ -19,9 +19,9 @@ use dialnav_common::env::input::{InputKind, RunShape};
 use dialnav_common::env::seeds::eval_episode_seed;
 use dialnav_common::env::sim::Sim;
 use dialnav_common::env::tracker::Tracker;
-use dialnav_learner::config::Method;
+use dialnav_learner::policies::Method;
 use dialnav_learner::policy_server::{PolicyServerOptions, ServedPolicy, serve_policy};
-use dialnav_learner::serve::Listeners;
+use dialnav_learner::net::Listeners;
 use dialnav_proto::pb;
 use dialnav_proto::pb::policy_client::PolicyClient;
 use procs::{Proc, bin, data, metric, serialized, temp_dir};
@@ -187,13 +187,6 @@ fn model(sim: &Sim, kind: InputKind, seed: u64) -> ActorCritic {
         Device::Cpu,
         seed,
     )
-}
-
-fn copy(m: &ActorCritic, sim: &Sim, kind: InputKind) -> ActorCritic {
-    let shape = RunShape::new(kind, sim);
-    let mut c = ActorCritic::new(m.config(), shape.input_dim, shape.num_actions, Device::Cpu);
-    c.load_flat(&m.to_flat()).unwrap();
-    c
 }
 
 type Client = PolicyClient<tonic::transport::Channel>;
@@ -364,7 +357,7 @@ async fn concurrent_sessions_get_the_actions_each_gets_alone() {
     let d = sim.domain().clone();
     let m = model(&sim, InputKind::Joint, 7);
     let (c, stop, task) = start(
-        copy(&m, &sim, InputKind::Joint),
+        m.cpu_copy(),
         PolicyServerOptions::default(),
     )
     .await;
@@ -374,7 +367,7 @@ async fn concurrent_sessions_get_the_actions_each_gets_alone() {
         let sim = sim.clone();
         let d = d.clone();
         let mut agent = ModelAgent::new(
-            copy(&m, &sim, InputKind::Joint),
+            m.cpu_copy(),
             &sim,
             InputKind::Joint,
             true,

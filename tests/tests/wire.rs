@@ -14,9 +14,11 @@ use dialnav_common::env::domain::Domain;
 use dialnav_common::env::input::InputKind;
 use dialnav_common::env::seeds::SlotGroup;
 use dialnav_common::env::sim::Sim;
-use dialnav_learner::config::RunConfig;
-use dialnav_learner::engine::RunOptions;
-use dialnav_learner::serve::{Listeners, ServeOptions, serve};
+use dialnav_learner::train::config::RunConfig;
+use dialnav_learner::run::engine::RunOptions;
+use dialnav_learner::net::Listeners;
+use dialnav_learner::serve::options::ServeOptions;
+use dialnav_learner::serve::serve;
 use dialnav_proto::PROTO_VERSION;
 use dialnav_proto::auth::{AttachBearer, BearerToken, attach_bearer};
 use dialnav_proto::convert::{env_config_from_wire, method_to_wire, policy_config_from_wire};
@@ -53,7 +55,7 @@ struct Running {
     metrics: String,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<
-        Result<dialnav_learner::run_dir::Summary, dialnav_learner::LearnerError>,
+        Result<dialnav_learner::run::run_dir::Summary, dialnav_learner::run::error::LearnerError>,
     >,
 }
 

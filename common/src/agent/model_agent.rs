@@ -286,9 +286,7 @@ mod tests {
             );
             // The same weights for the evaluation (other tests may draw from
             // torch's global generator meanwhile: copy, never re-draw).
-            let mut copy =
-                ActorCritic::new(&config, shape.input_dim, shape.num_actions, Device::Cpu);
-            copy.load_flat(&model.to_flat()).expect("same architecture");
+            let copy = model.cpu_copy();
             let (stats, ret, decisions) = batch_episode(&model, &sim, seed);
             let mut agent = ModelAgent::new(copy, &sim, InputKind::DpP, true);
             let mut eval_ret = 0.0;

@@ -579,6 +579,21 @@ impl ActorCritic {
         }
     }
 
+    /// The same network with the same weights on the CPU, through its
+    /// [`FlatWeights`]: what evaluation and the policy server run (one
+    /// environment at a time, where a GPU's launch latency would dominate),
+    /// and a copy that drawing from torch's generator cannot change.
+    pub fn cpu_copy(&self) -> ActorCritic {
+        let mut copy = ActorCritic::new(
+            self.config(),
+            self.input_dim(),
+            self.num_actions(),
+            Device::Cpu,
+        );
+        copy.load_flat(&self.to_flat()).expect("same architecture");
+        copy
+    }
+
     /// Overwrites every weight from `flat`; refuses a different architecture.
     pub fn load_flat(&mut self, flat: &FlatWeights) -> Result<(), WeightsError> {
         let vars = self.vs.variables();

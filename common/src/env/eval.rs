@@ -31,6 +31,9 @@ pub enum RulePolicy {
 }
 
 impl RulePolicy {
+    /// Every rule-based policy, in the order tables list them.
+    pub const ALL: [RulePolicy; 3] = [RulePolicy::Random, RulePolicy::RdEl, RulePolicy::RdSr];
+
     /// The command-line name.
     pub fn name(self) -> &'static str {
         match self {
@@ -116,7 +119,7 @@ pub struct StepRecord {
 /// after it. Returns the final state and the episode's metrics.
 pub fn run_episode(
     sim: &Sim,
-    agent: &mut impl Agent,
+    agent: &mut (impl Agent + ?Sized),
     seed: u64,
     mut on_step: impl FnMut(&EnvState, &StepRecord),
 ) -> (EnvState, EpisodeStats) {

@@ -259,9 +259,7 @@ impl Sim {
 
     /// One step of ENV_SPEC §4. Panics if the episode is already over.
     pub fn step(&self, s: &mut EnvState, action: Action) -> Step {
-        assert!(!s.done, "step called on a finished episode; reset first");
-        let co = s.robot == s.user;
-        s.t += 1;
+        let co = Self::begin_step(s);
         let mut feedback = Feedback::None;
         let mut reward = STEP_COST;
         let mut terminated = false;
@@ -297,10 +295,7 @@ impl Sim {
             Action::Goto(r) if r == s.robot => was_goto = true,
             Action::Goto(r) => {
                 was_goto = true;
-                let next = house.next_hop(s.robot, r);
-                if self.p_nav_success.sample(&mut s.rng) {
-                    s.robot = next;
-                }
+                let next = self.navigate(s, r);
                 if co {
                     if s.follow_target == Some(r) {
                         if !self.p_user_follow_noise.sample(&mut s.rng) {
@@ -323,7 +318,7 @@ impl Sim {
             Action::Stay => {}
             Action::Report => {
                 terminated = true;
-                reward = s.delivered.count_ones() as f32 / s.required.count_ones() as f32;
+                reward = Self::report_reward(s);
             }
         }
         if !terminated && !was_goto && s.robot == s.user && self.p_user_wander.sample(&mut s.rng) {
@@ -334,6 +329,30 @@ impl Sim {
             }
         }
         self.end_step(s, feedback, reward, terminated)
+    }
+
+    /// The start of every step (refused on a finished episode): the clock
+    /// advances; whether robot and user shared a room before the action.
+    fn begin_step(s: &mut EnvState) -> bool {
+        assert!(!s.done, "step called on a finished episode; reset first");
+        s.t += 1;
+        s.robot == s.user
+    }
+
+    /// A goto toward `r` (not the robot's room): the robot reaches the next
+    /// room on the shortest path with `p_nav_success`. The next room, moved
+    /// to or not.
+    fn navigate(&self, s: &mut EnvState, r: RoomId) -> RoomId {
+        let next = self.domain.houses[s.house.index()].next_hop(s.robot, r);
+        if self.p_nav_success.sample(&mut s.rng) {
+            s.robot = next;
+        }
+        next
+    }
+
+    /// A report's reward: the share of the requirements delivered.
+    fn report_reward(s: &EnvState) -> f32 {
+        s.delivered.count_ones() as f32 / s.required.count_ones() as f32
     }
 
     /// The end of every step: proximity, truncation at `max_steps`, the
@@ -376,13 +395,10 @@ impl Sim {
     /// the step where they chose. Reward, report and truncation as in
     /// [`Sim::step`]. Panics if the episode is already over.
     pub fn step_person(&self, s: &mut EnvState, action: Action, reply: PersonReply) -> Step {
-        assert!(!s.done, "step called on a finished episode; reset first");
-        let co = s.robot == s.user;
-        s.t += 1;
+        let co = Self::begin_step(s);
         let mut feedback = Feedback::None;
         let mut reward = STEP_COST;
         let mut terminated = false;
-        let house = &self.domain.houses[s.house.index()];
         match action {
             Action::Inform(e) => {
                 if co && reply.feedback != Feedback::None {
@@ -393,14 +409,11 @@ impl Sim {
                 }
             }
             Action::Goto(r) if r != s.robot => {
-                let next = house.next_hop(s.robot, r);
-                if self.p_nav_success.sample(&mut s.rng) {
-                    s.robot = next;
-                }
+                self.navigate(s, r);
             }
             Action::Report => {
                 terminated = true;
-                reward = s.delivered.count_ones() as f32 / s.required.count_ones() as f32;
+                reward = Self::report_reward(s);
             }
             Action::Guidance(_) | Action::Goto(_) | Action::Stay => {}
         }

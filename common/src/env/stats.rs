@@ -20,6 +20,28 @@ pub fn mean_and_se(xs: impl ExactSizeIterator<Item = f64> + Clone) -> (f64, f64)
     (mean, (var / n as f64).sqrt())
 }
 
+/// Several runs of one method as one report: each metric's mean over the
+/// runs, with the standard error across runs (runs are the independent
+/// samples, not episodes).
+pub fn across_seeds(policy: &str, runs: &[&EvalReport]) -> EvalReport {
+    let stat = |f: fn(&EvalReport) -> f64| {
+        mean_and_se(runs.iter().map(|r| f(r)).collect::<Vec<_>>().into_iter())
+    };
+    let (success_rate, success_se) = stat(|r| r.success_rate);
+    let (episode_length, length_se) = stat(|r| r.episode_length);
+    let (proximity_rate, proximity_se) = stat(|r| r.proximity_rate);
+    EvalReport {
+        policy: format!("{policy}-mean"),
+        episodes: runs.iter().map(|r| r.episodes).sum(),
+        success_rate,
+        success_se,
+        episode_length,
+        length_se,
+        proximity_rate,
+        proximity_se,
+    }
+}
+
 /// One evaluation's summary; the JSON keys are the CLI contract.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -65,6 +87,40 @@ impl EvalReport {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn four_episodes() -> EvalReport {
+        EvalReport {
+            policy: "rd-el".into(),
+            episodes: 4,
+            success_rate: 0.5,
+            success_se: 0.25,
+            episode_length: 12.0,
+            length_se: 1.5,
+            proximity_rate: 0.75,
+            proximity_se: 0.1,
+        }
+    }
+
+    #[test]
+    fn across_seeds_by_hand() {
+        let a = EvalReport {
+            success_rate: 0.8,
+            episode_length: 10.0,
+            ..four_episodes()
+        };
+        let b = EvalReport {
+            success_rate: 0.6,
+            episode_length: 14.0,
+            ..four_episodes()
+        };
+        let r = across_seeds("joint", &[&a, &b]);
+        assert!((r.success_rate - 0.7).abs() < 1e-12);
+        // sample std of (0.8, 0.6) is 0.1414, over √2: 0.1.
+        assert!((r.success_se - 0.1).abs() < 1e-12);
+        assert_eq!(r.episode_length, 12.0);
+        assert_eq!(r.episodes, 8);
+        assert_eq!(r.policy, "joint-mean");
+    }
 
     #[test]
     fn mean_and_se_by_hand() {

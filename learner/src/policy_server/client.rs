@@ -22,7 +22,7 @@ use dialnav_proto::policy::{
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 
-use crate::LearnerError;
+use crate::run::error::{Input, LearnerError};
 
 type Client = PolicyClient<InterceptedService<Channel, AttachBearer>>;
 
@@ -47,8 +47,8 @@ impl RemoteAgent {
         method: &str,
         sim: &Sim,
     ) -> Result<RemoteAgent, LearnerError> {
-        let option = |message: String| LearnerError::Option {
-            option: "--policy-server",
+        let option = |message: String| LearnerError::Invalid {
+            input: Input::PolicyServer,
             message,
         };
         let endpoint = Endpoint::from_shared(url.to_owned())

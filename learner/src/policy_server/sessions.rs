@@ -319,13 +319,6 @@ mod tests {
         )
     }
 
-    fn copy(m: &ActorCritic, sim: &Sim) -> ActorCritic {
-        let shape = RunShape::new(InputKind::Joint, sim);
-        let mut c = ActorCritic::new(m.config(), shape.input_dim, shape.num_actions, Device::Cpu);
-        c.load_flat(&m.to_flat()).unwrap();
-        c
-    }
-
     fn open(house: usize, sim: &Sim) -> OpenSession {
         OpenSession {
             house: HouseId::from_index(house),
@@ -360,7 +353,7 @@ mod tests {
         let sim = Sim::paper();
         let m = model(&sim, 3);
         let mut table = SessionTable::new(
-            copy(&m, &sim),
+            m.cpu_copy(),
             sim.clone(),
             InputKind::Joint,
             16,
@@ -377,7 +370,7 @@ mod tests {
             let obs = sim.reset(&mut st, seed);
             let id = SessionId(i as u128 + 1);
             table.open(id, open(st.house().index(), &sim), now).unwrap();
-            let mut agent = ModelAgent::new(copy(&m, &sim), &sim, InputKind::Joint, true);
+            let mut agent = ModelAgent::new(m.cpu_copy(), &sim, InputKind::Joint, true);
             agent.begin(&obs, st.house(), seed);
             alone.push((agent, Tracker::new(sim.domain().num_entities())));
             states.push((st, obs, false));
@@ -474,7 +467,7 @@ mod tests {
         };
         let id = SessionId(9).to_string();
         let mut together = SessionTable::new(
-            copy(&m, &sim),
+            m.cpu_copy(),
             sim.clone(),
             InputKind::Joint,
             4,
@@ -483,7 +476,7 @@ mod tests {
         together.open(SessionId(9), open(0, &sim), now).unwrap();
         let both = together.act(&[(&id, obs), (&id, obs)], now);
         let mut apart = SessionTable::new(
-            copy(&m, &sim),
+            m.cpu_copy(),
             sim.clone(),
             InputKind::Joint,
             4,

@@ -12,7 +12,7 @@ use std::collections::{HashSet, VecDeque};
 use dialnav_common::agent::rollout::{PolicyVersion, StalenessPolicy};
 use dialnav_common::env::seeds::SlotGroup;
 
-use super::slots::{Delivery, SlotTable};
+use crate::serve::slots::{Delivery, SlotTable};
 
 /// Run ids the learner remembers (the most recent joins).
 pub const KNOWN_RUNS: usize = 4096;

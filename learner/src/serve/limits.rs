@@ -29,43 +29,7 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio::time::Sleep;
 use tonic::transport::server::{Connected, TcpConnectInfo, TlsConnectInfo};
 
-use crate::metrics::LearnerMetrics;
-
-/// A limit that refused or ended something, as the label of
-/// `dialnav_learner_limited_total`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Limit {
-    /// A connection past `--max-connections`, closed at once.
-    Connections,
-    /// A connection without a complete first request within
-    /// `--handshake-timeout`, closed.
-    Handshake,
-    /// A push stream without a frame for `--push-idle-timeout`, ended.
-    PushIdle,
-    /// A push that found no queue place within `--push-queue-wait`, refused
-    /// with RESOURCE_EXHAUSTED.
-    QueueFull,
-}
-
-impl Limit {
-    /// Every limit, for registering the label values up front.
-    pub const ALL: [Limit; 4] = [
-        Limit::Connections,
-        Limit::Handshake,
-        Limit::PushIdle,
-        Limit::QueueFull,
-    ];
-
-    /// The label value.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Limit::Connections => "connections",
-            Limit::Handshake => "handshake",
-            Limit::PushIdle => "push_idle",
-            Limit::QueueFull => "queue_full",
-        }
-    }
-}
+use crate::serve::metrics::{LearnerMetrics, Limit};
 
 /// The connection limits.
 #[derive(Debug, Clone, Copy)]

@@ -15,289 +15,53 @@
 //! - [`service`]: the tonic handlers;
 //! - [`intake`]: accept / stale / refuse, as a pure decision;
 //! - [`transport`]: the engine's side (publish, gather batches);
-//! - [`ingest`]: the ingest-only benchmark's engine;
+//! - [`hub`]: the state the handlers and the transport share;
+//! - [`options`]: `ServeOptions`, validated;
+//! - [`metrics`]: the learner's Prometheus metrics;
+//! - [`ingest_only`]: `--ingest-only`, the ingest benchmark's engine;
 //! - [`slots`]: sync mode's env slots (who holds which, what delivered);
 //! - [`limits`]: the connection cap and the handshake timeout;
-//! - this module: the shared hub and the lifecycle — tasks and shutdown.
+//! - this module: the lifecycle — tasks and shutdown.
 //!
 //! Tasks: the gRPC server and the metrics server run on the runtime, the
 //! engine on its own thread (it owns the model); [`serve`] awaits all three.
 
-mod ingest;
+mod hub;
+mod ingest_only;
 mod intake;
 pub mod limits;
+pub mod metrics;
+pub mod options;
 mod service;
 pub mod slots;
 mod transport;
 
 use std::future::Future;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 
-use dialnav_common::agent::rollout::{StalenessPolicy, TrajectoryChunk};
 use dialnav_common::env::input::RunShape;
-use dialnav_common::env::seeds::{SlotGroup, mix64};
 use dialnav_proto::MAX_MESSAGE_BYTES;
-use dialnav_proto::auth::{BearerToken, require_bearer};
 use dialnav_proto::metrics_http::Watchdog;
-use dialnav_proto::pb::{self, learner_server::LearnerServer};
-use dialnav_proto::trajectory::{ChunkSpec, decoded_chunk_bytes};
-use dialnav_proto::weights::{is_run_complete, run_complete_marker};
-use tokio::sync::{mpsc, watch};
+use dialnav_proto::auth::require_bearer;
+use dialnav_proto::pb::learner_server::LearnerServer;
+use dialnav_proto::weights::run_complete_marker;
+use tokio::sync::watch;
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
 
-use crate::LearnerError;
-use crate::config::RunConfig;
-use crate::engine::{EngineHooks, EngineObserver, RunOptions, run_engine};
-use crate::metrics::LearnerMetrics;
-use crate::run_dir::Summary;
-use intake::Intake;
-use service::Service;
-use transport::GrpcTransport;
+use crate::net::{self, Listeners, until_true};
+use crate::run::engine::{EngineHooks, EngineObserver, RunOptions, run_engine};
+use crate::run::error::LearnerError;
+use crate::run::run_dir::Summary;
+use crate::serve::hub::{Hub, Published};
+use crate::serve::metrics::LearnerMetrics;
+use crate::serve::options::{ServeOptions, WhenDone};
+use crate::serve::service::Service;
+use crate::serve::transport::GrpcTransport;
+use crate::train::config::RunConfig;
 
-/// Most environments one actor may run (one chunk's `num_envs`).
-pub const MAX_ACTOR_ENVS: usize = dialnav_proto::join::MAX_GRANT_ENVS;
-
-/// The most environments one actor of this run may run: [`MAX_ACTOR_ENVS`],
-/// or fewer where a chunk that wide would decode past the message limit
-/// (the join refuses more, so no chunk of a joined actor is ever refused for
-/// its size).
-fn max_actor_envs(config: &RunConfig, shape: RunShape) -> usize {
-    let fits = |b: usize| {
-        decoded_chunk_bytes(
-            b,
-            config.ppo.n_steps,
-            shape.input_dim,
-            config.policy.lstm_hidden as usize,
-        ) <= MAX_MESSAGE_BYTES
-    };
-    (1..=MAX_ACTOR_ENVS).rev().find(|&b| fits(b)).unwrap_or(1)
-}
-
-/// What `learner serve` needs besides the run.
-#[derive(Debug, Clone)]
-pub struct ServeOptions {
-    /// Require this bearer token on every call.
-    pub token: Option<BearerToken>,
-    /// Serve over TLS (`dialnav_proto::tls::server_tls`).
-    pub tls: Option<tonic::transport::ServerTlsConfig>,
-    /// Which chunks an update may use.
-    pub staleness: StalenessPolicy,
-    /// Actors to wait for before the first update.
-    pub min_actors: usize,
-    /// Chunks the queue between service and engine holds.
-    pub queue_chunks: usize,
-    /// Write `RUN_DIR/last` at least this often (seconds), besides evaluations.
-    pub checkpoint_seconds: f64,
-    /// How long open streams get to end after a stop.
-    pub shutdown_grace: Duration,
-    /// How long a stop request waits for the engine to checkpoint and
-    /// return; past it `serve` ends the servers and fails with
-    /// `EngineStuck`.
-    pub engine_stop_grace: Duration,
-    /// Largest message decoded; a bigger frame is `OUT_OF_RANGE`.
-    pub max_message_bytes: usize,
-    /// Benchmark: accept and count chunks, never update (the policy stays at
-    /// version 0); measures the learner's ingest capacity (async mode only).
-    pub ingest_only: bool,
-    /// Sync mode: how long env slots may stay free (their actor left, or too
-    /// few joined) before the actors present take them over.
-    pub slot_wait: Duration,
-    /// Open connections at most; one past it is closed at once.
-    pub max_connections: usize,
-    /// HTTP/2 streams (calls) one connection may have open at once; more
-    /// are refused (an actor needs two: its weights stream and one push).
-    pub max_streams_per_connection: u32,
-    /// How long a new connection has to send the HTTP/2 preface and one
-    /// complete request before it is closed.
-    pub handshake_timeout: Duration,
-    /// How long a `PushTrajectories` stream may go without a complete frame
-    /// before it is ended with DEADLINE_EXCEEDED.
-    pub push_idle_timeout: Duration,
-    /// How long a push may wait for a place in the queue before it is
-    /// refused with RESOURCE_EXHAUSTED (load shedding).
-    pub push_queue_wait: Duration,
-    /// What `serve` does once the run reaches its total.
-    pub when_done: WhenDone,
-    /// How long the engine may work between two batches (an update, its
-    /// evaluation and checkpoint) before it counts as hung.
-    pub stall_timeout: Duration,
-}
-
-/// What `learner serve` does once its run reaches `train.total_steps`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum WhenDone {
-    /// Tell the actors, end the servers, exit 0.
-    Exit,
-    /// Tell the actors, then keep `/metrics` (the final values) and the
-    /// health service up — `dialnav.v1.Learner` NOT_SERVING — until the stop
-    /// signal.
-    Hold,
-}
-
-/// How long a joined actor has to open its weights stream before its env
-/// slots go back to the pool (the actor's own deadline for that call).
-const JOIN_GRACE: Duration = Duration::from_secs(10);
-
-impl Default for ServeOptions {
-    fn default() -> Self {
-        ServeOptions {
-            token: None,
-            tls: None,
-            staleness: StalenessPolicy::Sync,
-            min_actors: 1,
-            queue_chunks: 8,
-            checkpoint_seconds: 60.0,
-            shutdown_grace: Duration::from_secs(5),
-            engine_stop_grace: Duration::from_secs(60),
-            max_message_bytes: MAX_MESSAGE_BYTES,
-            ingest_only: false,
-            slot_wait: Duration::from_secs(5),
-            max_connections: 256,
-            max_streams_per_connection: 16,
-            handshake_timeout: Duration::from_secs(10),
-            push_idle_timeout: Duration::from_secs(60),
-            push_queue_wait: Duration::from_secs(30),
-            when_done: WhenDone::Exit,
-            stall_timeout: Duration::from_secs(300),
-        }
-    }
-}
-
-/// The listeners `serve` runs on (tests bind port 0).
-#[derive(Debug)]
-pub struct Listeners {
-    /// gRPC.
-    pub grpc: tokio::net::TcpListener,
-    /// Prometheus `/metrics`, if any.
-    pub metrics: Option<tokio::net::TcpListener>,
-}
-
-/// One policy version, encoded once for every stream.
-#[derive(Debug)]
-struct Published {
-    pieces: Vec<pb::WeightsChunk>,
-    /// The pieces say the run is complete (streams end after them).
-    complete: bool,
-}
-
-impl Published {
-    /// `pieces`, published once for every stream.
-    fn new(pieces: Vec<pb::WeightsChunk>) -> Arc<Published> {
-        let complete = is_run_complete(&pieces);
-        Arc::new(Published { pieces, complete })
-    }
-}
-
-/// A chunk the service accepted, on its way to the engine.
-#[derive(Debug)]
-struct Queued {
-    /// Sync mode: the chunk's slot group.
-    group: Option<SlotGroup>,
-    chunk: TrajectoryChunk,
-}
-
-/// State shared by the service handlers and the engine's transport.
-struct Hub {
-    config: RunConfig,
-    /// Sync mode: the run seed of the env slots' streams (the run's seed;
-    /// a resumed run's is derived from it and the incarnation, so it plays
-    /// new episodes).
-    slot_seed: u64,
-    domain_toml: String,
-    shape: RunShape,
-    spec: ChunkSpec,
-    incarnation: u64,
-    resumed: bool,
-    options: ServeOptions,
-    metrics: Arc<LearnerMetrics>,
-    intake: Mutex<Intake>,
-    weights: watch::Sender<Option<Arc<Published>>>,
-    connected: watch::Sender<usize>,
-    /// The engine should stop (checkpoint and return).
-    engine_stop: watch::Sender<bool>,
-    /// Streams and servers should end.
-    server_stop: watch::Sender<bool>,
-    queue: mpsc::Sender<Queued>,
-    /// Bumped whenever the slot table changes (weights streams then send
-    /// their actor's new assignment).
-    slot_epoch: watch::Sender<u64>,
-    /// Busy while the engine works between batches (`/healthz`).
-    watchdog: Arc<Watchdog>,
-}
-
-impl Hub {
-    /// The hub of a run of `shape`, and the receiving end of its queue.
-    fn new(
-        config: &RunConfig,
-        opts: &RunOptions,
-        options: &ServeOptions,
-        shape: RunShape,
-        metrics: Arc<LearnerMetrics>,
-    ) -> (Arc<Hub>, mpsc::Receiver<Queued>) {
-        let (queue, queue_rx) = mpsc::channel(options.queue_chunks.max(1));
-        let incarnation: u64 = rand::random();
-        let sync = options.staleness == StalenessPolicy::Sync;
-        metrics
-            .env_slots
-            .set(if sync { config.ppo.num_envs as i64 } else { 0 });
-        let hub = Hub {
-            slot_seed: if opts.resume {
-                mix64(config.train.seed ^ mix64(incarnation))
-            } else {
-                config.train.seed
-            },
-            domain_toml: opts.domain_toml.clone(),
-            shape,
-            spec: ChunkSpec {
-                obs_dim: shape.input_dim,
-                num_actions: shape.num_actions,
-                n_steps: config.ppo.n_steps,
-                lstm_hidden: config.policy.lstm_hidden as usize,
-                max_envs: max_actor_envs(config, shape),
-                max_steps: config.env.max_steps,
-            },
-            incarnation,
-            resumed: opts.resume,
-            metrics,
-            intake: Mutex::new(Intake::new(options.staleness, config.ppo.num_envs)),
-            weights: watch::channel(None).0,
-            connected: watch::channel(0).0,
-            engine_stop: watch::channel(false).0,
-            server_stop: watch::channel(false).0,
-            queue,
-            slot_epoch: watch::channel(0).0,
-            watchdog: Arc::new(Watchdog::new(options.stall_timeout)),
-            options: options.clone(),
-            config: config.clone(),
-        };
-        (Arc::new(hub), queue_rx)
-    }
-
-    fn intake(&self) -> std::sync::MutexGuard<'_, Intake> {
-        self.intake.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
-    /// After a change of the slot table: the gauges follow it and the
-    /// weights streams are told (they send their actor's assignment if it
-    /// changed).
-    fn slots_changed(&self, intake: &Intake) {
-        let Some(t) = intake.slots() else {
-            return;
-        };
-        let m = &self.metrics;
-        m.assigned_slots.set(t.assigned_slots() as i64);
-        m.idle_actors.set(t.idle_actors() as i64);
-        m.slot_reassignments
-            .inc_by(t.reassignments().saturating_sub(m.slot_reassignments.get()));
-        self.slot_epoch.send_modify(|e| *e += 1);
-    }
-}
-
-async fn until_true(mut rx: watch::Receiver<bool>) {
-    let _ = rx.wait_for(|v| *v).await;
-}
+pub use crate::serve::hub::MAX_ACTOR_ENVS;
 
 /// Trains `config` behind gRPC on `listeners` until `total_steps` or until
 /// `shutdown` completes (then: final checkpoint, streams ended, return within
@@ -315,7 +79,7 @@ pub async fn serve(
     metrics.checkpoint_interval.set(options.checkpoint_seconds);
     if opts.resume {
         // The counters continue from the checkpoint from the first scrape on.
-        let last = crate::checkpoint::Checkpoint::open(&opts.run_dir.join("last"))?;
+        let last = crate::run::checkpoint::Checkpoint::open(&opts.run_dir.join("last"))?;
         let state = last.read_state()?;
         metrics.started(
             state.env_steps,
@@ -345,16 +109,7 @@ pub async fn serve(
         },
         metrics.clone(),
     );
-    let mut builder = tonic::transport::Server::builder();
-    if let Some(tls) = &options.tls {
-        builder =
-            builder
-                .tls_config(tls.clone())
-                .map_err(|e| dialnav_proto::tls::TlsError::Config {
-                    flags: "--tls-cert/--tls-key/--tls-client-ca",
-                    message: dialnav_proto::tls::error_chain(&e),
-                })?;
-    }
+    let builder = net::server_builder(options.tls.as_ref())?;
     let grpc = tokio::spawn(
         // Memory stays bounded: at most max_connections connections of at
         // most max_streams_per_connection calls, each holding at most one
@@ -369,15 +124,12 @@ pub async fn serve(
             .add_service(learner_service)
             .serve_with_incoming_shutdown(incoming, until_true(hub.server_stop.subscribe())),
     );
-    let metrics_task = listeners.metrics.map(|listener| {
-        tokio::spawn(dialnav_proto::metrics_http::serve_metrics(
-            listener,
-            metrics.registry.clone(),
-            None,
-            Some(hub.watchdog.clone()),
-            until_true(hub.server_stop.subscribe()),
-        ))
-    });
+    let metrics_task = net::spawn_metrics(
+        listeners.metrics,
+        metrics.registry.clone(),
+        Some(hub.watchdog.clone()),
+        hub.server_stop.subscribe(),
+    );
     let (engine_done, engine_done_rx) = watch::channel(false);
     let monitor = tokio::spawn(follow_the_engine(
         health.clone(),
@@ -398,7 +150,7 @@ pub async fn serve(
                 free_since: None,
             };
             let result = if hub.options.ingest_only {
-                ingest::run(transport, &opts)
+                ingest_only::run(transport, &opts)
             } else {
                 let hooks = EngineHooks {
                     observer: &*hub.metrics,
@@ -518,27 +270,18 @@ async fn end_servers<M>(
     health: &tonic_health::server::HealthReporter,
     hub: &Hub,
     options: &ServeOptions,
-    mut grpc: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+    grpc: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
     metrics_task: Option<tokio::task::JoinHandle<M>>,
 ) {
     health.set_not_serving::<LearnerServer<Service>>().await;
     hub.server_stop.send_replace(true);
-    match tokio::time::timeout(options.shutdown_grace, &mut grpc).await {
-        Ok(Ok(Err(e))) => tracing::warn!(error = %e, "gRPC server"),
-        Ok(_) => {}
-        Err(_) => {
-            tracing::warn!("open streams outlived the shutdown grace; closing them");
-            grpc.abort();
-            let _ = grpc.await;
-        }
+    match net::end_within(grpc, options.shutdown_grace).await {
+        Some(Ok(Err(e))) => tracing::warn!(error = %e, "gRPC server"),
+        Some(_) => {}
+        None => tracing::warn!("open streams outlived the shutdown grace; closed them"),
     }
-    if let Some(mut task) = metrics_task
-        && tokio::time::timeout(options.shutdown_grace, &mut task)
-            .await
-            .is_err()
-    {
-        task.abort();
-        let _ = task.await;
+    if let Some(task) = metrics_task {
+        let _ = net::end_within(task, options.shutdown_grace).await;
     }
 }
 

@@ -14,7 +14,7 @@ use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use dialnav_common::agent::policy::FlatWeights;
-use dialnav_learner::learned::load_policy;
+use dialnav_learner::run::learned::load_policy;
 
 /// The process tests run one at a time: each starts a learner and actors,
 /// and on a 2-core machine two at once would starve each other's deadlines.

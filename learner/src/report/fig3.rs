@@ -11,22 +11,12 @@
 
 use std::path::{Path, PathBuf};
 
-use clap::ValueEnum;
 use dialnav_common::env::stats::EvalReport;
 use plotters::prelude::*;
 
-use crate::LearnerError;
-use crate::cli::PolicyName;
-use crate::report::across_seeds;
-
-/// The order bars are drawn in: the rule baselines, then the learned.
-const ORDER: [PolicyName; 5] = [
-    PolicyName::Random,
-    PolicyName::RdEl,
-    PolicyName::RdSr,
-    PolicyName::DpP,
-    PolicyName::Joint,
-];
+use crate::run::error::{Input, LearnerError};
+use crate::policies::PolicyKind;
+use dialnav_common::env::stats::across_seeds;
 
 /// One bar of each chart: a method and its three metrics.
 #[derive(Debug, Clone, PartialEq)]
@@ -41,25 +31,15 @@ pub struct Bar {
     pub report: EvalReport,
 }
 
-/// A method's name under its bar.
-fn short_name(p: PolicyName) -> &'static str {
-    match p {
-        PolicyName::Random => "Random",
-        PolicyName::RdEl => "RD+P (EL)",
-        PolicyName::RdSr => "RD+P (SR)",
-        PolicyName::DpP => "DP+P",
-        PolicyName::Joint => "Joint",
-    }
-}
-
 /// Reads every `DIR/baselines.json` and pools each method's reports.
 pub fn read_bars(dirs: &[PathBuf]) -> Result<Vec<Bar>, LearnerError> {
-    let mut by_method: Vec<(PolicyName, Vec<EvalReport>)> =
-        ORDER.iter().map(|&p| (p, Vec::new())).collect();
+    // Bars in `PolicyKind::ALL`'s order: the rule baselines, then the learned.
+    let mut by_method: Vec<(PolicyKind, Vec<EvalReport>)> =
+        PolicyKind::ALL.iter().map(|&p| (p, Vec::new())).collect();
     for dir in dirs {
         let path = dir.join("baselines.json");
-        let bad = |message: String| LearnerError::Option {
-            option: "DIR",
+        let bad = |message: String| LearnerError::Invalid {
+            input: Input::BaselinesDir,
             message: format!("{}: {message}", path.display()),
         };
         let text = std::fs::read_to_string(&path).map_err(|e| bad(e.to_string()))?;
@@ -69,12 +49,12 @@ pub fn read_bars(dirs: &[PathBuf]) -> Result<Vec<Bar>, LearnerError> {
             if r.policy.ends_with("-mean") {
                 continue;
             }
-            let name = PolicyName::from_str(&r.policy, false)
-                .map_err(|_| bad(format!("unknown policy \"{}\"", r.policy)))?;
+            let name = PolicyKind::from_name(&r.policy)
+                .ok_or_else(|| bad(format!("unknown policy \"{}\"", r.policy)))?;
             by_method
                 .iter_mut()
                 .find(|(p, _)| *p == name)
-                .expect("ORDER lists every policy")
+                .expect("PolicyKind::ALL lists every policy")
                 .1
                 .push(r);
         }
@@ -90,8 +70,8 @@ pub fn read_bars(dirs: &[PathBuf]) -> Result<Vec<Bar>, LearnerError> {
                 across_seeds(&reports[0].policy, &reports.iter().collect::<Vec<_>>())
             };
             Bar {
-                label: p.kind().paper_name().to_owned(),
-                short: short_name(p),
+                label: p.paper_name().to_owned(),
+                short: p.short_name(),
                 runs,
                 report,
             }
@@ -181,8 +161,8 @@ pub fn write_svg(bars: &[Bar], out: &Path, title: &str) -> Result<(), LearnerErr
 pub fn report(dirs: &[PathBuf], out: &Path, title: &str) -> Result<Vec<Bar>, LearnerError> {
     let bars = read_bars(dirs)?;
     if bars.is_empty() {
-        return Err(LearnerError::Option {
-            option: "DIR",
+        return Err(LearnerError::Invalid {
+            input: Input::BaselinesDir,
             message: "no reports in any baselines.json given".into(),
         });
     }

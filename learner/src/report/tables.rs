@@ -3,7 +3,7 @@
 use std::fmt::Write as _;
 
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
-use dialnav_common::env::stats::{EvalReport, mean_and_se};
+use dialnav_common::env::stats::EvalReport;
 
 /// One table row per report: each metric as mean ± standard error.
 pub fn table(reports: &[(String, EvalReport)]) -> String {
@@ -25,28 +25,6 @@ pub fn table(reports: &[(String, EvalReport)]) -> String {
         ]);
     }
     t.to_string()
-}
-
-/// Several runs of one method as one report: each metric's mean over the
-/// runs, with the standard error across runs (runs are the independent
-/// samples, not episodes).
-pub fn across_seeds(policy: &str, runs: &[&EvalReport]) -> EvalReport {
-    let stat = |f: fn(&EvalReport) -> f64| {
-        mean_and_se(runs.iter().map(|r| f(r)).collect::<Vec<_>>().into_iter())
-    };
-    let (success_rate, success_se) = stat(|r| r.success_rate);
-    let (episode_length, length_se) = stat(|r| r.episode_length);
-    let (proximity_rate, proximity_se) = stat(|r| r.proximity_rate);
-    EvalReport {
-        policy: format!("{policy}-mean"),
-        episodes: runs.iter().map(|r| r.episodes).sum(),
-        success_rate,
-        success_se,
-        episode_length,
-        length_se,
-        proximity_rate,
-        proximity_se,
-    }
 }
 
 /// The CSV header of a report's columns.
@@ -103,27 +81,6 @@ mod tests {
                 && t.contains("12.00 ± 1.50"),
             "{t}"
         );
-    }
-
-    #[test]
-    fn across_seeds_by_hand() {
-        let a = EvalReport {
-            success_rate: 0.8,
-            episode_length: 10.0,
-            ..report()
-        };
-        let b = EvalReport {
-            success_rate: 0.6,
-            episode_length: 14.0,
-            ..report()
-        };
-        let r = across_seeds("joint", &[&a, &b]);
-        assert!((r.success_rate - 0.7).abs() < 1e-12);
-        // sample std of (0.8, 0.6) is 0.1414, over √2: 0.1.
-        assert!((r.success_se - 0.1).abs() < 1e-12);
-        assert_eq!(r.episode_length, 12.0);
-        assert_eq!(r.episodes, 8);
-        assert_eq!(r.policy, "joint-mean");
     }
 
     #[test]

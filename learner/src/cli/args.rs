@@ -1,13 +1,32 @@
-//! The `learner` command line.
+//! The `learner` command line as clap types: what each subcommand accepts,
+//! parsed but not yet validated ([`crate::cli::validate`] does that once).
+//! Domain enums are parsed by their own names ([`one_of`]), so no type
+//! below this layer knows clap.
 
 use std::path::PathBuf;
 
+use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use dialnav_common::env::eval::RulePolicy;
 
-use crate::config::{Method, Preset};
-use crate::device::DeviceChoice;
-use crate::serve::WhenDone;
+use crate::policies::{Method, PolicyKind};
+use crate::report::plot::GroupBy;
+use crate::report::sweep::SweepParam;
+use crate::serve::options::WhenDone;
+use crate::train::config::Preset;
+use crate::train::device::DeviceChoice;
+
+/// A parser of one of `all`, each known by `name` (the help lists them).
+pub fn one_of<T: Copy + Send + Sync + 'static>(
+    all: &'static [T],
+    name: fn(T) -> &'static str,
+) -> impl TypedValueParser<Value = T> {
+    PossibleValuesParser::new(all.iter().map(|&v| name(v))).map(move |s| {
+        *all.iter()
+            .find(|&&v| name(v) == s)
+            .expect("clap accepts only the listed names")
+    })
+}
 
 /// Learns and evaluates joint dialog-and-navigation policies on the paper's
 /// real-estate agent domain.
@@ -132,15 +151,6 @@ pub enum PolicyName {
     DpP,
 }
 
-/// A policy by kind: rule-based, or learned by a method.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PolicyKind {
-    /// A rule-based policy.
-    Rule(RulePolicy),
-    /// A learned policy of a method (needs `--checkpoint`).
-    Learned(Method),
-}
-
 impl PolicyName {
     /// What kind of policy the name is.
     pub fn kind(self) -> PolicyKind {
@@ -150,17 +160,6 @@ impl PolicyName {
             PolicyName::RdSr => PolicyKind::Rule(RulePolicy::RdSr),
             PolicyName::Joint => PolicyKind::Learned(Method::Joint),
             PolicyName::DpP => PolicyKind::Learned(Method::DpP),
-        }
-    }
-}
-
-impl PolicyKind {
-    /// The method's name in the paper's tables and figures.
-    pub fn paper_name(self) -> &'static str {
-        match self {
-            PolicyKind::Rule(p) => p.paper_name(),
-            PolicyKind::Learned(Method::Joint) => "Joint Policy",
-            PolicyKind::Learned(Method::DpP) => "DP+P",
         }
     }
 }
@@ -256,17 +255,18 @@ pub struct TranscriptArgs {
 #[derive(Debug, Clone, Args)]
 pub struct RunArgs {
     /// Run config TOML (`[env]`, `[ppo]`, `[policy]`, `[train]`); keys it
-    /// leaves out take the paper's values.
+    /// leaves out take the paper's values, or those of the preset it names
+    /// on its first line (`preset = "tuned"`).
     #[arg(long, value_name = "FILE", conflicts_with = "preset")]
     pub config: Option<PathBuf>,
     /// A named config instead of --config: `paper` (the default),
     /// `annealed` (the learning rate decays linearly to 0), `tuned`
     /// (`annealed` with γ = 0.999) or `fast` (ours, for 1 M env steps: γ =
     /// 0.999, 8 environments, target KL 0.02, an annealed entropy bonus).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = one_of(&Preset::ALL, Preset::name))]
     pub preset: Option<Preset>,
     /// The method to train (overrides `train.method`).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = one_of(&Method::ALL, Method::name))]
     pub method: Option<Method>,
     /// Environment steps to train for (overrides `train.total_steps`; the paper: 5,000,000).
     #[arg(long)]
@@ -402,7 +402,7 @@ pub struct ServeArgs {
     /// `hold` — keep `/metrics` (the final values) and the health service
     /// up, `dialnav.v1.Learner` NOT_SERVING, until SIGTERM or Ctrl-C (for a
     /// supervisor that would restart an exited learner).
-    #[arg(long, value_enum, default_value_t = WhenDone::Exit)]
+    #[arg(long, value_parser = one_of(&WhenDone::ALL, WhenDone::name), default_value = "exit")]
     pub when_done: WhenDone,
     /// Seconds the engine may spend on one update (with its evaluation and
     /// checkpoint) before it counts as hung: `/healthz` on --metrics-listen
@@ -498,8 +498,8 @@ pub struct SweepArgs {
     #[arg(long, value_name = "DIR")]
     pub checkpoint: PathBuf,
     /// The `[env]` probability to vary.
-    #[arg(long, value_enum)]
-    pub param: crate::sweep::SweepParam,
+    #[arg(long, value_parser = one_of(&SweepParam::ALL, SweepParam::name))]
+    pub param: SweepParam,
     /// Its values, comma-separated (each within the field's range).
     #[arg(long, value_name = "V,...", value_delimiter = ',', required = true)]
     pub values: Vec<f64>,
@@ -547,8 +547,8 @@ pub struct PlotArgs {
     /// One line per group instead of per run: the mean across its runs
     /// with a ± SE band (`preset`: per method and preset; `method`: per
     /// method).
-    #[arg(long, value_enum, value_name = "preset|method")]
-    pub group_by: Option<crate::plot::GroupBy>,
+    #[arg(long, value_parser = one_of(&GroupBy::ALL, GroupBy::name), value_name = "preset|method")]
+    pub group_by: Option<GroupBy>,
 }
 
 #[cfg(test)]

@@ -16,12 +16,11 @@ use dialnav_common::agent::rollout::{
     PolicyVersion, RolloutError, RolloutWorker, TrajectoryChunk, WorkerSnapshot,
 };
 
-use crate::LearnerError;
-use crate::config::RunConfig;
-use crate::engine::{
-    EngineHooks, EngineStart, NoObserver, RunOptions, Transport, TransportError, run_engine,
-};
-use crate::run_dir::Summary;
+use crate::run::error::LearnerError;
+use crate::train::config::RunConfig;
+use crate::run::engine::{EngineHooks, EngineStart, NoObserver, RunOptions, run_engine};
+use crate::run::transport::{Transport, TransportError};
+use crate::run::run_dir::Summary;
 
 enum ToWorker {
     Weights(PolicyVersion, Arc<FlatWeights>),

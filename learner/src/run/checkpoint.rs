@@ -29,8 +29,8 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tch::{Device, Tensor};
 
-use crate::config::RunConfig;
-use crate::optim::Adam;
+use crate::train::config::RunConfig;
+use crate::train::optim::Adam;
 
 /// The format this code writes and reads. Format 2: each rollout
 /// environment samples from its own env slot's stream (format 1 had one
@@ -112,7 +112,7 @@ pub enum CheckpointError {
         /// `optimizer.safetensors`.
         path: PathBuf,
         /// Which moment does not fit.
-        source: crate::optim::OptimStateError,
+        source: crate::train::optim::OptimStateError,
     },
     /// A file is not what this code wrote.
     #[error("checkpoint {}: {message}", path.display())]
@@ -534,7 +534,7 @@ mod tests {
     use rand::SeedableRng;
 
     use super::*;
-    use crate::train::Learner;
+    use crate::train::update::Learner;
 
     /// The devices this machine can test on: the CPU, and the first CUDA
     /// device where torch sees one.
@@ -787,7 +787,7 @@ mod tests {
             text.contains("last.prev") && text.contains("state.json") && text.contains("SHA-256"),
             "{text}"
         );
-        assert_eq!(crate::LearnerError::Checkpoint(e).exit_code(), 2);
+        assert_eq!(crate::run::error::LearnerError::Checkpoint(e).exit_code(), 2);
         let _ = fs::remove_dir_all(&root);
     }
 

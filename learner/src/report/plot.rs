@@ -8,9 +8,10 @@ use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
 
-use crate::LearnerError;
-use crate::cli::PolicyKind;
-use crate::config::{Method, Preset, RunConfig};
+use crate::run::error::{Input, LearnerError};
+use crate::policies::PolicyKind;
+use crate::policies::Method;
+use crate::train::config::{Preset, RunConfig};
 
 /// One line: `(env steps, success rate, its standard error)` per point (SE
 /// 0 for a single run).
@@ -55,12 +56,25 @@ impl RunIdentity {
 }
 
 /// How `learner plot --group-by` pools runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum GroupBy {
     /// One line per method and preset.
     Preset,
     /// One line per method.
     Method,
+}
+
+impl GroupBy {
+    /// Both ways.
+    pub const ALL: [GroupBy; 2] = [GroupBy::Preset, GroupBy::Method];
+
+    /// The command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            GroupBy::Preset => "preset",
+            GroupBy::Method => "method",
+        }
+    }
 }
 
 /// One run's evaluations and what it is: `RUN_DIR/evals.jsonl` and
@@ -79,8 +93,8 @@ pub struct Run {
 /// Reads `RUN_DIR/evals.jsonl` and `RUN_DIR/config.toml`.
 pub fn read_run(run_dir: &Path) -> Result<Run, LearnerError> {
     let path = run_dir.join("evals.jsonl");
-    let text = std::fs::read_to_string(&path).map_err(|source| LearnerError::Option {
-        option: "RUN_DIR",
+    let text = std::fs::read_to_string(&path).map_err(|source| LearnerError::Invalid {
+        input: Input::RunDir,
         message: format!("{}: {source}", path.display()),
     })?;
     let mut points = Vec::new();
@@ -89,8 +103,8 @@ pub fn read_run(run_dir: &Path) -> Result<Run, LearnerError> {
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
     {
-        let bad = |what: &str| LearnerError::Option {
-            option: "RUN_DIR",
+        let bad = |what: &str| LearnerError::Invalid {
+            input: Input::RunDir,
             message: format!("{} line {}: {what}", path.display(), i + 1),
         };
         let v: serde_json::Value = serde_json::from_str(line).map_err(|e| bad(&e.to_string()))?;
@@ -142,8 +156,8 @@ pub fn group_curves(runs: &[Run], by: GroupBy) -> Result<Vec<Curve>, LearnerErro
     let mut groups: BTreeMap<String, Vec<&Run>> = BTreeMap::new();
     for r in runs {
         let Some(id) = r.identity else {
-            return Err(LearnerError::Option {
-                option: "--group-by",
+            return Err(LearnerError::Invalid {
+                input: Input::CurveGroups,
                 message: format!("run {} has no config.toml to group it by", r.name),
             });
         };

@@ -15,8 +15,8 @@ use prometheus::{
     Gauge, Histogram, HistogramOpts, IntCounter, IntCounterVec, IntGauge, Opts, Registry,
 };
 
-use crate::engine::EngineObserver;
-use crate::train::UpdateStats;
+use crate::run::engine::EngineObserver;
+use crate::train::update::UpdateStats;
 
 /// Every learner metric.
 #[derive(Debug)]
@@ -151,7 +151,7 @@ impl LearnerMetrics {
         .expect("valid metric");
         r.register(Box::new(limited.clone()))
             .expect("unique metric");
-        for limit in crate::serve::limits::Limit::ALL {
+        for limit in Limit::ALL {
             limited.with_label_values(&[limit.as_str()]);
         }
         LearnerMetrics {
@@ -294,7 +294,7 @@ impl LearnerMetrics {
     }
 
     /// Counts a connection or call a limit refused or ended.
-    pub fn limited(&self, limit: crate::serve::limits::Limit) {
+    pub fn limited(&self, limit: Limit) {
         self.limited.with_label_values(&[limit.as_str()]).inc();
     }
 
@@ -328,6 +328,42 @@ impl LearnerMetrics {
             &self.checkpoint_registered,
             &[&self.last_checkpoint_timestamp],
         );
+    }
+}
+
+/// A limit that refused or ended something, as the label of
+/// `dialnav_learner_limited_total`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Limit {
+    /// A connection past `--max-connections`, closed at once.
+    Connections,
+    /// A connection without a complete first request within
+    /// `--handshake-timeout`, closed.
+    Handshake,
+    /// A push stream without a frame for `--push-idle-timeout`, ended.
+    PushIdle,
+    /// A push that found no queue place within `--push-queue-wait`, refused
+    /// with RESOURCE_EXHAUSTED.
+    QueueFull,
+}
+
+impl Limit {
+    /// Every limit, for registering the label values up front.
+    pub const ALL: [Limit; 4] = [
+        Limit::Connections,
+        Limit::Handshake,
+        Limit::PushIdle,
+        Limit::QueueFull,
+    ];
+
+    /// The label value.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Limit::Connections => "connections",
+            Limit::Handshake => "handshake",
+            Limit::PushIdle => "push_idle",
+            Limit::QueueFull => "queue_full",
+        }
     }
 }
 
@@ -467,7 +503,7 @@ mod tests {
         let m = LearnerMetrics::new();
         m.evaluated(&report());
         m.checkpointed();
-        let readme = include_str!("../../README.md");
+        let readme = include_str!("../../../README.md");
         for family in m.registry.gather() {
             let name = family.name();
             assert!(

@@ -8,11 +8,11 @@ use std::path::Path;
 use dialnav_common::env::stats::EvalReport;
 use serde::Serialize;
 
-use crate::LearnerError;
-use crate::checkpoint::Best;
-use crate::config::RunConfig;
-use crate::tensorboard::EventWriter;
-use crate::train::UpdateStats;
+use crate::run::error::{LearnerError, write_err};
+use crate::run::checkpoint::Best;
+use crate::train::config::RunConfig;
+use crate::run::tensorboard::EventWriter;
+use crate::train::update::UpdateStats;
 
 /// `RUN_DIR/summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -46,7 +46,7 @@ pub struct Provenance {
     pub dialnav_version: String,
     /// The git commit the binary was built from (`learner --version`).
     pub revision: String,
-    /// The CPU this session ran on ([`crate::device::this_cpu`]): its speed,
+    /// The CPU this session ran on ([`crate::train::device::this_cpu`]): its speed,
     /// and bf16's, depend on it.
     pub cpu: String,
 }
@@ -57,7 +57,7 @@ impl Provenance {
         Provenance {
             dialnav_version: dialnav_proto::build_info::VERSION.to_owned(),
             revision: dialnav_proto::build_info::REVISION.to_owned(),
-            cpu: crate::device::this_cpu(),
+            cpu: crate::train::device::this_cpu(),
         }
     }
 }
@@ -92,12 +92,6 @@ pub struct UpdateRow<'a> {
     /// What the update measured.
     #[serde(flatten)]
     pub stats: &'a UpdateStats,
-}
-
-/// A `LearnerError::Write` for `path`.
-pub fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError + use<> {
-    let path = path.to_path_buf();
-    move |source| LearnerError::Write { path, source }
 }
 
 /// Creates the run directory and writes the resolved `config.toml`.

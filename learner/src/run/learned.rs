@@ -15,9 +15,10 @@ use dialnav_common::env::sim::{EpisodeStats, Sim};
 use dialnav_common::env::stats::EvalReport;
 use tch::Device;
 
-use crate::LearnerError;
-use crate::checkpoint::Checkpoint;
-use crate::config::{Method, RunConfig};
+use crate::run::error::LearnerError;
+use crate::run::checkpoint::Checkpoint;
+use crate::policies::Method;
+use crate::train::config::RunConfig;
 
 /// The evaluation set learned policies are evaluated on during training.
 pub const TRAINING_EVAL_SET: u64 = 0;

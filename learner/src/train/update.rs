@@ -25,8 +25,8 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
-use crate::optim::Adam;
-use crate::ppo::{
+use crate::train::optim::Adam;
+use crate::train::ppo::{
     AdvantageEstimator, PpoConfig, PpoRatio, clip_fraction_and_kl, clipped_surrogate_loss,
     compute_gae, compute_vtrace, entropy, exceeds_target_kl, explained_variance,
     normalize_advantages, proximal_advantages, value_loss,
@@ -180,7 +180,7 @@ impl Learner {
     /// moments are created. `ppo.bf16 = "auto"` is resolved here, against
     /// `device` and this machine's CPU flags ([`Bf16::resolve_with`]).
     ///
-    /// [`Bf16::resolve_with`]: crate::ppo::Bf16::resolve_with
+    /// [`Bf16::resolve_with`]: crate::train::ppo::Bf16::resolve_with
     pub fn new(
         policy: &PolicyConfig,
         ppo: &PpoConfig,
@@ -195,7 +195,7 @@ impl Learner {
         }
         model.set_bf16(
             ppo.bf16
-                .resolve_with(device, crate::device::this_cpu_has_bf16),
+                .resolve_with(device, crate::train::device::this_cpu_has_bf16),
         );
         let params = model.var_store().variables().into_iter().collect();
         Learner {
@@ -772,7 +772,7 @@ mod tests {
             n_epochs: 2,
             // The same precision on every device (`auto` is bf16 on a CPU
             // with bf16 instructions only).
-            bf16: crate::ppo::Bf16::Off,
+            bf16: crate::train::ppo::Bf16::Off,
             ..PpoConfig::default()
         };
         let (mut learner, chunk) = learner_and_chunk_with(ppo, device, 3);
@@ -796,7 +796,7 @@ mod tests {
             n_steps: 32,
             minibatch_size: 64,
             n_epochs: 4,
-            bf16: crate::ppo::Bf16::Off,
+            bf16: crate::train::ppo::Bf16::Off,
             ..PpoConfig::default()
         }
     }

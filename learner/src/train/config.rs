@@ -7,38 +7,10 @@ use std::path::Path;
 use dialnav_common::agent::policy::PolicyConfig;
 use dialnav_common::env::config::{ConfigError, EnvConfig};
 use dialnav_common::env::domain::Domain;
-use dialnav_common::env::input::InputKind;
 use serde::{Deserialize, Serialize};
 
-use crate::ppo::PpoConfig;
-
-/// Which learned method.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum Method {
-    /// The Joint Policy: all A actions on the joint input.
-    Joint,
-    /// DP+P: E + 1 dialog actions on the DP+P input, the planner navigating.
-    DpP,
-}
-
-impl Method {
-    /// The command-line name.
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Joint => "joint",
-            Method::DpP => "dp-p",
-        }
-    }
-
-    /// The policy input the method reads.
-    pub fn input_kind(self) -> InputKind {
-        match self {
-            Method::Joint => InputKind::Joint,
-            Method::DpP => InputKind::DpP,
-        }
-    }
-}
+use crate::policies::Method;
+use crate::train::ppo::PpoConfig;
 
 /// The `[train]` section: the run's length, seed and evaluation schedule.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,7 +47,7 @@ impl Default for TrainConfig {
 }
 
 /// A named starting point for a run config.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Preset {
     /// The paper's hyperparameters (section VI-B), constant learning rate.
     Paper,
@@ -98,6 +70,11 @@ pub enum Preset {
 impl Preset {
     /// Every preset, in the order `--preset` lists them.
     pub const ALL: [Preset; 4] = [Preset::Paper, Preset::Annealed, Preset::Tuned, Preset::Fast];
+
+    /// The preset of a command-line name.
+    pub fn from_name(name: &str) -> Option<Preset> {
+        Preset::ALL.into_iter().find(|p| p.name() == name)
+    }
 
     /// The command-line name.
     pub fn name(self) -> &'static str {
@@ -139,7 +116,7 @@ impl Preset {
     pub fn config(self) -> RunConfig {
         let mut c = RunConfig::default();
         if matches!(self, Preset::Annealed | Preset::Tuned) {
-            c.ppo.lr_schedule = crate::ppo::Schedule::Linear;
+            c.ppo.lr_schedule = crate::train::ppo::Schedule::Linear;
         }
         if matches!(self, Preset::Tuned | Preset::Fast) {
             c.ppo.gamma = 0.999;
@@ -149,7 +126,7 @@ impl Preset {
             c.ppo.minibatch_size = 1024;
             c.ppo.target_kl = Some(0.02);
             c.ppo.ent_coef = 0.01;
-            c.ppo.ent_schedule = crate::ppo::Schedule::Linear;
+            c.ppo.ent_schedule = crate::train::ppo::Schedule::Linear;
             c.ppo.gae_lambda = 0.9;
             c.train.total_steps = 1_000_000;
         }
@@ -183,11 +160,33 @@ impl RunConfig {
     }
 
     /// Parses and validates run config TOML; `file` names it in errors.
+    /// A top-level `preset = "NAME"` makes that preset the base: the file's
+    /// other keys replace the preset's, key by key, and what it leaves out
+    /// keeps the preset's value (without it, the paper's).
     pub fn from_toml_str(text: &str, file: &str) -> Result<RunConfig, ConfigError> {
-        let config: RunConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let parse = |message: String| ConfigError::Parse {
             file: file.to_owned(),
-            message: e.to_string(),
-        })?;
+            message,
+        };
+        let mut table: toml::Table = toml::from_str(text).map_err(|e| parse(e.to_string()))?;
+        let config: RunConfig = match table.remove("preset") {
+            // Parsed from the text itself, so errors keep their lines.
+            None => toml::from_str(text).map_err(|e| parse(e.to_string()))?,
+            Some(name) => {
+                let preset = name.as_str().and_then(Preset::from_name).ok_or_else(|| {
+                    let names: Vec<&str> = Preset::ALL.iter().map(|p| p.name()).collect();
+                    ConfigError::Invalid {
+                        file: file.to_owned(),
+                        field: "preset".into(),
+                        message: format!("{name}: must be one of {}", names.join(", ")),
+                    }
+                })?;
+                let mut merged =
+                    toml::Table::try_from(preset.config()).expect("run configs serialize");
+                overlay(&mut merged, table);
+                RunConfig::deserialize(merged).map_err(|e| parse(e.to_string()))?
+            }
+        };
         config.validate(file)?;
         Ok(config)
     }
@@ -302,9 +301,48 @@ impl RunConfig {
     }
 }
 
+/// `top`'s keys over `base`'s: tables merge key by key, any other value
+/// replaces the base's.
+fn overlay(base: &mut toml::Table, top: toml::Table) {
+    for (key, value) in top {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(below)), toml::Value::Table(above)) => overlay(below, above),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_config_file_may_start_from_a_preset() {
+        let c = RunConfig::from_toml_str(
+            "preset = \"tuned\"\n[train]\neval_interval = 50000\n[ppo]\nn_epochs = 4\n",
+            "t",
+        )
+        .unwrap();
+        let mut want = Preset::Tuned.config();
+        want.train.eval_interval = 50_000;
+        want.ppo.n_epochs = 4;
+        assert_eq!(c, want);
+        assert_eq!(Preset::of(&RunConfig::from_toml_str("preset = \"fast\"", "t").unwrap()), Some(Preset::Fast));
+        // The fully resolved config, without the key, reads back the same.
+        assert_eq!(RunConfig::from_toml_str(&c.to_toml(), "t").unwrap(), c);
+        assert!(!c.to_toml().contains("preset"));
+        for (text, says) in [
+            ("preset = \"fastest\"", "field `preset`: \"fastest\": must be one of paper, annealed, tuned, fast"),
+            ("preset = 3", "field `preset`"),
+            ("preset = \"tuned\"\n[ppo]\nno_such_key = 1", "no_such_key"),
+            ("preset = \"tuned\"\n[ppo]\nn_epochs = 0", "ppo.n_epochs"),
+        ] {
+            let e = RunConfig::from_toml_str(text, "t").unwrap_err().to_string();
+            assert!(e.contains(says), "{text}: {e}");
+        }
+    }
 
     /// Two of the paper's ten houses held out: training plays the other
     /// eight, evaluations the two; a house not in the domain, one listed
@@ -347,10 +385,10 @@ mod tests {
             c.train.total_steps = 1_000_000;
             c.train.method = Method::DpP;
             c.ppo.torch_threads = 1;
-            c.ppo.resolve_for(crate::ppo::Chunks::Lagging);
+            c.ppo.resolve_for(crate::train::ppo::Chunks::Lagging);
             assert_eq!(Preset::of(&c), Some(preset), "{preset:?}");
             // Either precision: a run of an older build says `bf16 = false`.
-            for bf16 in [crate::ppo::Bf16::Off, crate::ppo::Bf16::On] {
+            for bf16 in [crate::train::ppo::Bf16::Off, crate::train::ppo::Bf16::On] {
                 let mut other = c.clone();
                 other.ppo.bf16 = bf16;
                 assert_eq!(Preset::of(&other), Some(preset), "{preset:?} {bf16:?}");
@@ -362,7 +400,7 @@ mod tests {
 
     #[test]
     fn presets_change_only_what_they_name() {
-        use crate::ppo::Schedule;
+        use crate::train::ppo::Schedule;
         let paper = Preset::Paper.config();
         assert_eq!(paper, RunConfig::default());
         let annealed = Preset::Annealed.config();

@@ -6,7 +6,7 @@
 
 use dialnav_common::agent::policy::PolicyConfig;
 
-use crate::ppo::{AdvantageEstimator, PpoConfig, PpoRatio};
+use crate::train::ppo::{AdvantageEstimator, PpoConfig, PpoRatio};
 
 /// Floating-point operations of one network's forward matrix products for
 /// one row (one environment step): `2·m·k` per `[m, k]` weight, the LSTM's

@@ -12,8 +12,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use dialnav_common::agent::policy::{ActorCritic, FlatWeights};
-use dialnav_common::agent::rollout::RolloutError;
 use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk, WorkerSnapshot};
 use dialnav_common::env::domain::Domain;
 use dialnav_common::env::input::RunShape;
@@ -22,50 +20,15 @@ use dialnav_common::env::stats::EvalReport;
 use indicatif::{ProgressBar, ProgressStyle};
 use tch::Device;
 
-use crate::LearnerError;
-use crate::checkpoint::{self, Best, Checkpoint, RunState};
-use crate::config::RunConfig;
-use crate::device::device_name;
-use crate::learned::{TRAINING_EVAL_SET, evaluate_model};
-use crate::ppo::{precision_name, scheduled_value};
-use crate::run_dir::{self, EvalRow, Log, Provenance, Summary, UpdateRow};
-use crate::train::{Learner, UpdateStats};
-
-/// Why the transport failed.
-#[derive(Debug, thiserror::Error)]
-pub enum TransportError {
-    /// The rollout worker's thread ended.
-    #[error("rollout transport: the rollout worker stopped")]
-    WorkerStopped,
-    /// The rollout worker refused what it was given.
-    #[error("rollout transport: {0}")]
-    Worker(#[from] RolloutError),
-    /// The worker answered with something else than was asked for.
-    #[error("rollout transport: expected {expected}")]
-    OutOfTurn {
-        /// What was asked for.
-        expected: &'static str,
-    },
-    /// The queue between the service and the engine closed.
-    #[error("rollout transport: the chunk queue closed")]
-    QueueClosed,
-}
-
-/// The engine's narrow interface to its rollout workers.
-pub trait Transport {
-    /// Makes `weights` the policy the workers act with from their next chunk.
-    fn publish(
-        &mut self,
-        version: PolicyVersion,
-        weights: Arc<FlatWeights>,
-    ) -> Result<(), TransportError>;
-    /// The next rollout batch for an update, or `None` when the run should
-    /// stop now (a shutdown request: the engine checkpoints and returns).
-    fn next_chunk(&mut self) -> Result<Option<TrajectoryChunk>, TransportError>;
-    /// The workers' state, when the transport can give it (local mode), for
-    /// an exact resume.
-    fn snapshot(&mut self) -> Result<Option<WorkerSnapshot>, TransportError>;
-}
+use crate::run::error::LearnerError;
+use crate::run::transport::Transport;
+use crate::run::checkpoint::{self, Best, Checkpoint, RunState};
+use crate::train::config::RunConfig;
+use crate::train::device::device_name;
+use crate::run::learned::{TRAINING_EVAL_SET, evaluate_model};
+use crate::train::ppo::{precision_name, scheduled_value};
+use crate::run::run_dir::{self, EvalRow, Log, Provenance, Summary, UpdateRow};
+use crate::train::update::{Learner, UpdateStats};
 
 /// What the engine reports as it goes (the distributed mode's Prometheus
 /// metrics); every method defaults to doing nothing.
@@ -95,7 +58,8 @@ pub struct RunOptions {
     pub resume: bool,
     /// A fresh run into a non-empty run directory: start over there (the
     /// old checkpoints and `summary.json` are removed, the logs truncated)
-    /// instead of refusing it. Conflicts with `resume`.
+    /// instead of refusing it. Ignored on resume (the command line refuses
+    /// both).
     pub overwrite: bool,
     /// The domain's TOML text (recorded in checkpoints).
     pub domain_toml: String,
@@ -132,9 +96,9 @@ fn init_from(
     config: &RunConfig,
     learner: &mut Learner,
 ) -> Result<run_dir::InitFrom, LearnerError> {
-    let refused = |message: String| LearnerError::Option {
-        option: "--init-from",
-        message: format!("{}: {message}", source.display()),
+    let refused = |message: String| LearnerError::InitFrom {
+        checkpoint: source.to_path_buf(),
+        message,
     };
     let opened = Checkpoint::open(source).map_err(|e| refused(e.to_string()))?;
     let (trained, _) = opened.read_config().map_err(|e| refused(e.to_string()))?;
@@ -258,12 +222,6 @@ impl<'a, T: Transport> Engine<'a, T> {
             best: None,
             bf16: None,
         };
-        if opts.resume && opts.overwrite {
-            return Err(LearnerError::Option {
-                option: "--overwrite",
-                message: "cannot be used with --resume".into(),
-            });
-        }
         // A save the last process did not finish (a crash, a full disk)
         // left its temporary directory: it is never read, so it goes.
         for name in ["last", "best"] {
@@ -289,12 +247,8 @@ impl<'a, T: Transport> Engine<'a, T> {
             learner.restore_counters(PolicyVersion(state.updates), state.learner_rng.clone());
         } else {
             if !opts.overwrite && run_dir::is_non_empty(run_dir)? {
-                return Err(LearnerError::Option {
-                    option: "--run-dir",
-                    message: format!(
-                        "{} is not empty; pass --resume to continue it, --overwrite to start over, or choose another directory",
-                        run_dir.display()
-                    ),
+                return Err(LearnerError::RunDirNotEmpty {
+                    dir: run_dir.clone(),
                 });
             }
             // Read before --overwrite clears anything: a refused checkpoint
@@ -437,7 +391,7 @@ impl<'a, T: Transport> Engine<'a, T> {
         let report = evaluate_model(
             &self.eval_sim,
             method,
-            copy_model(self.learner.model()),
+            self.learner.model().cpu_copy(),
             train.eval_episodes,
             TRAINING_EVAL_SET,
             method.name(),
@@ -571,19 +525,4 @@ pub fn run_engine<T: Transport>(
         }
     }
     engine.finish(out)
-}
-
-/// A CPU copy of `model` for evaluation, whatever device `model` lives on:
-/// evaluation stays on the CPU (`ModelAgent` steps one environment at a
-/// time, where a GPU's launch latency would dominate), built from the
-/// model's CPU `FlatWeights`.
-pub(crate) fn copy_model(model: &ActorCritic) -> ActorCritic {
-    let mut copy = ActorCritic::new(
-        model.config(),
-        model.input_dim(),
-        model.num_actions(),
-        Device::Cpu,
-    );
-    copy.load_flat(&model.to_flat()).expect("same architecture");
-    copy
 }

@@ -181,7 +181,7 @@ impl From<bool> for Bf16 {
 impl Bf16 {
     /// Whether an update on `device` computes in bf16, `cpu_has_bf16`
     /// saying whether this CPU has bf16 instructions
-    /// ([`crate::device::this_cpu_has_bf16`]) — asked only for `auto` on
+    /// ([`crate::train::device::this_cpu_has_bf16`]) — asked only for `auto` on
     /// the CPU.
     pub fn resolve_with(self, device: tch::Device, cpu_has_bf16: impl FnOnce() -> bool) -> bool {
         match self {

@@ -18,8 +18,8 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use crate::LearnerError;
-use crate::run_dir::write_err;
+use crate::run::error::LearnerError;
+use crate::run::error::write_err;
 
 /// `tensorflow.Event`: the fields written.
 #[derive(Clone, PartialEq, prost::Message)]

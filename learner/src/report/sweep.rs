@@ -8,47 +8,51 @@ use std::path::Path;
 use std::sync::Arc;
 
 use dialnav_common::env::config::EnvConfig;
-use dialnav_common::env::eval::evaluate_rule;
+use dialnav_common::env::eval::{RulePolicy, evaluate_rule};
 use dialnav_common::env::sim::Sim;
 use dialnav_common::env::stats::EvalReport;
 use serde::Serialize;
 
-use crate::LearnerError;
-use crate::cli::PolicyKind;
-use crate::learned::{evaluate_model, load_policy};
-use crate::plot::{Curve, XAxis, write_svg};
+use crate::run::error::{Input, LearnerError};
+use crate::policies::PolicyKind;
+use crate::run::learned::{evaluate_model, load_policy};
+use crate::report::plot::{Curve, XAxis, write_svg};
 
 /// A probability of `[env]` that a sweep can vary (ENV_SPEC §4's names).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SweepParam {
     /// The user hears the robot in the same room.
-    #[value(name = "p_hear_same_room")]
     PHearSameRoom,
     /// The user hears the robot from another room.
-    #[value(name = "p_hear_other_room")]
     PHearOtherRoom,
     /// The user's feedback is flipped.
-    #[value(name = "p_feedback_flip")]
     PFeedbackFlip,
     /// A goto reaches the next room.
-    #[value(name = "p_nav_success")]
     PNavSuccess,
     /// A following user goes elsewhere.
-    #[value(name = "p_user_follow_noise")]
     PUserFollowNoise,
     /// The user follows without guidance.
-    #[value(name = "p_user_follow_unguided")]
     PUserFollowUnguided,
     /// The user wanders off.
-    #[value(name = "p_user_wander")]
     PUserWander,
     /// The user starts with the robot.
-    #[value(name = "p_user_start_with_robot")]
     PUserStartWithRobot,
 }
 
 impl SweepParam {
+    /// Every probability a sweep can vary.
+    pub const ALL: [SweepParam; 8] = [
+        SweepParam::PHearSameRoom,
+        SweepParam::PHearOtherRoom,
+        SweepParam::PFeedbackFlip,
+        SweepParam::PNavSuccess,
+        SweepParam::PUserFollowNoise,
+        SweepParam::PUserFollowUnguided,
+        SweepParam::PUserWander,
+        SweepParam::PUserStartWithRobot,
+    ];
+
     /// The `[env]` field's name.
     pub fn name(self) -> &'static str {
         match self {
@@ -123,8 +127,8 @@ pub fn sweep(
         .iter()
         .map(|&v| {
             let env = param.set(sim.config(), v);
-            Sim::new(sim.domain_arc(), env, "--values").map_err(|e| LearnerError::Option {
-                option: "--values",
+            Sim::new(sim.domain_arc(), env, "sweep").map_err(|e| LearnerError::Invalid {
+                input: Input::SweepValue,
                 message: format!("{} = {v}: {e}", param.name()),
             })
         })
@@ -136,12 +140,12 @@ pub fn sweep(
         let mut reports = vec![evaluate_model(
             &sim,
             method,
-            crate::engine::copy_model(&model),
+            model.cpu_copy(),
             episodes,
             eval_set,
             method.name(),
         )];
-        for p in crate::commands::RULE_POLICIES {
+        for p in RulePolicy::ALL {
             reports.push(evaluate_rule(&sim, p, episodes, eval_set));
         }
         points.push(SweepPoint { value, reports });
@@ -157,12 +161,12 @@ pub fn sweep(
 
 impl Sweep {
     /// One CSV row per value and method: the value, then a report's
-    /// columns ([`crate::report::CSV_HEADER`]).
+    /// columns ([`crate::report::tables::CSV_HEADER`]).
     pub fn csv(&self) -> String {
-        let mut out = format!("{},{}\n", self.param.name(), crate::report::CSV_HEADER);
+        let mut out = format!("{},{}\n", self.param.name(), crate::report::tables::CSV_HEADER);
         for p in &self.points {
             for r in &p.reports {
-                let _ = writeln!(out, "{},{}", p.value, crate::report::csv_cells(r));
+                let _ = writeln!(out, "{},{}", p.value, crate::report::tables::csv_cells(r));
             }
         }
         out
@@ -191,11 +195,11 @@ impl Sweep {
 
     /// Writes `sweep.json`, `sweep.csv` and `sweep.svg` into `out`.
     pub fn write(&self, out: &Path) -> Result<(), LearnerError> {
-        std::fs::create_dir_all(out).map_err(crate::run_dir::write_err(out))?;
+        std::fs::create_dir_all(out).map_err(crate::run::error::write_err(out))?;
         let json = serde_json::to_string_pretty(self).expect("sweeps serialize");
         for (name, text) in [("sweep.json", json + "\n"), ("sweep.csv", self.csv())] {
             let path = out.join(name);
-            std::fs::write(&path, text).map_err(crate::run_dir::write_err(&path))?;
+            std::fs::write(&path, text).map_err(crate::run::error::write_err(&path))?;
         }
         write_svg(
             &self.curves(),
@@ -212,10 +216,7 @@ impl Sweep {
 
 /// A report's policy as the paper names it.
 fn policy_label(policy: &str) -> String {
-    use clap::ValueEnum;
-    crate::cli::PolicyName::from_str(policy, false)
-        .map(|p| PolicyKind::paper_name(p.kind()).to_owned())
-        .unwrap_or_else(|_| policy.to_owned())
+    PolicyKind::from_name(policy).map_or_else(|| policy.to_owned(), |p| p.paper_name().to_owned())
 }
 
 #[cfg(test)]
@@ -224,8 +225,7 @@ mod tests {
 
     #[test]
     fn every_param_sets_its_own_field() {
-        use clap::ValueEnum;
-        for &p in SweepParam::value_variants() {
+        for p in SweepParam::ALL {
             let env = p.set(&EnvConfig::default(), 0.123);
             let text = toml::to_string(&env).unwrap();
             let line = format!("{} = 0.123", p.name());
@@ -235,7 +235,7 @@ mod tests {
                 1,
                 "{p:?} set another field too"
             );
-            assert_eq!(SweepParam::from_str(p.name(), false), Ok(p));
+            assert_eq!(SweepParam::ALL.iter().filter(|q| q.name() == p.name()).count(), 1);
         }
     }
 }

@@ -1,0 +1,36 @@
+//! `learner local`: trains in one process until the total steps or SIGTERM
+//! / Ctrl-C (then a final checkpoint).
+
+use std::io::Write;
+
+use crate::cli::args::RunArgs;
+use crate::cli::validate;
+use crate::net;
+use crate::run::error::LearnerError;
+use crate::run::local::{StopRequest, run_local_until};
+use crate::run::run_dir::Summary;
+use crate::train::ppo::Chunks;
+
+/// Trains; prints progress and the summary.
+pub fn run(args: &RunArgs, out: &mut impl Write) -> Result<Summary, LearnerError> {
+    let (config, opts) = validate::run(args, "local", Chunks::OnPolicy)?;
+    // The signal is watched on a runtime thread of its own; training stays
+    // on this one.
+    let runtime = net::runtime(1)?;
+    let stop = StopRequest::new();
+    let watcher = runtime.spawn({
+        let stop = stop.clone();
+        async move {
+            net::stop_signal().await;
+            tracing::warn!(
+                "stop requested: the run ends after the update in progress, with a final checkpoint"
+            );
+            stop.request();
+        }
+    });
+    let result = run_local_until(&config, &opts, &stop, out);
+    watcher.abort();
+    // Aborted, or done after setting the flag: either way it has ended.
+    let _ = runtime.block_on(watcher);
+    result
+}
