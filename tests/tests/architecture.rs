@@ -181,9 +181,13 @@ fn no_function_returns_a_string_as_its_error() {
 
 #[test]
 fn only_a_main_chooses_an_exit_code() {
-    for needle in ["ExitCode", "process::exit"] {
-        only_in(needle, &["learner/src/main.rs", "actor/src/main.rs"]);
-    }
+    only_in("ExitCode", &["learner/src/main.rs", "actor/src/main.rs"]);
+    // And `learner local`'s second stop signal, which cannot wait for the
+    // update in progress to return.
+    only_in(
+        "process::exit",
+        &["learner/src/main.rs", "actor/src/main.rs", "learner/src/cli/local.rs"],
+    );
 }
 
 #[test]

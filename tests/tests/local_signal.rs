@@ -1,6 +1,7 @@
 //! `learner local` as a process: SIGTERM ends the run after the update in
 //! progress with a final checkpoint and exit 0, and `--resume` from that
-//! checkpoint ends with the same weights as a run never stopped.
+//! checkpoint ends with the same weights as a run never stopped; a second
+//! signal ends it at once (exit 130).
 
 use std::time::Duration;
 
@@ -96,6 +97,56 @@ fn sigterm_ends_a_local_run_with_a_final_checkpoint_that_resumes_exactly() {
         "a run stopped by SIGTERM and resumed differs from one never stopped"
     );
     for dir in [stopped, straight, log] {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}
+
+#[test]
+fn a_second_ctrl_c_ends_a_local_run_at_once() {
+    let _one = serialized();
+    let (run_dir, log) = (temp_dir("local-twice"), temp_dir("local-twice-log"));
+    std::fs::create_dir_all(&log).unwrap();
+    // Updates of 65,536 env steps on the paper's domain: the one in progress
+    // at the first signal takes many seconds, far longer than the second
+    // signal takes to follow the first's log line.
+    let config = log.join("long-updates.toml");
+    std::fs::write(
+        &config,
+        "[ppo]\nnum_envs = 128\nn_steps = 512\n[train]\ntotal_steps = 1000000\n",
+    )
+    .unwrap();
+    let args: Vec<String> = [
+        "local",
+        "--config",
+        config.to_str().unwrap(),
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+    ]
+    .iter()
+    .map(|s| (*s).to_owned())
+    .collect();
+    let stderr = log.join("stderr.log");
+    let mut run = Proc::spawn(&bin("learner"), &args, &stderr);
+    run.line("training", Duration::from_secs(60));
+    run.signal("INT");
+    wait_for(Duration::from_secs(60), "the first signal's log line", || {
+        std::fs::read_to_string(&stderr)
+            .ok()
+            .filter(|t| t.contains("stop requested"))
+    });
+    run.signal("INT");
+    let status = run.wait(Duration::from_secs(60)).expect("the run ended");
+    assert_eq!(
+        status.code(),
+        Some(130),
+        "{status:?}: {}",
+        std::fs::read_to_string(&stderr).unwrap_or_default()
+    );
+    assert!(
+        checkpoint_steps(&run_dir).is_none(),
+        "the second signal came before the first update ended"
+    );
+    for dir in [run_dir, log] {
         let _ = std::fs::remove_dir_all(dir);
     }
 }

@@ -1,5 +1,5 @@
 //! `learner local`: trains in one process until the total steps or SIGTERM
-//! / Ctrl-C (then a final checkpoint).
+//! / Ctrl-C (then a final checkpoint); a second signal ends it at once.
 
 use std::io::Write;
 
@@ -23,9 +23,16 @@ pub fn run(args: &RunArgs, out: &mut impl Write) -> Result<Summary, LearnerError
         async move {
             net::stop_signal().await;
             tracing::warn!(
-                "stop requested: the run ends after the update in progress, with a final checkpoint"
+                "stop requested: the run ends after the update in progress, with a final checkpoint (a second Ctrl-C ends it at once)"
             );
             stop.request();
+            // The update in progress cannot be interrupted: a person who
+            // does not want to wait for it presses Ctrl-C again, and the
+            // process ends as an unhandled SIGINT would (exit 130). The last
+            // checkpoint written stays whole (saves are atomic).
+            net::stop_signal().await;
+            tracing::error!("second stop signal: exiting without a final checkpoint");
+            std::process::exit(130);
         }
     });
     let result = run_local_until(&config, &opts, &stop, out);
