@@ -1,6 +1,7 @@
-//! The actor's Prometheus metrics: one field per metric (the README's table
-//! documents each), in their own registry; and the rollout watchdog that
-//! the same endpoint's `/healthz` answers by.
+//! The actor's Prometheus metrics: one field per metric (the README lists
+//! them, docs/distributed.md's table documents each), in their own
+//! registry; and the rollout watchdog that the same endpoint's `/healthz`
+//! answers by.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -9,7 +10,8 @@ use dialnav_proto::metrics_http::Watchdog;
 use prometheus::{Histogram, HistogramOpts, IntCounter, IntGauge, Registry};
 
 /// How long one rollout may run before `/healthz` calls the actor stalled
-/// (`--stall-timeout`; a chunk of the paper's size takes about 0.25 s).
+/// (`--stall-timeout`; far longer than the fraction of a second a chunk of
+/// the paper's size takes).
 pub const DEFAULT_STALL_TIMEOUT: Duration = Duration::from_secs(300);
 
 /// Every actor metric.

@@ -4,8 +4,11 @@
 //! policy (short episodes: the hardest case for segment-based methods),
 //! each update on a rollout it has not seen (collected untimed), as in
 //! training: the bucket shapes change from update to update.
-//! Torch runs on one thread, as `learner local` does by default
-//! (`DIALNAV_BENCH_THREADS=2` for two).
+//! The layout is `PpoConfig`'s default, as in `learner local`: the actor's
+//! passes on the bench's thread and the critic's at the same time on their
+//! own, one torch thread each (`ppo.torch_threads = 2`, split between the
+//! networks). `DIALNAV_BENCH_THREADS=N` gives the bench's thread, so the
+//! actor's passes, N torch threads (1 when unset); the critic's keeps one.
 //!
 //! `cargo bench -p dialnav-learner --bench update`
 

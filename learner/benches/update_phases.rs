@@ -1,40 +1,30 @@
-//! Where one RecurrentPPO update's time goes, and how close it comes to the
-//! machine's compute bound: for f32 and bf16, on 2 torch threads, on 1, and
-//! with the actor's and the critic's passes at once on two threads of one
-//! (`ppo.parallel_networks`), the mean seconds per update of each phase
-//! (`UpdatePhases`: preparation, each network's forward and backward, the
-//! optimizer step), the update's matrix-product FLOPs (`flops::update_flops`)
-//! per second, and that rate against the bound of the same precision on the
-//! same cores — the best 2048³ matrix product measured here between every
-//! round of updates (on two cores the faster of one product on two threads
-//! and two at once on one thread each, whichever the layout). Variants alternate
-//! update by update (one warm-up each), each update on a rollout it has not
-//! seen, collected untimed. The paper's hyperparameters (10 epochs over a
-//! 32 × 128 rollout, minibatch 4096). Run it on an idle machine. Last, what
-//! the rollouts asked of the LSTM under each padding segment method: fused
-//! calls, padding, steps one after the other; and the ceiling that the
-//! fused LSTM kernel itself sets — the same calls (the shapes the bench's
-//! rollouts gave), forward and backward on random inputs with nothing
-//! around them, alone on one thread and two at once on one thread each,
-//! their rate on the valid row-steps against the same bound; and the rate
-//! of the one product each LSTM step must run after the previous one (the
-//! state by the recurrent weights) at the calls' row counts.
+//! Where one RecurrentPPO update's time goes, and its share of the compute
+//! bound, at the paper's hyperparameters (10 epochs over a 32 × 128 rollout,
+//! minibatch 4096). Variants: f32 and bf16, each on 2 torch threads, on 1,
+//! and with the two networks' passes at once on one thread each
+//! (`ppo.parallel_networks`), alternated update by update after a warm-up,
+//! each update on a rollout it has not seen. For each: the mean seconds of
+//! every phase (`UpdatePhases`) and the matrix-product rate
+//! (`flops::update_flops`) against the bound, the best 2048³ product of the
+//! same precision on the same cores, measured between rounds. Then what the
+//! rollouts ask of the LSTM under each padding method, those fused calls
+//! alone against the same bound, and the recurrent product alone. Run it on
+//! an idle machine; the figures: docs/RESULTS.md, "Where an update's time
+//! goes, and its share of the compute bound".
 //!
-//! `cargo bench -p dialnav-learner --bench update_phases`
-//! (`DIALNAV_BENCH_UPDATES=N` timed updates per variant, 4 when unset;
-//! `DIALNAV_BENCH_FILTER=TEXT` only the variants whose name holds TEXT;
-//! `DIALNAV_BENCH_SEQUENCES=bucketed,chunked` each variant with each of
-//! these `ppo.sequence` methods, alternated too — the default's alone when
-//! unset;
-//! `DIALNAV_BENCH_CALL_COSTS=50,100,…` the LSTM calls alone also as the
-//! planners make them with each of these call costs, in row-steps, instead
-//! of their own `BUCKET_CALL_COST` / `CHUNK_CALL_COST`;
-//! `DIALNAV_BENCH_JSON=FILE` also writes the table as JSON, for
-//! `scripts/bench-contention`, `DIALNAV_BENCH_CEILING_JSON=FILE` the
-//! LSTM calls' table, and `DIALNAV_BENCH_SEGMENTS_JSON=FILE` each rollout's
-//! segment lengths, longest first (for replicas of the calls outside the
-//! bench, as `docs/results/update/lstm_alternatives.py`); a relative FILE
-//! is taken from `learner/`, where cargo runs benches).
+//! `cargo bench -p dialnav-learner --bench update_phases`, reading:
+//! - `DIALNAV_BENCH_UPDATES=N`: timed updates per variant (4 when unset);
+//! - `DIALNAV_BENCH_FILTER=TEXT`: only the variants whose name holds TEXT;
+//! - `DIALNAV_BENCH_SEQUENCES=bucketed,chunked`: each variant with each of
+//!   these `ppo.sequence` methods (the default's alone when unset);
+//! - `DIALNAV_BENCH_CALL_COSTS=50,100,…`: the LSTM calls alone also as the
+//!   planners make them with each of these call costs, in row-steps;
+//! - `DIALNAV_BENCH_JSON=FILE`, `DIALNAV_BENCH_CEILING_JSON=FILE`,
+//!   `DIALNAV_BENCH_SEGMENTS_JSON=FILE`: the update table (for
+//!   `scripts/bench-contention`), the LSTM calls' table and each rollout's
+//!   segment lengths (for `docs/results/update/lstm_alternatives.py`), as
+//!   JSON; a relative FILE is taken from `learner/`, where cargo runs
+//!   benches.
 
 mod support;
 

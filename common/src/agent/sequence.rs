@@ -14,8 +14,8 @@
 //!   a shape from a small set and run in one fused call: the grouping that
 //!   costs least, a call weighed against its padding ([`plan_buckets`]).
 //!   Since the shapes recur from update to update, a long run asks oneDNN
-//!   for the same few kernels and workspace sizes instead of new ones at
-//!   every update (which grew the heap without bound).
+//!   for the same few kernels and workspace sizes at every update, not new
+//!   ones each time (which would grow the heap without bound).
 //! - `Chunked`: the sorted segments run side by side, cut in time into
 //!   chunks ([`plan_chunks`]): a chunk is one fused call over the segments
 //!   still running at its first step, from the states the previous chunk
@@ -24,8 +24,8 @@
 //!   the calls run as many steps one after the other as the longest segment
 //!   has (the buckets run their lengths' sum), each step on more rows.
 //!   Shapes from the same small set as the buckets'. Not the default: the
-//!   fast preset learned worse with it on three seeds (docs/RESULTS.md,
-//!   "The update on 2026-12-20"), for a reason not found yet — its bf16
+//!   fast preset learns worse with it (docs/RESULTS.md, "The fast preset:
+//!   0.90 within 1 M env steps"), for a reason not found yet — its bf16
 //!   error is the buckets' (tests/tests/recurrent.rs,
 //!   `chunks_in_bf16_err_no_more_than_buckets`).
 //!
@@ -247,24 +247,17 @@ pub fn bucket_rows(segments: usize) -> usize {
 }
 
 /// What one fused LSTM call (forward and backward) costs beyond its
-/// steps, in row-steps, for [`plan_buckets`]: first about 2 ms against 7–12
-/// µs per row-step at hidden 256 (`cargo bench -p dialnav-learner --bench
-/// lstm_call` on an earlier 2-core CPU). On 2026-12-20 the buckets that 50,
-/// 100, 200 and 400 give ran alike within the machine's noise, in f32 and
-/// bf16, alone and two at once (`DIALNAV_BENCH_CALL_COSTS=50,100,200,400
-/// cargo bench -p dialnav-learner --bench update_phases`; docs/RESULTS.md,
-/// "What a call costs"), so it stays: about 6 calls per network pass, 31 %
-/// padding.
+/// steps, in row-steps, for [`plan_buckets`]: a call's fixed cost, weighed
+/// against its padding (`cargo bench -p dialnav-learner --bench lstm_call`
+/// times a call). The buckets of costs from 50 to 400 run alike, so the
+/// value is not critical (`DIALNAV_BENCH_CALL_COSTS` of the `update_phases`
+/// bench compares them; docs/results/update/NOTES.md, "What a call costs").
 pub const BUCKET_CALL_COST: usize = 200;
 
 /// What one chunk's call costs beyond its row-steps, in row-steps, for
-/// [`plan_chunks`]. 50, 100 and 200 were compared on 2026-12-20 by changing
-/// it and rerunning `DIALNAV_BENCH_FILTER=critic cargo bench -p
-/// dialnav-learner --bench update_phases`, alternated twice: alike within
-/// that day's noise (docs/RESULTS.md, "The update on 2026-12-20"), and 50
-/// to 400 with the calls alone (as for [`BUCKET_CALL_COST`]). 100 is the
-/// middle: on the untrained policy's rollouts about 8 calls per network
-/// pass, 18 % padding.
+/// [`plan_chunks`]. The chunks of costs from 50 to 400 run alike (as for
+/// [`BUCKET_CALL_COST`]); 100 is the middle of that range
+/// (docs/results/update/NOTES.md, "What a call costs").
 pub const CHUNK_CALL_COST: usize = 100;
 
 /// A time chunk of the sorted segments: steps `start..start + len` (padded

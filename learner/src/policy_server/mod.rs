@@ -7,8 +7,10 @@
 //!   many sessions decided in one forward pass (pure apart from the model);
 //! - [`service`]: the tonic handlers;
 //! - [`client`]: the server as an evaluation `Agent` (`eval --policy-server`);
-//! - this module: the options, the metrics, the batching thread that owns
-//!   the table, and [`serve_policy`], which runs and awaits every task.
+//! - `batcher`: the batching thread that owns the model and the table;
+//! - [`metrics`]: the server's Prometheus metrics;
+//! - this module: the options and [`serve_policy`], which runs and awaits
+//!   every task.
 //!
 //! Batching: handlers send their calls to one thread that owns the model
 //! and the sessions; it takes every call waiting (up to `max_batch` turns)

@@ -1,5 +1,5 @@
-//! What people look at: evaluation tables (terminal, JSON, CSV), learning
-//! curves, the paper's Fig. 3 and sweeps of an `[env]` probability.
+//! What people look at: evaluation tables (terminal, CSV), learning curves,
+//! the paper's Fig. 3 and sweeps of an `[env]` probability (JSON, CSV, SVG).
 //!
 //! - [`tables`]: evaluation reports as tables and CSV;
 //! - [`plot`]: learning curves as SVG, per run or grouped;

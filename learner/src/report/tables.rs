@@ -1,4 +1,5 @@
-//! Evaluation reports as people read them: a table, JSON, CSV.
+//! Evaluation reports as people read them: a terminal table and CSV (their
+//! JSON is `EvalReport`'s own serde form).
 
 use std::fmt::Write as _;
 

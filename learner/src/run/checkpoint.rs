@@ -88,9 +88,8 @@ pub struct RunState {
     /// The best evaluation so far.
     pub best: Option<Best>,
     /// Whether the update computed in bf16 when this was written (what
-    /// `ppo.bf16` resolved to on that machine; absent in checkpoints
-    /// written before `bf16 = "auto"`): a resume that resolves otherwise is
-    /// warned of.
+    /// `ppo.bf16` resolved to on that machine; absent in checkpoints of
+    /// older builds): a resume that resolves otherwise is warned of.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bf16: Option<bool>,
 }

@@ -195,8 +195,8 @@ pub fn run_local_until(
             move || {
                 // One thread: batched inference over 32 environments gains
                 // nothing from a second, and a second OpenMP team on this thread
-                // contends with the update's (measured: the update took 3.0 s
-                // instead of 1.35 s on 2 cores).
+                // would contend with the update's and slow it down
+                // (docs/results/distributed/NOTES.md).
                 tch::set_num_threads(1);
                 match start.worker {
                     Some(s) => RolloutWorker::restore(start.sim, &policy, s),

@@ -1,9 +1,10 @@
 //! The learner's Prometheus metrics: one struct, one field per metric (the
-//! closed set of names the README's table documents), registered in their
-//! own registry. The engine reports through [`EngineObserver`]; the gRPC
-//! service counts chunks, bytes, actors and rejections. The evaluation
-//! gauges and the checkpoint time are absent until there is a value (an
-//! evaluation, a checkpoint): a 0 would read as a result.
+//! closed set of names the README lists and docs/distributed.md's table
+//! documents), registered in their own registry. The engine reports through
+//! [`EngineObserver`]; the gRPC service counts chunks, bytes, actors and
+//! rejections. The evaluation gauges and the checkpoint time are absent
+//! until there is a value (an evaluation, a checkpoint): a 0 would read as
+//! a result.
 
 use std::sync::Once;
 use std::time::SystemTime;

@@ -52,18 +52,19 @@ pub enum Preset {
     /// The paper's hyperparameters (section VI-B), constant learning rate.
     Paper,
     /// The paper's hyperparameters with the learning rate annealed linearly
-    /// to 0 over `train.total_steps` (docs/RESULTS.md).
+    /// to 0 over `train.total_steps` (docs/RESULTS.md, "The annealed preset").
     Annealed,
     /// `annealed` with the discount γ = 0.999 instead of 0.99: the spec's
     /// reward and the success metric are undiscounted, and γ = 0.99 taxes a
-    /// retry round about as much as its step costs (docs/RESULTS.md).
+    /// retry round about as much as its step costs (docs/RESULTS.md, "The
+    /// tuned preset (γ = 0.999)").
     Tuned,
     /// Ours, not the paper's: for a 1,000,000-step budget (its
     /// `train.total_steps`). `tuned`'s discount with a constant learning
     /// rate, 8 environments and minibatches of 1,024 (four times the
     /// updates per env step), a target KL of 0.02, an entropy bonus of
     /// 0.01 annealed linearly to 0 and GAE's λ = 0.9 instead of 0.95
-    /// (docs/RESULTS.md, "Toward `--preset fast`").
+    /// (docs/RESULTS.md, "The fast preset: 0.90 within 1 M env steps").
     Fast,
 }
 
@@ -90,8 +91,8 @@ impl Preset {
     /// settings it has — everything but the method, the `[train]` length,
     /// seed and evaluation schedule, and what changes speed only (torch
     /// threads, the networks' layout, the sequence method, the update's
-    /// precision: runs written before `bf16 = "auto"` became the default say
-    /// `false`) or follows the mode (the correction async mode resolves).
+    /// precision, which the configs of older builds set to `false`) or
+    /// follows the mode (the correction async mode resolves).
     /// `None`: a config of its own.
     pub fn of(config: &RunConfig) -> Option<Preset> {
         let learning = |c: &RunConfig| {

@@ -155,7 +155,8 @@ pub const BF16_FLAGS: [&str; 2] = ["avx512_bf16", "amx_bf16"];
 /// One line on the CPU from `/proc/cpuinfo`'s text: its model name, family
 /// and model numbers, logical CPUs, and which of [`CPU_FLAGS`] it has —
 /// without bf16 instructions a bf16 update is emulated and much slower than
-/// f32 (docs/RESULTS.md). `None` when the text names no processor.
+/// f32 (docs/RESULTS.md, "Does bf16 learn as well as f32?"). `None` when the
+/// text names no processor.
 pub fn cpu_summary(cpuinfo: &str) -> Option<String> {
     let field = |key: &str| cpu_field(cpuinfo, key);
     let logical = cpuinfo

@@ -50,33 +50,32 @@ pub struct PpoConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target_kl: Option<f64>,
     /// Torch intra-op threads of the update. Local mode alternates rollouts
-    /// and updates, so both cores of a 2-core machine serve the update (2:
-    /// 1.35 s an update against 2.27 s on 1); use 1 where other processes
-    /// keep cores busy. With `parallel_networks` they are split between the
-    /// two networks' threads ([`PpoConfig::threads_per_pass`]).
+    /// and updates, so both cores of a 2-core machine serve the update (2,
+    /// the default); use 1 where other processes keep cores busy. With
+    /// `parallel_networks` they are split between the two networks' threads
+    /// ([`PpoConfig::threads_per_pass`]).
     pub torch_threads: i32,
     /// Run the actor's and the critic's forward and backward passes at the
     /// same time on two threads (separate networks only; with a shared LSTM
     /// the update is one pass; with `torch_threads = 1` one after the
-    /// other), each on half of `torch_threads`; gradient clipping and Adam's step follow, over both. The same
-    /// gradients as one after the other, within float rounding.
-    /// On by default: as fast as both networks on two threads when the
-    /// machine is idle, and 1.4 × slower instead of 3.4 × beside one busy
-    /// process (RESULTS.md, `scripts/bench-contention`), since a one-thread
-    /// pass has no OpenMP team to stall.
+    /// other), each on half of `torch_threads`; gradient clipping and Adam's
+    /// step follow, over both. The same gradients as one after the other,
+    /// within float rounding. On by default: about as fast as both networks
+    /// on two threads when the machine is idle, and slowed far less beside a
+    /// busy process, since a one-thread pass has no OpenMP team to stall
+    /// (docs/RESULTS.md, "The update beside a busy neighbour").
     pub parallel_networks: bool,
     /// How training runs the LSTM over sequences with episode starts (all
-    /// exact; `bucketed` the default: `chunked` is 1.05–1.07 × faster in
-    /// f32 but the fast preset learned worse with it on three seeds,
-    /// RESULTS.md "The update on 2026-12-20").
+    /// exact). `bucketed` is the default: `chunked` is a little faster in
+    /// f32, but the fast preset learns worse with it (docs/RESULTS.md, "The
+    /// fast preset: 0.90 within 1 M env steps").
     pub sequence: SequenceMethod,
     /// Compute the update's forward and backward passes in bfloat16 (the
     /// weights, Adam and the losses stay f32): `true`, `false`, or `"auto"`
     /// ([`Bf16::resolve_with`]), the default: bf16 where the CPU has bf16
-    /// instructions (1.4–1.5 × faster there, and within noise of f32's
-    /// success on three seeds of the tuned preset: docs/RESULTS.md, "Does
-    /// bf16 learn as well?"), f32 elsewhere, where bf16 is emulated and far
-    /// slower.
+    /// instructions (faster there, and it learns as well as f32:
+    /// docs/RESULTS.md, "Does bf16 learn as well as f32?"), f32 elsewhere,
+    /// where bf16 is emulated and far slower.
     pub bf16: Bf16,
     /// The advantages and value targets of an update: `gae` (GAE over the
     /// behaviour critic's values, as sb3) or `vtrace` (IMPALA's V-trace over
@@ -293,8 +292,9 @@ impl PpoConfig {
     /// Sets what the config leaves unset by how the run's chunks come: on
     /// policy, GAE with the behaviour ratio (sb3's PPO, the paper's); lagging,
     /// V-trace with the decoupled ratio — the pair that learned in async mode
-    /// where the others did not (docs/RESULTS.md, "Async mode"). Runs write
-    /// their config resolved, so a resumed run keeps what it started with.
+    /// where the others did not (docs/RESULTS.md, "Async mode: the
+    /// off-policy correction"). Runs write their config resolved, so a
+    /// resumed run keeps what it started with.
     pub fn resolve_for(&mut self, chunks: Chunks) {
         let (advantages, ratio) = match chunks {
             Chunks::OnPolicy => (AdvantageEstimator::Gae, PpoRatio::Behaviour),

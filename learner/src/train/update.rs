@@ -10,7 +10,7 @@
 //!
 //! The model, Adam's moments and every tensor of the update live on the
 //! learner's device (`--device`); a chunk's data moves there once per
-//! update. On the CPU this is what it always was, bit for bit.
+//! update (on the CPU that move copies nothing).
 
 use std::time::Instant;
 
@@ -169,7 +169,8 @@ pub struct Learner {
     /// With `ppo.parallel_networks`, the one long-lived thread the critic's
     /// passes run on, so that its torch thread count and its oneDNN and
     /// allocator caches last from pass to pass (a thread spawned per pass
-    /// started them cold: the critic ran 24–67 % slower than the actor).
+    /// would start them cold, and the critic's passes would run slower than
+    /// the actor's).
     critic_thread: Option<rayon::ThreadPool>,
 }
 
