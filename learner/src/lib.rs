@@ -1,6 +1,6 @@
 //! dialnav-learner: the `learner` command's library, in layers that import
 //! only from the layers below them (ARCHITECTURE.md lists the order;
-//! `tests/tests/architecture.rs` checks it). Lowest first:
+//! `tests/tests/it/architecture.rs` checks it). Lowest first:
 //!
 //! - [`policies`]: the methods and policies by kind, and their display
 //!   names;

@@ -5,8 +5,8 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use dialnav_learner::run::error::LearnerError;
 use dialnav_learner::cli::args::Cli;
+use dialnav_learner::run::error::LearnerError;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();

@@ -9,7 +9,7 @@
 //! field: learner and actor call [`join`] (the handshake), [`weights`] (the
 //! weights stream), [`trajectory`] (chunks and push replies) and
 //! [`convert`] and [`policy`] (the policy server's requests and replies), which validate everything that arrives
-//! (`tests/tests/wire_fields.rs` checks their sources for it).
+//! (`tests/tests/it/wire_fields.rs` checks their sources for it).
 
 pub mod auth;
 pub mod build_info;

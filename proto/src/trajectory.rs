@@ -123,7 +123,7 @@ pub fn collect_seconds(t: &pb::Trajectory) -> Option<f64> {
 ///
 /// The names differ from `PushReply`'s on purpose: outside `proto`, a
 /// wire-only field name read as `.field` is how the source scan in
-/// `tests/tests/wire_fields.rs` finds wire messages read by hand.
+/// `tests/tests/it/wire_fields.rs` finds wire messages read by hand.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PushOutcome {
     /// Chunks of the call the learner accepted.

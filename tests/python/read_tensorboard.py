@@ -1,6 +1,6 @@
 """Reads a run directory's TensorBoard scalars with TensorBoard's own
 reader (EventAccumulator) and prints them as JSON: {tag: [[step, value],
-...]}. Used by learner/tests/tensorboard.rs, in the venv scripts/test-venv
+...]}. Used by learner/tests/it/tensorboard.rs, in the venv scripts/test-venv
 makes.
 
     python read_tensorboard.py RUN_DIR/tb

@@ -26,7 +26,7 @@
 //!   Shapes from the same small set as the buckets'. Not the default: the
 //!   fast preset learns worse with it (docs/RESULTS.md, "The fast preset:
 //!   0.90 within 1 M env steps"), for a reason not found yet — its bf16
-//!   error is the buckets' (tests/tests/recurrent.rs,
+//!   error is the buckets' (tests/tests/it/recurrent.rs,
 //!   `chunks_in_bf16_err_no_more_than_buckets`).
 //!
 //! All five return outputs `[T, B, H]` in the input's order; the step loop

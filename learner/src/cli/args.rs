@@ -207,6 +207,10 @@ pub struct EvalArgs {
     /// Also write every episode's statistics, one JSON object per line.
     #[arg(long, value_name = "FILE")]
     pub episodes_out: Option<PathBuf>,
+    /// Torch threads for a learned policy's forward passes (1 to 256;
+    /// default: torch's own choice, one per core).
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub env: EnvArgs,

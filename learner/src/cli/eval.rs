@@ -18,6 +18,9 @@ use crate::run::learned::model_episodes;
 /// `learner eval`: a table, or one JSON object on the last line.
 pub fn run(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
     validate::episodes(args.episodes)?;
+    if let Some(n) = validate::threads(args.threads)? {
+        tch::set_num_threads(n);
+    }
     let kind = args.policy.kind();
     let (name, episodes) = match kind {
         PolicyKind::Rule(policy) => {
@@ -75,11 +78,7 @@ pub fn run(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
             serde_json::to_string(&r).expect("reports serialize")
         )?;
     } else {
-        writeln!(
-            out,
-            "{}",
-            table(&[(kind.paper_name().to_owned(), r)])
-        )?;
+        writeln!(out, "{}", table(&[(kind.paper_name().to_owned(), r)]))?;
     }
     Ok(())
 }

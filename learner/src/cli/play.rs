@@ -37,6 +37,14 @@ pub fn run(
         }
     };
     let house = validate::house(&sim, args.house.as_deref())?;
-    crate::play::play(&sim, &mut *agent, kind.paper_name(), args.seed, house, input, out)?;
+    crate::play::play(
+        &sim,
+        &mut *agent,
+        kind.paper_name(),
+        args.seed,
+        house,
+        input,
+        out,
+    )?;
     Ok(())
 }

@@ -25,8 +25,6 @@ pub fn run(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerErr
             out,
         )
         .await?;
-        crate::serve::serve(listeners, config, opts, options, net::stop_signal())
-            .await
-            
+        crate::serve::serve(listeners, config, opts, options, net::stop_signal()).await
     })
 }

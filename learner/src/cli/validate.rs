@@ -20,7 +20,9 @@ use dialnav_common::env::sim::Sim;
 use dialnav_proto::auth::BearerToken;
 use tonic::transport::ServerTlsConfig;
 
-use crate::cli::args::{AccessArgs, EnvArgs, ModeName, Resume, RunArgs, ServeArgs, ServePolicyArgs};
+use crate::cli::args::{
+    AccessArgs, EnvArgs, ModeName, Resume, RunArgs, ServeArgs, ServePolicyArgs,
+};
 use crate::net::Listeners;
 use crate::policies::{Method, PolicyKind};
 use crate::policy_server::PolicyServerOptions;
@@ -46,6 +48,15 @@ pub fn episodes(episodes: usize) -> Result<usize, LearnerError> {
         return Err(option("--episodes", "must be at least 1"));
     }
     Ok(episodes)
+}
+
+/// `--threads`: torch threads, 1 to 256.
+pub fn threads(threads: Option<usize>) -> Result<Option<i32>, LearnerError> {
+    match threads {
+        None => Ok(None),
+        Some(n @ 1..=256) => Ok(Some(n as i32)),
+        Some(n) => Err(option("--threads", format!("{n}: must be from 1 to 256"))),
+    }
 }
 
 /// The simulator of `--domain` and `--env-config` (default: the paper's

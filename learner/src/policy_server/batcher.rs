@@ -84,4 +84,3 @@ pub(crate) fn run_table(
         metrics.open_sessions.set(table.len() as i64);
     }
 }
-

@@ -132,8 +132,12 @@ pub async fn serve_policy(
                 net::until_true(stop_rx.clone()),
             ),
     );
-    let metrics_task =
-        net::spawn_metrics(listeners.metrics, metrics.registry.clone(), None, stop_rx.clone());
+    let metrics_task = net::spawn_metrics(
+        listeners.metrics,
+        metrics.registry.clone(),
+        None,
+        stop_rx.clone(),
+    );
     // Expiry: a tick at a tenth of the TTL (at least every 10 s, at most
     // every 10 ms).
     let ticker = {

@@ -11,9 +11,9 @@ use dialnav_proto::policy::{act_from_wire, act_reply, open_session_from_wire, po
 use tokio::sync::{mpsc, oneshot};
 use tonic::{Request, Response, Status};
 
+use crate::policies::Method;
 use crate::policy_server::batcher::Call;
 use crate::policy_server::metrics::PolicyMetrics;
-use crate::policies::Method;
 
 /// The service: a sender to the batching thread and what the replies need.
 #[derive(Debug, Clone)]

@@ -14,8 +14,8 @@ use std::path::{Path, PathBuf};
 use dialnav_common::env::stats::EvalReport;
 use plotters::prelude::*;
 
-use crate::run::error::{Input, LearnerError};
 use crate::policies::PolicyKind;
+use crate::run::error::{Input, LearnerError};
 use dialnav_common::env::stats::across_seeds;
 
 /// One bar of each chart: a method and its three metrics.

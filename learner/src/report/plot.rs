@@ -8,9 +8,9 @@ use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
 
-use crate::run::error::{Input, LearnerError};
-use crate::policies::PolicyKind;
 use crate::policies::Method;
+use crate::policies::PolicyKind;
+use crate::run::error::{Input, LearnerError};
 use crate::train::config::{Preset, RunConfig};
 
 /// One line: `(env steps, success rate, its standard error)` per point (SE

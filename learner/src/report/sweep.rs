@@ -13,10 +13,10 @@ use dialnav_common::env::sim::Sim;
 use dialnav_common::env::stats::EvalReport;
 use serde::Serialize;
 
-use crate::run::error::{Input, LearnerError};
 use crate::policies::PolicyKind;
-use crate::run::learned::{evaluate_model, load_policy};
 use crate::report::plot::{Curve, XAxis, write_svg};
+use crate::run::error::{Input, LearnerError};
+use crate::run::learned::{evaluate_model, load_policy};
 
 /// A probability of `[env]` that a sweep can vary (ENV_SPEC §4's names).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -163,7 +163,11 @@ impl Sweep {
     /// One CSV row per value and method: the value, then a report's
     /// columns ([`crate::report::tables::CSV_HEADER`]).
     pub fn csv(&self) -> String {
-        let mut out = format!("{},{}\n", self.param.name(), crate::report::tables::CSV_HEADER);
+        let mut out = format!(
+            "{},{}\n",
+            self.param.name(),
+            crate::report::tables::CSV_HEADER
+        );
         for p in &self.points {
             for r in &p.reports {
                 let _ = writeln!(out, "{},{}", p.value, crate::report::tables::csv_cells(r));
@@ -235,7 +239,13 @@ mod tests {
                 1,
                 "{p:?} set another field too"
             );
-            assert_eq!(SweepParam::ALL.iter().filter(|q| q.name() == p.name()).count(), 1);
+            assert_eq!(
+                SweepParam::ALL
+                    .iter()
+                    .filter(|q| q.name() == p.name())
+                    .count(),
+                1
+            );
         }
     }
 }

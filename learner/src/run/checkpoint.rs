@@ -786,7 +786,10 @@ mod tests {
             text.contains("last.prev") && text.contains("state.json") && text.contains("SHA-256"),
             "{text}"
         );
-        assert_eq!(crate::run::error::LearnerError::Checkpoint(e).exit_code(), 2);
+        assert_eq!(
+            crate::run::error::LearnerError::Checkpoint(e).exit_code(),
+            2
+        );
         let _ = fs::remove_dir_all(&root);
     }
 

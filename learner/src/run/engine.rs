@@ -20,14 +20,14 @@ use dialnav_common::env::stats::EvalReport;
 use indicatif::{ProgressBar, ProgressStyle};
 use tch::Device;
 
-use crate::run::error::LearnerError;
-use crate::run::transport::Transport;
 use crate::run::checkpoint::{self, Best, Checkpoint, RunState};
+use crate::run::error::LearnerError;
+use crate::run::learned::{TRAINING_EVAL_SET, evaluate_model};
+use crate::run::run_dir::{self, EvalRow, Log, Provenance, Summary, UpdateRow};
+use crate::run::transport::Transport;
 use crate::train::config::RunConfig;
 use crate::train::device::device_name;
-use crate::run::learned::{TRAINING_EVAL_SET, evaluate_model};
 use crate::train::ppo::{precision_name, scheduled_value};
-use crate::run::run_dir::{self, EvalRow, Log, Provenance, Summary, UpdateRow};
 use crate::train::update::{Learner, UpdateStats};
 
 /// What the engine reports as it goes (the distributed mode's Prometheus

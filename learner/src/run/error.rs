@@ -109,11 +109,10 @@ impl LearnerError {
                 crate::run::checkpoint::CheckpointError::Invalid { .. }
                 | crate::run::checkpoint::CheckpointError::Optimizer { .. },
             ) => 2,
-            LearnerError::Checkpoint(crate::run::checkpoint::CheckpointError::Io { source, .. })
-                if source.kind() == std::io::ErrorKind::NotFound =>
-            {
-                2
-            }
+            LearnerError::Checkpoint(crate::run::checkpoint::CheckpointError::Io {
+                source,
+                ..
+            }) if source.kind() == std::io::ErrorKind::NotFound => 2,
             LearnerError::Checkpoint(_)
             | LearnerError::Worker(_)
             | LearnerError::EngineStuck { .. }

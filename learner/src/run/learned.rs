@@ -15,9 +15,9 @@ use dialnav_common::env::sim::{EpisodeStats, Sim};
 use dialnav_common::env::stats::EvalReport;
 use tch::Device;
 
-use crate::run::error::LearnerError;
-use crate::run::checkpoint::Checkpoint;
 use crate::policies::Method;
+use crate::run::checkpoint::Checkpoint;
+use crate::run::error::LearnerError;
 use crate::train::config::RunConfig;
 
 /// The evaluation set learned policies are evaluated on during training.

@@ -16,11 +16,11 @@ use dialnav_common::agent::rollout::{
     PolicyVersion, RolloutError, RolloutWorker, TrajectoryChunk, WorkerSnapshot,
 };
 
-use crate::run::error::LearnerError;
-use crate::train::config::RunConfig;
 use crate::run::engine::{EngineHooks, EngineStart, NoObserver, RunOptions, run_engine};
-use crate::run::transport::{Transport, TransportError};
+use crate::run::error::LearnerError;
 use crate::run::run_dir::Summary;
+use crate::run::transport::{Transport, TransportError};
+use crate::train::config::RunConfig;
 
 enum ToWorker {
     Weights(PolicyVersion, Arc<FlatWeights>),

@@ -8,10 +8,10 @@ use std::path::Path;
 use dialnav_common::env::stats::EvalReport;
 use serde::Serialize;
 
-use crate::run::error::{LearnerError, write_err};
 use crate::run::checkpoint::Best;
-use crate::train::config::RunConfig;
+use crate::run::error::{LearnerError, write_err};
 use crate::run::tensorboard::EventWriter;
+use crate::train::config::RunConfig;
 use crate::train::update::UpdateStats;
 
 /// `RUN_DIR/summary.json`.

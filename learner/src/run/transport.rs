@@ -5,7 +5,9 @@
 use std::sync::Arc;
 
 use dialnav_common::agent::policy::FlatWeights;
-use dialnav_common::agent::rollout::{PolicyVersion, RolloutError, TrajectoryChunk, WorkerSnapshot};
+use dialnav_common::agent::rollout::{
+    PolicyVersion, RolloutError, TrajectoryChunk, WorkerSnapshot,
+};
 
 /// Why the transport failed.
 #[derive(Debug, thiserror::Error)]
@@ -42,4 +44,3 @@ pub trait Transport {
     /// an exact resume.
     fn snapshot(&mut self) -> Result<Option<WorkerSnapshot>, TransportError>;
 }
-

@@ -8,11 +8,11 @@ use std::sync::Arc;
 use dialnav_common::agent::policy::ActorCritic;
 use dialnav_common::agent::rollout::PolicyVersion;
 
-use crate::serve::transport::GrpcTransport;
-use crate::run::error::LearnerError;
 use crate::run::engine::RunOptions;
-use crate::run::transport::Transport;
+use crate::run::error::LearnerError;
 use crate::run::run_dir::{Provenance, Summary};
+use crate::run::transport::Transport;
+use crate::serve::transport::GrpcTransport;
 
 /// Runs the benchmark on the serve's transport; prints and returns the
 /// summary (no run directory is written).

@@ -42,8 +42,8 @@ use std::time::Duration;
 
 use dialnav_common::env::input::RunShape;
 use dialnav_proto::MAX_MESSAGE_BYTES;
-use dialnav_proto::metrics_http::Watchdog;
 use dialnav_proto::auth::require_bearer;
+use dialnav_proto::metrics_http::Watchdog;
 use dialnav_proto::pb::learner_server::LearnerServer;
 use dialnav_proto::weights::run_complete_marker;
 use tokio::sync::watch;

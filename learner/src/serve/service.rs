@@ -23,9 +23,9 @@ use prost::Message;
 use tokio::sync::watch;
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::serve::hub::{Hub, Published, Queued};
 use crate::serve::intake::Decision;
 use crate::serve::metrics::Limit;
-use crate::serve::hub::{Hub, Published, Queued};
 
 /// The gRPC service.
 #[derive(Clone)]

@@ -15,8 +15,8 @@ use dialnav_common::agent::rollout::{PolicyVersion, TrajectoryChunk, WorkerSnaps
 use dialnav_proto::weights::encode_weights;
 use tokio::sync::mpsc;
 
-use crate::serve::hub::{Hub, JOIN_GRACE, Published, Queued};
 use crate::run::transport::{Transport, TransportError};
+use crate::serve::hub::{Hub, JOIN_GRACE, Published, Queued};
 
 /// How often the slot table is tended while a batch gathers.
 const SLOT_TICK: Duration = Duration::from_millis(250);
@@ -168,10 +168,10 @@ mod tests {
     use dialnav_common::env::sim::Sim;
 
     use super::*;
-    use crate::train::config::RunConfig;
     use crate::run::engine::RunOptions;
     use crate::serve::metrics::LearnerMetrics;
     use crate::serve::options::ServeOptions;
+    use crate::train::config::RunConfig;
 
     /// A one-environment chunk of `config`'s shape, as of `version`.
     fn chunk(config: &RunConfig, version: u64) -> TrajectoryChunk {

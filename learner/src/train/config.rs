@@ -330,12 +330,18 @@ mod tests {
         want.train.eval_interval = 50_000;
         want.ppo.n_epochs = 4;
         assert_eq!(c, want);
-        assert_eq!(Preset::of(&RunConfig::from_toml_str("preset = \"fast\"", "t").unwrap()), Some(Preset::Fast));
+        assert_eq!(
+            Preset::of(&RunConfig::from_toml_str("preset = \"fast\"", "t").unwrap()),
+            Some(Preset::Fast)
+        );
         // The fully resolved config, without the key, reads back the same.
         assert_eq!(RunConfig::from_toml_str(&c.to_toml(), "t").unwrap(), c);
         assert!(!c.to_toml().contains("preset"));
         for (text, says) in [
-            ("preset = \"fastest\"", "field `preset`: \"fastest\": must be one of paper, annealed, tuned, fast"),
+            (
+                "preset = \"fastest\"",
+                "field `preset`: \"fastest\": must be one of paper, annealed, tuned, fast",
+            ),
             ("preset = 3", "field `preset`"),
             ("preset = \"tuned\"\n[ppo]\nno_such_key = 1", "no_such_key"),
             ("preset = \"tuned\"\n[ppo]\nn_epochs = 0", "ppo.n_epochs"),

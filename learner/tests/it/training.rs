@@ -3,12 +3,12 @@
 
 use std::path::{Path, PathBuf};
 
-use dialnav_learner::run::error::LearnerError;
-use dialnav_learner::train::config::RunConfig;
 use dialnav_learner::run::engine::RunOptions;
+use dialnav_learner::run::error::LearnerError;
 use dialnav_learner::run::learned::load_policy;
 use dialnav_learner::run::local::run_local;
 use dialnav_learner::run::run_dir::Summary;
+use dialnav_learner::train::config::RunConfig;
 use tch::Device;
 
 fn data(name: &str) -> PathBuf {

@@ -7,7 +7,7 @@
 //! `sch_netem` it runs the script with `--no-netem` and says so. It builds
 //! the release binaries first (`cargo build --release --locked --bins`, a
 //! no-op when they are fresh); the script's `--timeout` bounds the run.
-// The release binaries need libtorch: `required-features = ["agent"]`.
+// The release binaries need libtorch: the module is `cfg(feature = "agent")`.
 
 use std::path::Path;
 use std::process::{Command, Stdio};

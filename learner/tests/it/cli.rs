@@ -914,3 +914,31 @@ fn preset_fast_trains_with_its_settings() {
     assert_eq!(config["train"]["total_steps"].as_integer(), Some(1024));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `eval --threads` sets torch's threads for a learned policy; the rule
+/// policies' evaluation is the same with it, and 0 or 257 exit 2 naming it.
+#[test]
+fn eval_threads_is_checked() {
+    let plain = learner(&["eval", "--policy", "rd-el", "--episodes", "50", "--json"]);
+    let one = learner(&[
+        "eval",
+        "--policy",
+        "rd-el",
+        "--episodes",
+        "50",
+        "--json",
+        "--threads",
+        "1",
+    ]);
+    assert!(
+        plain.status.success() && one.status.success(),
+        "{}",
+        stderr(&one)
+    );
+    assert_eq!(stdout(&plain), stdout(&one));
+    for bad in ["0", "257"] {
+        let o = learner(&["eval", "--policy", "rd-el", "--threads", bad]);
+        assert_eq!(o.status.code(), Some(2), "{bad}");
+        assert!(stderr(&o).contains("--threads"), "{}", stderr(&o));
+    }
+}

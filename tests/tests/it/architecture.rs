@@ -186,7 +186,11 @@ fn only_a_main_chooses_an_exit_code() {
     // update in progress to return.
     only_in(
         "process::exit",
-        &["learner/src/main.rs", "actor/src/main.rs", "learner/src/cli/local.rs"],
+        &[
+            "learner/src/main.rs",
+            "actor/src/main.rs",
+            "learner/src/cli/local.rs",
+        ],
     );
 }
 
@@ -373,7 +377,11 @@ fn learner_imports() -> Vec<(ModPath, Vec<ModPath>)> {
             // `super::super::x` climbs twice; a file's `super` is its
             // directory's module, a `mod.rs`'s the one above it.
             let ups = 1 + path.iter().take_while(|s| *s == "super").count();
-            let own = if is_dir_module { module.len() } else { module.len() - 1 };
+            let own = if is_dir_module {
+                module.len()
+            } else {
+                module.len() - 1
+            };
             let mut base: Vec<String> = module[..own.saturating_sub(ups - 1)].to_vec();
             base.extend(path.into_iter().skip(ups - 1));
             deps.extend(resolve(&base));
@@ -422,7 +430,9 @@ fn the_learner_imports_only_from_layers_below_and_has_no_circle() {
     for layer in &layers {
         for name in layer {
             if !imports.iter().any(|(m, _)| &m[0] == name) {
-                problems.push(format!("ARCHITECTURE.md names {name}, which learner/src lacks"));
+                problems.push(format!(
+                    "ARCHITECTURE.md names {name}, which learner/src lacks"
+                ));
             }
         }
     }
@@ -444,8 +454,11 @@ fn the_learner_imports_only_from_layers_below_and_has_no_circle() {
     }
     // Circles between modules, whatever their layers: Tarjan's strongly
     // connected components of more than one module.
-    let index: std::collections::BTreeMap<&ModPath, usize> =
-        imports.iter().enumerate().map(|(i, (m, _))| (m, i)).collect();
+    let index: std::collections::BTreeMap<&ModPath, usize> = imports
+        .iter()
+        .enumerate()
+        .map(|(i, (m, _))| (m, i))
+        .collect();
     let edges: Vec<Vec<usize>> = imports
         .iter()
         .map(|(_, deps)| deps.iter().filter_map(|d| index.get(d).copied()).collect())
@@ -528,7 +541,11 @@ fn the_layer_check_sees_imports_and_circles() {
     );
     let circle = strongly_connected(&[vec![1], vec![2], vec![0], vec![0]]);
     assert!(circle.iter().any(|c| c.len() == 3), "{circle:?}");
-    assert!(strongly_connected(&[vec![1], vec![], vec![0]]).iter().all(|c| c.len() == 1));
+    assert!(
+        strongly_connected(&[vec![1], vec![], vec![0]])
+            .iter()
+            .all(|c| c.len() == 1)
+    );
 }
 
 #[test]
@@ -547,9 +564,9 @@ fn below_the_command_line_nothing_knows_clap_or_names_a_flag() {
             ("LearnerError::Option {", "an option error"),
         ] {
             // `LearnerError::Option { .. }` in a match names no flag.
-            let found = code.match_indices(needle).any(|(at, _)| {
-                !code[at + needle.len()..].trim_start().starts_with("..")
-            });
+            let found = code
+                .match_indices(needle)
+                .any(|(at, _)| !code[at + needle.len()..].trim_start().starts_with(".."));
             if found {
                 hits.push(format!("{}: {what}", module.join("::")));
             }

@@ -5,8 +5,7 @@
 //! field, the session cap answers RESOURCE_EXHAUSTED, idle sessions expire,
 //! concurrent sessions get the actions they get alone.
 
-#[path = "support/procs.rs"]
-mod procs;
+use crate::support::procs;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -19,9 +18,9 @@ use dialnav_common::env::input::{InputKind, RunShape};
 use dialnav_common::env::seeds::eval_episode_seed;
 use dialnav_common::env::sim::Sim;
 use dialnav_common::env::tracker::Tracker;
+use dialnav_learner::net::Listeners;
 use dialnav_learner::policies::Method;
 use dialnav_learner::policy_server::{PolicyServerOptions, ServedPolicy, serve_policy};
-use dialnav_learner::net::Listeners;
 use dialnav_proto::pb;
 use dialnav_proto::pb::policy_client::PolicyClient;
 use procs::{Proc, bin, data, metric, serialized, temp_dir};
@@ -356,22 +355,13 @@ async fn concurrent_sessions_get_the_actions_each_gets_alone() {
     let sim = Sim::paper();
     let d = sim.domain().clone();
     let m = model(&sim, InputKind::Joint, 7);
-    let (c, stop, task) = start(
-        m.cpu_copy(),
-        PolicyServerOptions::default(),
-    )
-    .await;
+    let (c, stop, task) = start(m.cpu_copy(), PolicyServerOptions::default()).await;
     let mut handles = Vec::new();
     for i in 0..8u64 {
         let mut c = c.clone();
         let sim = sim.clone();
         let d = d.clone();
-        let mut agent = ModelAgent::new(
-            m.cpu_copy(),
-            &sim,
-            InputKind::Joint,
-            true,
-        );
+        let mut agent = ModelAgent::new(m.cpu_copy(), &sim, InputKind::Joint, true);
         handles.push(tokio::spawn(async move {
             let seed = eval_episode_seed(0, i);
             let mut state = sim.new_state(seed);

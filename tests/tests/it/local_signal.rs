@@ -5,8 +5,7 @@
 
 use std::time::Duration;
 
-#[path = "support/procs.rs"]
-mod procs;
+use crate::support::procs;
 
 use procs::*;
 
@@ -129,11 +128,15 @@ fn a_second_ctrl_c_ends_a_local_run_at_once() {
     let mut run = Proc::spawn(&bin("learner"), &args, &stderr);
     run.line("training", Duration::from_secs(60));
     run.signal("INT");
-    wait_for(Duration::from_secs(60), "the first signal's log line", || {
-        std::fs::read_to_string(&stderr)
-            .ok()
-            .filter(|t| t.contains("stop requested"))
-    });
+    wait_for(
+        Duration::from_secs(60),
+        "the first signal's log line",
+        || {
+            std::fs::read_to_string(&stderr)
+                .ok()
+                .filter(|t| t.contains("stop requested"))
+        },
+    );
     run.signal("INT");
     let status = run.wait(Duration::from_secs(60)).expect("the run ended");
     assert_eq!(

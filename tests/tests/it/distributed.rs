@@ -7,10 +7,8 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-#[path = "support/certs.rs"]
-mod certs;
-#[path = "support/procs.rs"]
-mod procs;
+use crate::support::certs;
+use crate::support::procs;
 
 use procs::*;
 use tonic_health::pb::health_check_response::ServingStatus;

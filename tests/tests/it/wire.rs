@@ -14,11 +14,11 @@ use dialnav_common::env::domain::Domain;
 use dialnav_common::env::input::InputKind;
 use dialnav_common::env::seeds::SlotGroup;
 use dialnav_common::env::sim::Sim;
-use dialnav_learner::train::config::RunConfig;
-use dialnav_learner::run::engine::RunOptions;
 use dialnav_learner::net::Listeners;
+use dialnav_learner::run::engine::RunOptions;
 use dialnav_learner::serve::options::ServeOptions;
 use dialnav_learner::serve::serve;
+use dialnav_learner::train::config::RunConfig;
 use dialnav_proto::PROTO_VERSION;
 use dialnav_proto::auth::{AttachBearer, BearerToken, attach_bearer};
 use dialnav_proto::convert::{env_config_from_wire, method_to_wire, policy_config_from_wire};
@@ -32,8 +32,7 @@ use tonic::transport::Channel;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
-#[path = "support/certs.rs"]
-mod certs;
+use crate::support::certs;
 
 type Client = LearnerClient<InterceptedService<Channel, AttachBearer>>;
 

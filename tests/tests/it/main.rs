@@ -1,0 +1,31 @@
+//! dialnav's cross-crate tests, one binary (one link against libtorch
+//! instead of one per file). The environment's tests need only
+//! `dialnav-common`'s environment and also build with
+//! `--no-default-features`; the rest need the agent, the learner and the
+//! wire (feature `agent`, the default).
+
+mod architecture;
+mod baselines_exact;
+mod linking;
+mod properties;
+mod rules;
+mod statistics;
+mod wire_fields;
+
+#[cfg(feature = "agent")]
+mod distributed;
+#[cfg(feature = "agent")]
+mod faults;
+#[cfg(feature = "agent")]
+mod local_signal;
+/// Runs the release binaries in network namespaces (root; skips elsewhere).
+#[cfg(feature = "agent")]
+mod netns;
+#[cfg(feature = "agent")]
+mod policy_server;
+#[cfg(feature = "agent")]
+mod recurrent;
+#[cfg(feature = "agent")]
+mod support;
+#[cfg(feature = "agent")]
+mod wire;
