@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+use dialnav_learner::cli::validate::in_flag_terms;
 use dialnav_learner::run::engine::RunOptions;
 use dialnav_learner::run::error::LearnerError;
 use dialnav_learner::run::learned::load_policy;
@@ -200,9 +201,12 @@ fn a_fresh_run_started_from_a_checkpoint_begins_with_its_policy() {
         ("domain", &short, paper, "shape"),
     ] {
         let dir = temp_dir(&format!("init-refused-{name}"));
-        let err = train_from(config, domain, &dir, &best, false)
-            .unwrap_err()
-            .to_string();
+        let err = train_from(config, domain, &dir, &best, false).unwrap_err();
+        assert!(
+            matches!(&err, LearnerError::InitFrom { checkpoint, .. } if checkpoint == &best),
+            "{name}: {err}"
+        );
+        let err = in_flag_terms(err).to_string();
         assert!(
             err.contains("--init-from") && err.contains(says),
             "{name}: {err}"
@@ -218,7 +222,7 @@ fn a_fresh_run_started_from_a_checkpoint_begins_with_its_policy() {
     // cleared: a refused one leaves that run whole, and one inside the run
     // directory being overwritten still starts the new run.
     let err = train_from(&dpp, &domain, &source, &best, true).unwrap_err();
-    assert!(err.to_string().contains("--init-from"), "{err}");
+    assert!(matches!(err, LearnerError::InitFrom { .. }), "{err}");
     assert!(
         best.join("model.safetensors").exists(),
         "a refused --init-from cleared the old run"
@@ -306,6 +310,9 @@ fn a_run_directory_is_not_overwritten_without_resume() {
     train(&config, &domain, &dir, false);
     let err = try_train(&config, &domain, &dir, false, false).unwrap_err();
     assert_eq!(err.exit_code(), 2);
+    assert!(matches!(err, LearnerError::RunDirNotEmpty { .. }), "{err}");
+    // The command line says which flags fix it.
+    let err = in_flag_terms(err);
     assert!(err.to_string().contains("--resume"), "{err}");
 }
 
@@ -320,7 +327,7 @@ fn a_fresh_run_refuses_a_non_empty_run_directory_unless_told_to_overwrite() {
 
     let err = try_train(&config, &domain, &dir, false, false).unwrap_err();
     assert_eq!(err.exit_code(), 2);
-    let text = err.to_string();
+    let text = in_flag_terms(err).to_string();
     for part in [
         "--run-dir",
         &dir.display().to_string(),

@@ -4,12 +4,11 @@
 //! two connected actors) and leaves no namespace behind. Needs root and a
 //! kernel with network namespaces, veth and bridges: elsewhere (not root, an
 //! unprivileged container) it prints why and passes. Where the kernel lacks
-//! `sch_netem` it runs the script with `--no-netem` and says so. It builds
-//! the release binaries first (`cargo build --release --locked --bins`, a
-//! no-op when they are fresh); the script's `--timeout` bounds the run.
+//! `sch_netem` it runs the script with `--no-netem` and says so. It runs
+//! the binaries the test run built (beside the test binary), and the
+//! script's `--timeout` bounds the run.
 // The release binaries need libtorch: the module is `cfg(feature = "agent")`.
 
-use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -107,20 +106,6 @@ fn number(json: &str, key: &str) -> Option<f64> {
     text.parse().ok()
 }
 
-fn build_release(root: &Path) {
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let status = Command::new(cargo)
-        .current_dir(root)
-        .args(["build", "--release", "--locked", "--bins"])
-        .stdin(Stdio::null())
-        .status()
-        .expect("run cargo build");
-    assert!(
-        status.success(),
-        "cargo build --release --locked --bins failed: {status}"
-    );
-}
-
 #[test]
 fn netns_cluster_trains_across_namespaces() {
     let prefix = format!("dnt{}-", std::process::id());
@@ -132,7 +117,11 @@ fn netns_cluster_trains_across_namespaces() {
         Ok(netem) => netem,
     };
     let root = workspace_root();
-    build_release(&root);
+    // The learner and actor of this build, as the process tests run them.
+    let bins = crate::support::procs::bin("learner")
+        .parent()
+        .expect("a directory")
+        .to_path_buf();
 
     let mut args = vec![
         "--no-build".to_string(),
@@ -153,6 +142,7 @@ fn netns_cluster_trains_across_namespaces() {
     let started = Instant::now();
     let mut child = Command::new(root.join("scripts/netns-cluster"))
         .current_dir(&root)
+        .env("DIALNAV_BIN_DIR", &bins)
         .args(&args)
         .stdin(Stdio::null())
         .stdout(std::fs::File::create(&out_path).expect("stdout file"))

@@ -33,7 +33,7 @@ pub fn bin(name: &str) -> PathBuf {
     let path = dir.join(name);
     assert!(
         path.exists(),
-        "{} is missing: build the binaries first (cargo build --workspace --bins; scripts/test does)",
+        "{} is missing: build the binaries first (`cargo test --workspace` does, and so scripts/test)",
         path.display()
     );
     path
