@@ -1,7 +1,9 @@
 //! `learner baselines`: every rule policy, and learned policies from
-//! checkpoints, on the same evaluation episodes in one table; optionally
-//! JSON and CSV files.
+//! checkpoints, on the same evaluation episodes in one table, with a mean
+//! across seeds for each group of checkpoints of one method and preset;
+//! optionally JSON and CSV files.
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::io::Write;
 use std::path::Path;
 
@@ -11,6 +13,7 @@ use dialnav_common::env::stats::{EvalReport, across_seeds};
 use crate::cli::args::BaselinesArgs;
 use crate::cli::validate;
 use crate::policies::{Method, PolicyKind};
+use crate::report::plot::RunIdentity;
 use crate::report::tables;
 use crate::run::error::LearnerError;
 use crate::run::learned::{evaluate_model, load_policy};
@@ -21,7 +24,8 @@ pub fn run(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), LearnerErro
     validate::episodes(args.episodes)?;
     let sim = validate::sim(&args.env)?;
     let mut labelled: Vec<(String, EvalReport)> = Vec::new();
-    let mut seeds: Vec<u64> = Vec::new(); // the training seed of each checkpoint's run
+    // What each checkpoint's run is (method, preset, seed), for the means.
+    let mut identities: Vec<RunIdentity> = Vec::new();
     for dir in &args.checkpoints {
         let (config, trained_on, model) = load_policy(dir)?;
         let method = config.train.method;
@@ -39,7 +43,7 @@ pub fn run(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), LearnerErro
             "evaluating"
         );
         let r = evaluate_model(&sim, method, model, args.episodes, args.seed, method.name());
-        seeds.push(config.train.seed);
+        identities.push(RunIdentity::of(&config));
         labelled.push((
             format!(
                 "{} ({})",
@@ -49,35 +53,39 @@ pub fn run(args: &BaselinesArgs, out: &mut impl Write) -> Result<(), LearnerErro
             r,
         ));
     }
-    for method in [Method::Joint, Method::DpP] {
-        // Only the checkpoints' rows (the first `seeds.len()`), not a mean row.
-        let (runs, run_seeds): (Vec<&EvalReport>, Vec<u64>) = labelled[..seeds.len()]
-            .iter()
-            .zip(&seeds)
-            .filter(|((_, r), _)| r.policy == method.name())
-            .map(|((_, r), &seed)| (r, seed))
-            .unzip();
-        if runs.len() < 2 {
+    // A mean row per group of runs pooled — one method and one preset (or
+    // config of its own), as `learner plot --group-by preset` pools them —
+    // of two or more checkpoints.
+    let mut groups: BTreeMap<String, (Method, Vec<usize>)> = BTreeMap::new();
+    for (i, id) in identities.iter().enumerate() {
+        groups
+            .entry(id.group_label())
+            .or_insert((id.method, Vec::new()))
+            .1
+            .push(i);
+    }
+    for (label, (method, members)) in groups {
+        if members.len() < 2 {
             continue;
         }
-        let distinct: std::collections::BTreeSet<u64> = run_seeds.into_iter().collect();
-        if distinct.len() < runs.len() {
+        let distinct: BTreeSet<u64> = members.iter().map(|&i| identities[i].seed).collect();
+        if distinct.len() < members.len() {
             // Two checkpoints of one seed (say a run's best and last) are not
             // independent samples: no standard error across seeds from them.
             tracing::warn!(
-                policy = method.name(),
-                checkpoints = runs.len(),
+                group = label,
+                checkpoints = members.len(),
                 seeds = distinct.len(),
                 "checkpoints share training seeds: no mean-across-seeds row"
             );
             continue;
         }
-        let name = format!(
-            "{} (mean ± SE across {} seeds)",
-            PolicyKind::Learned(method).paper_name(),
-            runs.len()
-        );
-        labelled.push((name, across_seeds(method.name(), &runs)));
+        let runs: Vec<&EvalReport> = members.iter().map(|&i| &labelled[i].1).collect();
+        let mean = across_seeds(method.name(), &runs);
+        labelled.push((
+            format!("{label} (mean ± SE across {} seeds)", runs.len()),
+            mean,
+        ));
     }
     for p in RulePolicy::ALL {
         tracing::info!(policy = p.name(), episodes = args.episodes, "evaluating");

@@ -35,8 +35,19 @@ pub struct RunIdentity {
 }
 
 impl RunIdentity {
-    /// The method's name as the paper writes it, then the preset.
-    fn group_label(self) -> String {
+    /// What the run of `config` is.
+    pub fn of(config: &RunConfig) -> RunIdentity {
+        RunIdentity {
+            method: config.train.method,
+            preset: Preset::of(config),
+            seed: config.train.seed,
+        }
+    }
+
+    /// The method's name as the paper writes it, then the preset: the
+    /// label of a group of runs (`learner plot --group-by preset`,
+    /// `learner baselines`' means).
+    pub fn group_label(self) -> String {
         let preset = self.preset.map_or("own config", Preset::name);
         format!(
             "{} · {preset}",
@@ -117,11 +128,7 @@ pub fn read_run(run_dir: &Path) -> Result<Run, LearnerError> {
     let config_path = run_dir.join("config.toml");
     let identity = if config_path.exists() {
         let c = RunConfig::load(&config_path)?;
-        Some(RunIdentity {
-            method: c.train.method,
-            preset: Preset::of(&c),
-            seed: c.train.seed,
-        })
+        Some(RunIdentity::of(&c))
     } else {
         None
     };

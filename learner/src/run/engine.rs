@@ -128,6 +128,93 @@ fn init_from(
     })
 }
 
+/// A fresh run's counters and schedule.
+fn fresh_state(config: &RunConfig, learner: &Learner) -> RunState {
+    RunState {
+        format: checkpoint::FORMAT,
+        env_steps: 0,
+        updates: 0,
+        adam_steps: 0,
+        learner_rng: learner.rng().clone(),
+        worker: None,
+        wall_seconds: 0.0,
+        next_eval_at: config.train.eval_interval,
+        best: None,
+        bf16: None,
+    }
+}
+
+/// Removes what saves the last process did not finish (a crash, a full
+/// disk) left: their temporary directories are never read.
+fn remove_unfinished_saves(run_dir: &Path) -> Result<(), LearnerError> {
+    for name in ["last", "best"] {
+        if checkpoint::remove_leftovers(&run_dir.join(name))? {
+            tracing::warn!(checkpoint = %run_dir.join(name).display(), "removed the temporary directory of an unfinished save");
+        }
+    }
+    Ok(())
+}
+
+/// The run in `last_dir` loaded into `learner`: weights, Adam's moments,
+/// counters; its state.
+fn resume(last_dir: &Path, learner: &mut Learner) -> Result<RunState, LearnerError> {
+    let last = Checkpoint::open(last_dir)?;
+    last.load_model(learner.model_mut())?;
+    let state = last.load_training(learner.optimizer_mut())?;
+    let now = learner.model().bf16();
+    if let Some(before) = state.bf16
+        && before != now
+    {
+        tracing::warn!(
+            before = precision_name(before),
+            now = precision_name(now),
+            "the update's precision differs from the checkpoint's (ppo.bf16 = \"auto\" resolves by this machine's CPU): the resumed run is not the one a single machine would give"
+        );
+    }
+    learner.restore_counters(PolicyVersion(state.updates), state.learner_rng.clone());
+    Ok(state)
+}
+
+/// A fresh run's start in its directory: refused where the directory holds
+/// another run (unless `opts.overwrite`); the starting weights of
+/// `opts.init_from` loaded, then an overwritten run's files removed.
+fn begin_fresh(
+    config: &RunConfig,
+    opts: &RunOptions,
+    learner: &mut Learner,
+) -> Result<Option<run_dir::InitFrom>, LearnerError> {
+    let run_dir = &opts.run_dir;
+    if !opts.overwrite && run_dir::is_non_empty(run_dir)? {
+        return Err(LearnerError::RunDirNotEmpty {
+            dir: run_dir.clone(),
+        });
+    }
+    // Read before an overwrite clears anything: a refused checkpoint leaves
+    // the old run as it was, and one inside the run directory
+    // (`RUN_DIR/best`) is read before it is removed.
+    let init = match &opts.init_from {
+        Some(source) => Some(init_from(source, config, learner)?),
+        None => None,
+    };
+    if opts.overwrite {
+        run_dir::clear_run(run_dir)?;
+    }
+    Ok(init)
+}
+
+/// The progress bar of a run of `total` env steps, at `at`.
+fn progress_bar(total: u64, at: u64) -> ProgressBar {
+    let progress = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} env steps ({per_sec}) {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    progress.set_position(at.min(total));
+    progress
+}
+
 /// How the engine was started, for building its transport.
 #[derive(Debug)]
 pub struct EngineStart {
@@ -210,57 +297,13 @@ impl<'a, T: Transport> Engine<'a, T> {
             config.train.seed,
             opts.device,
         );
-        let mut state = RunState {
-            format: checkpoint::FORMAT,
-            env_steps: 0,
-            updates: 0,
-            adam_steps: 0,
-            learner_rng: learner.rng().clone(),
-            worker: None,
-            wall_seconds: 0.0,
-            next_eval_at: config.train.eval_interval,
-            best: None,
-            bf16: None,
-        };
-        // A save the last process did not finish (a crash, a full disk)
-        // left its temporary directory: it is never read, so it goes.
-        for name in ["last", "best"] {
-            if checkpoint::remove_leftovers(&run_dir.join(name))? {
-                tracing::warn!(checkpoint = %run_dir.join(name).display(), "removed the temporary directory of an unfinished save");
-            }
-        }
-        let mut init = None;
-        if opts.resume {
-            let last = Checkpoint::open(&last_dir)?;
-            last.load_model(learner.model_mut())?;
-            state = last.load_training(learner.optimizer_mut())?;
-            let now = learner.model().bf16();
-            if let Some(before) = state.bf16
-                && before != now
-            {
-                tracing::warn!(
-                    before = precision_name(before),
-                    now = precision_name(now),
-                    "the update's precision differs from the checkpoint's (ppo.bf16 = \"auto\" resolves by this machine's CPU): the resumed run is not the one a single machine would give"
-                );
-            }
-            learner.restore_counters(PolicyVersion(state.updates), state.learner_rng.clone());
+        remove_unfinished_saves(run_dir)?;
+        let (mut state, init) = if opts.resume {
+            (resume(&last_dir, &mut learner)?, None)
         } else {
-            if !opts.overwrite && run_dir::is_non_empty(run_dir)? {
-                return Err(LearnerError::RunDirNotEmpty {
-                    dir: run_dir.clone(),
-                });
-            }
-            // Read before --overwrite clears anything: a refused checkpoint
-            // leaves the old run as it was, and one inside the run directory
-            // (`--init-from RUN_DIR/best`) is read before it is removed.
-            if let Some(source) = &opts.init_from {
-                init = Some(init_from(source, config, &mut learner)?);
-            }
-            if opts.overwrite {
-                run_dir::clear_run(run_dir)?;
-            }
-        }
+            let fresh = fresh_state(config, &learner);
+            (fresh, begin_fresh(config, opts, &mut learner)?)
+        };
         run_dir::prepare(run_dir, config)?;
         if let Some(init) = &init {
             run_dir::write_init_from(run_dir, init)?;
@@ -276,15 +319,7 @@ impl<'a, T: Transport> Engine<'a, T> {
         let resumed_at = opts.resume.then_some(state.env_steps);
         let updates_log = Log::open(run_dir, "updates", "train", resumed_at)?;
         let evals_log = Log::open(run_dir, "evals", "eval", resumed_at)?;
-        let total = config.train.total_steps;
-        let progress = ProgressBar::new(total).with_style(
-            ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {pos}/{len} env steps ({per_sec}) {msg}",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        );
-        progress.set_position(state.env_steps.min(total));
+        let progress = progress_bar(config.train.total_steps, state.env_steps);
         let device = device_name(opts.device);
         let precision = precision_name(learner.model().bf16());
         tracing::info!(method = method.name(), mode, device = %device, precision, "training");

@@ -9,7 +9,7 @@ use dialnav_common::env::stats::EvalReport;
 use serde::Serialize;
 
 use crate::run::checkpoint::Best;
-use crate::run::error::{LearnerError, write_err};
+use crate::run::error::{Input, LearnerError, write_err};
 use crate::run::tensorboard::EventWriter;
 use crate::train::config::RunConfig;
 use crate::train::update::UpdateStats;
@@ -99,6 +99,31 @@ pub fn prepare(run_dir: &Path, config: &RunConfig) -> Result<(), LearnerError> {
     std::fs::create_dir_all(run_dir).map_err(write_err(run_dir))?;
     let path = run_dir.join("config.toml");
     std::fs::write(&path, config.to_toml()).map_err(write_err(&path))
+}
+
+/// `run_dir/evals.jsonl`'s rows without their `wall_seconds`: what two
+/// runs of one config and seed share (the tests of reproducibility compare
+/// them).
+pub fn evals_without_wall_time(run_dir: &Path) -> Result<Vec<serde_json::Value>, LearnerError> {
+    let path = run_dir.join("evals.jsonl");
+    let text = std::fs::read_to_string(&path).map_err(|e| LearnerError::Invalid {
+        input: Input::RunDir,
+        message: format!("{}: {e}", path.display()),
+    })?;
+    text.lines()
+        .enumerate()
+        .map(|(n, line)| {
+            let mut row: serde_json::Value =
+                serde_json::from_str(line).map_err(|e| LearnerError::Invalid {
+                    input: Input::RunDir,
+                    message: format!("{} line {}: {e}", path.display(), n + 1),
+                })?;
+            if let Some(fields) = row.as_object_mut() {
+                fields.remove("wall_seconds");
+            }
+            Ok(row)
+        })
+        .collect()
 }
 
 /// `run_dir` exists and holds at least one entry (a fresh run refuses it).

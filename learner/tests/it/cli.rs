@@ -262,7 +262,7 @@ fn baselines_writes_a_table_json_and_csv() {
 /// `baselines --checkpoint`: a mean-across-seeds row only over checkpoints
 /// of distinct training seeds — a run's best and last are one seed, not two.
 #[test]
-fn baselines_pools_checkpoints_only_across_distinct_seeds() {
+fn baselines_pools_checkpoints_of_one_group_only_across_distinct_seeds() {
     let one = train_seeded("cpu", "baselines-seed1", 1);
     let two = train_seeded("cpu", "baselines-seed2", 2);
     let (config, domain) = easy_config();
@@ -296,9 +296,10 @@ fn baselines_pools_checkpoints_only_across_distinct_seeds() {
         !out.contains("across"),
         "one seed's best and last pooled: {out}"
     );
+    // The two runs share a config of their own (not a preset): one group.
     let out = table(&[one.join("last"), two.join("last")]);
     assert!(
-        out.contains("Joint Policy (mean ± SE across 2 seeds)"),
+        out.contains("Joint Policy · own config (mean ± SE across 2 seeds)"),
         "{out}"
     );
     for dir in [one, two] {

@@ -8,7 +8,7 @@ use dialnav_learner::run::engine::RunOptions;
 use dialnav_learner::run::error::LearnerError;
 use dialnav_learner::run::learned::load_policy;
 use dialnav_learner::run::local::run_local;
-use dialnav_learner::run::run_dir::Summary;
+use dialnav_learner::run::run_dir::{Summary, evals_without_wall_time};
 use dialnav_learner::train::config::RunConfig;
 use tch::Device;
 
@@ -132,17 +132,7 @@ fn easy_variant_is_learned_and_the_same_seed_gives_the_same_run() {
     assert_eq!(first.best, second.best);
     assert_eq!(weights(&a.join("last")), weights(&b.join("last")));
     // The same evaluations, apart from when they ended.
-    let evals = |d: &Path| -> Vec<serde_json::Value> {
-        std::fs::read_to_string(d.join("evals.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                let mut row: serde_json::Value = serde_json::from_str(l).unwrap();
-                row.as_object_mut().unwrap().remove("wall_seconds");
-                row
-            })
-            .collect()
-    };
+    let evals = |d: &Path| evals_without_wall_time(d).unwrap();
     assert_eq!(evals(&a), evals(&b));
     assert_wall_seconds_rise_to(&a, first.wall_seconds);
 }

@@ -228,17 +228,7 @@ pub fn weights(checkpoint: &Path) -> FlatWeights {
 /// `run_dir/evals.jsonl`'s rows without `wall_seconds`: what two runs of
 /// one config and seed must agree on.
 pub fn evals_but_wall_time(run_dir: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run_dir.join("evals.jsonl"))
-        .expect("evals.jsonl")
-        .lines()
-        .map(|l| {
-            let mut row: serde_json::Value = serde_json::from_str(l).expect("a JSON row");
-            row.as_object_mut()
-                .expect("an object")
-                .remove("wall_seconds");
-            row
-        })
-        .collect()
+    dialnav_learner::run::run_dir::evals_without_wall_time(run_dir).expect("evals.jsonl")
 }
 
 pub fn checkpoint_steps(run_dir: &Path) -> Option<u64> {
