@@ -28,11 +28,15 @@ pub fn run(args: &RunArgs, out: &mut impl Write) -> Result<Summary, LearnerError
             stop.request();
             // The update in progress cannot be interrupted: a person who
             // does not want to wait for it presses Ctrl-C again, and the
-            // process ends as an unhandled SIGINT would (exit 130). The last
+            // process ends as an unhandled SIGINT ends one, by the signal
+            // (a shell reports 130). Not `exit`: its atexit handlers would
+            // tear libtorch down under the update still running. The last
             // checkpoint written stays whole (saves are atomic).
             net::stop_signal().await;
             tracing::error!("second stop signal: exiting without a final checkpoint");
-            std::process::exit(130);
+            let _ = signal_hook::low_level::emulate_default_handler(signal_hook::consts::SIGINT);
+            // Not reached: the default action of SIGINT ends the process.
+            signal_hook::low_level::abort();
         }
     });
     let result = run_local_until(&config, &opts, &stop, out);

@@ -202,7 +202,7 @@ pub fn run(
     let (mut config, domain_toml, run_dir, resume) = match args.resume {
         None => {
             let (config, domain, run_dir) = given_run(args, default_dir)?;
-            (config, domain, run_dir, false)
+            (config, domain, run_dir, None)
         }
         Some(Resume::Always) => {
             if args.init_from.is_some() {
@@ -224,20 +224,20 @@ pub fn run(
             let run_dir = args.run_dir.clone().unwrap_or_else(|| {
                 default_dir(args.method.unwrap_or(Method::Joint), args.seed.unwrap_or(0))
             });
-            let (config, domain) = resumed_run(args, &run_dir)?;
-            (config, domain, run_dir, true)
+            let (config, domain, last) = resumed_run(args, &run_dir)?;
+            (config, domain, run_dir, Some(last))
         }
         Some(Resume::Auto) => {
             let (mut given, given_domain, run_dir) = given_run(args, default_dir)?;
             given.ppo.resolve_for(chunks);
             match run_dir::contents(&run_dir)? {
-                RunDirContents::Empty => (given, given_domain, run_dir, false),
+                RunDirContents::Empty => (given, given_domain, run_dir, None),
                 RunDirContents::Checkpoint => {
-                    let (config, domain) = resumed_run(args, &run_dir)?;
+                    let (config, domain, last) = resumed_run(args, &run_dir)?;
                     if config != given || domain != given_domain {
                         tracing::warn!(run_dir = %run_dir.display(), "continuing the run with its own config and domain; the ones given for a fresh start differ and are not used");
                     }
-                    (config, domain, run_dir, true)
+                    (config, domain, run_dir, Some(last))
                 }
                 RunDirContents::NoCheckpoint(names) => {
                     return Err(option(
@@ -252,7 +252,9 @@ pub fn run(
             }
         }
     };
-    if resume && let Some(init) = &args.init_from {
+    if resume.is_some()
+        && let Some(init) = &args.init_from
+    {
         tracing::warn!(init_from = %init.display(), run_dir = %run_dir.display(), "continuing the run from its own weights; --init-from applies only to a fresh start and is not used");
     }
     config.ppo.resolve_for(chunks);
@@ -276,8 +278,12 @@ pub fn run(
 
 /// The run in `run_dir`'s checkpoint: its config and domain, checked
 /// against --method and --seed.
-fn resumed_run(args: &RunArgs, run_dir: &Path) -> Result<(RunConfig, String), LearnerError> {
-    let (config, domain) = Checkpoint::open(&run_dir.join("last"))?.read_config()?;
+fn resumed_run(
+    args: &RunArgs,
+    run_dir: &Path,
+) -> Result<(RunConfig, String, Checkpoint), LearnerError> {
+    let last = Checkpoint::open(&run_dir.join("last"))?;
+    let (config, domain) = last.read_config()?;
     for (option, differs) in [
         (
             "--method",
@@ -289,7 +295,7 @@ fn resumed_run(args: &RunArgs, run_dir: &Path) -> Result<(RunConfig, String), Le
             return Err(self::option(option, "differs from the run being resumed"));
         }
     }
-    Ok((config, domain))
+    Ok((config, domain, last))
 }
 
 /// The run the command line gives (--config or --preset, --method, --seed,

@@ -54,8 +54,10 @@ impl EngineObserver for NoObserver {}
 pub struct RunOptions {
     /// The run directory.
     pub run_dir: PathBuf,
-    /// Continue from `RUN_DIR/last`.
-    pub resume: bool,
+    /// Continue the run of this checkpoint (`RUN_DIR/last`, opened once:
+    /// its manifest checked where the run was resolved); `None`: a fresh
+    /// run.
+    pub resume: Option<Checkpoint>,
     /// A fresh run into a non-empty run directory: start over there (the
     /// old checkpoints and `summary.json` are removed, the logs truncated)
     /// instead of refusing it. Ignored on resume (the command line refuses
@@ -157,8 +159,7 @@ fn remove_unfinished_saves(run_dir: &Path) -> Result<(), LearnerError> {
 
 /// The run in `last_dir` loaded into `learner`: weights, Adam's moments,
 /// counters; its state.
-fn resume(last_dir: &Path, learner: &mut Learner) -> Result<RunState, LearnerError> {
-    let last = Checkpoint::open(last_dir)?;
+fn resume(last: &Checkpoint, learner: &mut Learner) -> Result<RunState, LearnerError> {
     last.load_model(learner.model_mut())?;
     let state = last.load_training(learner.optimizer_mut())?;
     let now = learner.model().bf16();
@@ -263,7 +264,7 @@ impl<'a, T: Transport> Engine<'a, T> {
     /// Starts a run on `sim`: a fresh one (refused where the run directory
     /// exists and is not empty, unless `opts.overwrite`: then the old run's
     /// checkpoints and summary are removed and the logs start empty) or,
-    /// with `opts.resume`, the run in `RUN_DIR/last`;
+    /// with `opts.resume`, the run of that checkpoint;
     /// writes `config.toml`, builds the transport, opens the logs. `mode`
     /// names the mode in output.
     pub fn start(
@@ -288,7 +289,6 @@ impl<'a, T: Transport> Engine<'a, T> {
             )?)
         };
         let run_dir = &opts.run_dir;
-        let last_dir = run_dir.join("last");
         let mut learner = Learner::new(
             &config.policy,
             &config.ppo,
@@ -298,8 +298,8 @@ impl<'a, T: Transport> Engine<'a, T> {
             opts.device,
         );
         remove_unfinished_saves(run_dir)?;
-        let (mut state, init) = if opts.resume {
-            (resume(&last_dir, &mut learner)?, None)
+        let (mut state, init) = if let Some(last) = &opts.resume {
+            (resume(last, &mut learner)?, None)
         } else {
             let fresh = fresh_state(config, &learner);
             (fresh, begin_fresh(config, opts, &mut learner)?)
@@ -316,7 +316,7 @@ impl<'a, T: Transport> Engine<'a, T> {
         });
         hooks.observer.started(state.env_steps, learner.version());
 
-        let resumed_at = opts.resume.then_some(state.env_steps);
+        let resumed_at = opts.resume.is_some().then_some(state.env_steps);
         let updates_log = Log::open(run_dir, "updates", "train", resumed_at)?;
         let evals_log = Log::open(run_dir, "evals", "eval", resumed_at)?;
         let progress = progress_bar(config.train.total_steps, state.env_steps);

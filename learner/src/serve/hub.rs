@@ -113,7 +113,7 @@ impl Hub {
             .env_slots
             .set(if sync { config.ppo.num_envs as i64 } else { 0 });
         let hub = Hub {
-            slot_seed: if opts.resume {
+            slot_seed: if opts.resume.is_some() {
                 mix64(config.train.seed ^ mix64(incarnation))
             } else {
                 config.train.seed
@@ -129,7 +129,7 @@ impl Hub {
                 max_steps: config.env.max_steps,
             },
             incarnation,
-            resumed: opts.resume,
+            resumed: opts.resume.is_some(),
             metrics,
             intake: Mutex::new(Intake::new(options.staleness, config.ppo.num_envs)),
             weights: watch::channel(None).0,

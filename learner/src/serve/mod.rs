@@ -77,9 +77,8 @@ pub async fn serve(
     let shape = RunShape::new(config.train.method.input_kind(), &sim);
     let metrics = Arc::new(LearnerMetrics::new());
     metrics.checkpoint_interval.set(options.checkpoint_seconds);
-    if opts.resume {
+    if let Some(last) = &opts.resume {
         // The counters continue from the checkpoint from the first scrape on.
-        let last = crate::run::checkpoint::Checkpoint::open(&opts.run_dir.join("last"))?;
         let state = last.read_state()?;
         metrics.started(
             state.env_steps,
@@ -380,7 +379,7 @@ mod tests {
         let (grpc_addr, metrics_addr) = (grpc.local_addr().unwrap(), metrics.local_addr().unwrap());
         let opts = RunOptions {
             run_dir: dir.clone(),
-            resume: false,
+            resume: None,
             overwrite: true,
             domain_toml: PAPER_DOMAIN_TOML.to_owned(),
             device: tch::Device::Cpu,

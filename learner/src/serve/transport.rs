@@ -201,7 +201,7 @@ mod tests {
         };
         let opts = RunOptions {
             run_dir: "unused".into(),
-            resume: false,
+            resume: None,
             overwrite: false,
             domain_toml: String::new(),
             device: tch::Device::Cpu,

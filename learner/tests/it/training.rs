@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use dialnav_learner::cli::validate::in_flag_terms;
+use dialnav_learner::run::checkpoint::Checkpoint;
 use dialnav_learner::run::engine::RunOptions;
 use dialnav_learner::run::error::LearnerError;
 use dialnav_learner::run::learned::load_policy;
@@ -70,7 +71,8 @@ fn try_train(
 fn options(domain: &str, dir: &Path, resume: bool, overwrite: bool) -> RunOptions {
     RunOptions {
         run_dir: dir.to_path_buf(),
-        resume,
+        resume: resume
+            .then(|| Checkpoint::open(&dir.join("last")).expect("a checkpoint to resume")),
         overwrite,
         domain_toml: domain.to_owned(),
         device: Device::Cpu,

@@ -1,7 +1,7 @@
 //! `learner local` as a process: SIGTERM ends the run after the update in
 //! progress with a final checkpoint and exit 0, and `--resume` from that
 //! checkpoint ends with the same weights as a run never stopped; a second
-//! signal ends it at once (exit 130).
+//! signal ends it at once, by SIGINT.
 
 use std::time::Duration;
 
@@ -139,9 +139,12 @@ fn a_second_ctrl_c_ends_a_local_run_at_once() {
     );
     run.signal("INT");
     let status = run.wait(Duration::from_secs(60)).expect("the run ended");
+    // Ended by SIGINT itself, as a process without a handler is (a shell
+    // reports 130).
+    use std::os::unix::process::ExitStatusExt;
     assert_eq!(
-        status.code(),
-        Some(130),
+        status.signal(),
+        Some(2),
         "{status:?}: {}",
         std::fs::read_to_string(&stderr).unwrap_or_default()
     );

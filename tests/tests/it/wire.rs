@@ -90,7 +90,7 @@ async fn start_with(options: ServeOptions, tag: &str) -> Running {
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let opts = RunOptions {
         run_dir: dir,
-        resume: false,
+        resume: None,
         overwrite: false,
         domain_toml: data("two_rooms.toml"),
         device: tch::Device::Cpu,
