@@ -1,6 +1,7 @@
 //! What both gRPC servers (`serve`, `serve-policy`) share: their listeners,
-//! the runtime they run on, a server builder with TLS, the `/metrics` task,
-//! the stop signal as a future, and ending a task within a grace.
+//! the runtime they run on, a server builder with TLS, the health service,
+//! the `/metrics` task, the stop signal as a future, and ending a task
+//! within a grace.
 
 use std::future::Future;
 use std::sync::Arc;
@@ -43,6 +44,16 @@ pub fn server_builder(tls: Option<&ServerTlsConfig>) -> Result<Server, LearnerEr
             })
         }),
     }
+}
+
+/// A health service that reports `S` SERVING, and its reporter.
+pub async fn health_serving<S: tonic::server::NamedService>() -> (
+    tonic_health::server::HealthReporter,
+    tonic_health::pb::health_server::HealthServer<impl tonic_health::pb::health_server::Health>,
+) {
+    let (reporter, service) = tonic_health::server::health_reporter();
+    reporter.set_serving::<S>().await;
+    (reporter, service)
 }
 
 /// Completes once `stop` holds `true`.

@@ -115,10 +115,9 @@ pub async fn serve_policy(
         ttl: options.session_ttl,
         metrics: metrics.clone(),
     };
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health
-        .set_serving::<PolicyServer<service::PolicyService>>()
-        .await;
+    // The reporter lives as long as the server (it owns the statuses' sender).
+    let (_reporter, health_service) =
+        net::health_serving::<PolicyServer<service::PolicyService>>().await;
     let mut bearer = require_bearer(options.token.clone());
     let policy_service =
         InterceptedService::new(PolicyServer::new(service), move |req| bearer.call(req));

@@ -90,8 +90,7 @@ pub async fn serve(
     }
     let (hub, queue_rx) = Hub::new(&config, &opts, &options, shape, metrics.clone());
 
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<LearnerServer<Service>>().await;
+    let (health, health_service) = net::health_serving::<LearnerServer<Service>>().await;
     let mut bearer = require_bearer(options.token.clone());
     let learner_service = InterceptedService::new(
         LearnerServer::new(Service { hub: hub.clone() })
