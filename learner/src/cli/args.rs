@@ -7,7 +7,6 @@ use std::path::PathBuf;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use dialnav_common::env::eval::RulePolicy;
 
 use crate::policies::{Method, PolicyKind};
 use crate::report::plot::GroupBy;
@@ -136,34 +135,6 @@ impl From<TopologyName> for dialnav_common::env::generate::Topology {
     }
 }
 
-/// A policy the command line can name.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum PolicyName {
-    /// Uniformly random actions.
-    Random,
-    /// RD+P (episode length).
-    RdEl,
-    /// RD+P (success rate).
-    RdSr,
-    /// The Joint Policy, from a checkpoint.
-    Joint,
-    /// DP+P, from a checkpoint.
-    DpP,
-}
-
-impl PolicyName {
-    /// What kind of policy the name is.
-    pub fn kind(self) -> PolicyKind {
-        match self {
-            PolicyName::Random => PolicyKind::Rule(RulePolicy::Random),
-            PolicyName::RdEl => PolicyKind::Rule(RulePolicy::RdEl),
-            PolicyName::RdSr => PolicyKind::Rule(RulePolicy::RdSr),
-            PolicyName::Joint => PolicyKind::Learned(Method::Joint),
-            PolicyName::DpP => PolicyKind::Learned(Method::DpP),
-        }
-    }
-}
-
 /// Where the simulator's domain and config come from.
 #[derive(Debug, Clone, Args)]
 pub struct EnvArgs {
@@ -178,9 +149,10 @@ pub struct EnvArgs {
 /// `learner eval`.
 #[derive(Debug, Clone, Args)]
 pub struct EvalArgs {
-    /// The policy to evaluate.
-    #[arg(long, value_enum)]
-    pub policy: PolicyName,
+    /// The policy to evaluate: random, rd-el, rd-sr, or a learned joint or
+    /// dp-p (from --checkpoint or --policy-server).
+    #[arg(long, value_parser = one_of(&PolicyKind::ALL, PolicyKind::name))]
+    pub policy: PolicyKind,
     /// Number of evaluation episodes.
     #[arg(long, default_value_t = 1000)]
     pub episodes: usize,
@@ -240,9 +212,10 @@ pub struct BaselinesArgs {
 /// `learner transcript`.
 #[derive(Debug, Clone, Args)]
 pub struct TranscriptArgs {
-    /// The policy to run.
-    #[arg(long, value_enum)]
-    pub policy: PolicyName,
+    /// The policy to run: random, rd-el, rd-sr, or a learned joint or dp-p
+    /// (from --checkpoint).
+    #[arg(long, value_parser = one_of(&PolicyKind::ALL, PolicyKind::name))]
+    pub policy: PolicyKind,
     /// Which evaluation episode (the same episode `eval --seed 0` plays as
     /// its episode S).
     #[arg(long, default_value_t = 0)]

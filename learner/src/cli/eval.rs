@@ -21,7 +21,7 @@ pub fn run(args: &EvalArgs, out: &mut impl Write) -> Result<(), LearnerError> {
     if let Some(n) = validate::threads(args.threads)? {
         tch::set_num_threads(n);
     }
-    let kind = args.policy.kind();
+    let kind = args.policy;
     let (name, episodes) = match kind {
         PolicyKind::Rule(policy) => {
             if args.policy_server.is_some() {

@@ -15,16 +15,12 @@ pub fn run(args: &ServeArgs, out: &mut impl Write) -> Result<Summary, LearnerErr
     let (config, opts) = validate::run(&args.run, "serve", validate::chunks(args.mode))?;
     let options = validate::serve(args)?;
     let open_to_all = options.tls.is_none() && options.token.is_none();
-    let runtime = net::runtime(2)?;
-    runtime.block_on(async {
-        let listeners = validate::listeners(
-            &args.listen,
-            args.metrics_listen.as_deref(),
-            open_to_all,
-            "join and push",
-            out,
-        )
-        .await?;
-        crate::serve::serve(listeners, config, opts, options, net::stop_signal()).await
-    })
+    validate::serve_on(
+        &args.listen,
+        args.metrics_listen.as_deref(),
+        open_to_all,
+        "join and push",
+        out,
+        |listeners| crate::serve::serve(listeners, config, opts, options, net::stop_signal()),
+    )
 }

@@ -15,27 +15,24 @@ pub fn run(args: &ServePolicyArgs, out: &mut impl Write) -> Result<(), LearnerEr
     let options = validate::serve_policy(args)?;
     let open_to_all = options.tls.is_none() && options.token.is_none();
     let (config, sim, model) = load_policy(&args.checkpoint)?;
-    let runtime = net::runtime(2)?;
-    runtime.block_on(async {
-        let listeners = validate::listeners(
-            &args.listen,
-            args.metrics_listen.as_deref(),
-            open_to_all,
-            "open sessions",
-            out,
-        )
-        .await?;
-        tracing::info!(checkpoint = %args.checkpoint.display(), method = config.train.method.name(), "serving the policy");
-        crate::policy_server::serve_policy(
-            listeners,
-            ServedPolicy {
-                method: config.train.method,
-                sim,
-                model,
-            },
-            options,
-            net::stop_signal(),
-        )
-        .await
-    })
+    validate::serve_on(
+        &args.listen,
+        args.metrics_listen.as_deref(),
+        open_to_all,
+        "open sessions",
+        out,
+        |listeners| {
+            tracing::info!(checkpoint = %args.checkpoint.display(), method = config.train.method.name(), "serving the policy");
+            crate::policy_server::serve_policy(
+                listeners,
+                ServedPolicy {
+                    method: config.train.method,
+                    sim,
+                    model,
+                },
+                options,
+                net::stop_signal(),
+            )
+        },
+    )
 }

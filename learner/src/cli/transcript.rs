@@ -15,7 +15,7 @@ use crate::run::error::LearnerError;
 
 /// `learner transcript`: one episode as the paper's dialog example.
 pub fn run(args: &TranscriptArgs, out: &mut impl Write) -> Result<(), LearnerError> {
-    let kind = args.policy.kind();
+    let kind = args.policy;
     let (sim, mut agent) = validate::agent(kind, args.checkpoint.as_deref(), &args.env)?;
     write_transcript(&sim, &mut *agent, kind.paper_name(), args.seed, out)
 }

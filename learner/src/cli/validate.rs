@@ -4,6 +4,7 @@
 //! never name a flag. Errors of those layers that a flag can fix are put in
 //! the flag's terms here ([`in_flag_terms`]).
 
+use std::future::Future;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -487,6 +488,26 @@ pub async fn listeners(
     }
     out.flush()?;
     Ok(Listeners { grpc, metrics })
+}
+
+/// Runs a gRPC server to its end on a runtime of two threads: binds
+/// `--listen` and `--metrics-listen` ([`listeners`]), then awaits `serve`
+/// on them.
+pub fn serve_on<T, F>(
+    listen: &str,
+    metrics_listen: Option<&str>,
+    open_to_all: bool,
+    what: &str,
+    out: &mut impl Write,
+    serve: impl FnOnce(Listeners) -> F,
+) -> Result<T, LearnerError>
+where
+    F: Future<Output = Result<T, LearnerError>>,
+{
+    crate::net::runtime(2)?.block_on(async {
+        let bound = listeners(listen, metrics_listen, open_to_all, what, out).await?;
+        serve(bound).await
+    })
 }
 
 /// Binds a listener for `option`'s address.
