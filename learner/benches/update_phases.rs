@@ -352,7 +352,7 @@ fn lstm_ceiling(
     const ROLLOUTS: usize = 8;
     const ROUNDS: usize = 3;
     let policy = PolicyConfig::default();
-    let (input, hidden) = (policy.mlp_hidden as f64, policy.lstm_hidden as f64);
+    let (input, hidden) = (policy.mlp_hidden as f64, policy.hidden as f64);
     let rows = (base.n_steps * base.num_envs) as f64;
     // Forward and backward (with the input's gradient) of every valid row-step.
     let flops_per_pass = 3.0 * 2.0 * 4.0 * hidden * (input + hidden) * rows;

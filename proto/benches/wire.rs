@@ -131,7 +131,7 @@ fn v1_from_wire(t: TrajectoryV1, spec: &ChunkSpec) -> TrajectoryChunk {
         &state.critic_h,
         &state.critic_c,
     ] {
-        assert_eq!(v.len(), b * spec.lstm_hidden);
+        assert_eq!(v.len(), b * spec.hidden);
         assert!(v.iter().all(|x| x.is_finite()));
     }
     for v in [
@@ -326,7 +326,7 @@ fn chunks() -> (TrajectoryChunk, TrajectoryChunk, ChunkSpec) {
         obs_dim: shape.input_dim,
         num_actions: shape.num_actions,
         n_steps,
-        lstm_hidden: policy.lstm_hidden as usize,
+        hidden: policy.hidden as usize,
         max_envs: num_envs,
         max_steps,
     };

@@ -2,6 +2,7 @@
 
 use dialnav_common::agent::policy::PolicyConfig;
 use dialnav_common::agent::rollout::StalenessPolicy;
+use dialnav_common::agent::sequence::Cell;
 use dialnav_common::env::config::EnvConfig;
 use dialnav_common::env::input::InputKind;
 
@@ -91,17 +92,36 @@ pub fn env_config_from_wire(c: &pb::EnvConfig) -> EnvConfig {
 pub fn policy_config_to_wire(c: &PolicyConfig) -> pb::PolicyConfig {
     pb::PolicyConfig {
         mlp_hidden: c.mlp_hidden,
-        lstm_hidden: c.lstm_hidden,
+        hidden: c.hidden,
         lstm_first: c.lstm_first,
         shared_lstm: c.shared_lstm,
+        cell: match c.cell {
+            Cell::Lstm => pb::RecurrentCell::Lstm,
+            Cell::Gru => pb::RecurrentCell::Gru,
+            Cell::MinGru => pb::RecurrentCell::MinGru,
+        } as i32,
     }
 }
 
 /// The network's shape from the wire, validated.
 pub fn policy_config_from_wire(c: &pb::PolicyConfig) -> Result<PolicyConfig, WireError> {
+    let cell = match pb::RecurrentCell::try_from(c.cell) {
+        Ok(pb::RecurrentCell::Lstm) => Cell::Lstm,
+        Ok(pb::RecurrentCell::Gru) => Cell::Gru,
+        Ok(pb::RecurrentCell::MinGru) => Cell::MinGru,
+        Err(_) => {
+            return Err(WireError::new(
+                WireCode::InvalidArgument,
+                Rejection::OutOfRange,
+                "PolicyConfig.cell",
+                format!("{}: not a recurrent cell of this build", c.cell),
+            ));
+        }
+    };
     let config = PolicyConfig {
         mlp_hidden: c.mlp_hidden,
-        lstm_hidden: c.lstm_hidden,
+        cell,
+        hidden: c.hidden,
         lstm_first: c.lstm_first,
         shared_lstm: c.shared_lstm,
     };
@@ -130,16 +150,23 @@ mod tests {
             ..EnvConfig::default()
         };
         assert_eq!(env_config_from_wire(&env_config_to_wire(&env)), env);
-        let policy = PolicyConfig {
-            mlp_hidden: 32,
-            lstm_hidden: 16,
-            lstm_first: true,
-            shared_lstm: true,
-        };
-        assert_eq!(
-            policy_config_from_wire(&policy_config_to_wire(&policy)).unwrap(),
-            policy
-        );
+        for cell in Cell::ALL {
+            let policy = PolicyConfig {
+                mlp_hidden: 32,
+                cell,
+                hidden: 16,
+                lstm_first: true,
+                shared_lstm: true,
+            };
+            assert_eq!(
+                policy_config_from_wire(&policy_config_to_wire(&policy)).unwrap(),
+                policy
+            );
+        }
+        let mut unknown = policy_config_to_wire(&PolicyConfig::default());
+        unknown.cell = 9;
+        let e = policy_config_from_wire(&unknown).unwrap_err();
+        assert!(e.to_string().contains("PolicyConfig.cell"), "{e}");
         for kind in [InputKind::Joint, InputKind::DpP] {
             assert_eq!(
                 method_from_wire(method_to_wire(kind) as i32, "m").unwrap(),
@@ -161,7 +188,7 @@ mod tests {
         assert_eq!(e.field, "JoinResponse.method");
         let bad = pb::PolicyConfig {
             mlp_hidden: 0,
-            lstm_hidden: 8,
+            hidden: 8,
             ..Default::default()
         };
         assert_eq!(

@@ -394,9 +394,9 @@ mod tests {
             domain_toml: "[domain]".into(),
             policy: PolicyConfig {
                 mlp_hidden: 32,
-                lstm_hidden: 16,
-                lstm_first: false,
+                hidden: 16,
                 shared_lstm: true,
+                ..PolicyConfig::default()
             },
             num_envs: 16,
             n_steps: 32,
@@ -596,9 +596,9 @@ mod tests {
                 "JoinResponse.policy: missing",
             ),
             (
-                Box::new(|r| r.policy.as_mut().unwrap().lstm_hidden = 0),
-                "PolicyConfig.lstm_hidden",
-                "PolicyConfig.lstm_hidden: ",
+                Box::new(|r| r.policy.as_mut().unwrap().hidden = 0),
+                "PolicyConfig.hidden",
+                "PolicyConfig.hidden: ",
             ),
             (
                 Box::new(|r| r.mode = 9),

@@ -26,8 +26,8 @@ pub struct ChunkSpec {
     pub num_actions: usize,
     /// Steps per environment in a chunk.
     pub n_steps: usize,
-    /// LSTM width (the recurrent state is `[B, lstm_hidden]`).
-    pub lstm_hidden: usize,
+    /// The recurrent cell's width (the state is `[B, hidden]` per part).
+    pub hidden: usize,
     /// Most environments one chunk may carry.
     pub max_envs: usize,
     /// The simulator's step limit (bounds episode lengths and env steps).
@@ -356,7 +356,7 @@ pub fn trajectory_from_wire(
     // A compact frame decodes to up to 32 times its size: the decoded chunk
     // is bounded as the frame limit bounds the wire, before anything is
     // decoded, so one call's memory stays bounded.
-    let decoded = decoded_chunk_bytes(b, steps, dim, spec.lstm_hidden);
+    let decoded = decoded_chunk_bytes(b, steps, dim, spec.hidden);
     if decoded > MAX_MESSAGE_BYTES {
         return Err(WireError::new(
             WireCode::OutOfRange,
@@ -390,7 +390,7 @@ pub fn trajectory_from_wire(
     }
     check_len("last_values", &t.last_values, b)?;
     let state = t.initial_state.ok_or_else(|| missing("initial_state"))?;
-    let hb = b * spec.lstm_hidden;
+    let hb = b * spec.hidden;
     for (field, v) in [
         ("initial_state.actor_h", &state.actor_h),
         ("initial_state.actor_c", &state.actor_c),
@@ -504,7 +504,7 @@ mod tests {
         obs_dim: 3,
         num_actions: 4,
         n_steps: 2,
-        lstm_hidden: 2,
+        hidden: 2,
         max_envs: 8,
         max_steps: 10,
     };
@@ -554,7 +554,7 @@ mod tests {
         let big = ChunkSpec {
             obs_dim: 79,
             n_steps: 128,
-            lstm_hidden: 256,
+            hidden: 256,
             max_envs: 4096,
             ..SPEC
         };

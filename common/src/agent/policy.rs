@@ -3,11 +3,12 @@
 //! the same architecture — an actor (logits over the method's actions) and a
 //! critic (one value).
 //!
-//! Switches: `lstm_first` (sb3-contrib's order: LSTM on the input, then the
-//! MLP) and `shared_lstm` (the critic reads the actor's recurrent features,
+//! Switches: `cell` (the LSTM, a GRU or minGRU) and its width `hidden`,
+//! `lstm_first` (sb3-contrib's order: the cell on the input, then the MLP)
+//! and `shared_lstm` (the critic reads the actor's recurrent features,
 //! detached, as sb3-contrib does). Initialisation as sb3-contrib: orthogonal,
 //! gain √2 for hidden layers, 0.01 for the policy head, 1.0 for the value
-//! head, zero biases; the LSTM keeps PyTorch's default, uniform in ±1/√H.
+//! head, zero biases; the cell keeps PyTorch's default, uniform in ±1/√H.
 //!
 //! `Tensor` is not `Sync`: one thread owns a model. Weights travel between
 //! threads as [`FlatWeights`].
@@ -15,7 +16,7 @@
 use serde::{Deserialize, Serialize};
 use tch::nn;
 
-use crate::agent::sequence::{LstmParams, SequenceMethod, run_lstm, starts_from_tensor};
+use crate::agent::sequence::{Cell, SequenceMethod, run_cell, starts_from_tensor};
 use tch::{Device, Kind, Tensor};
 
 /// Why weights do not fit a model.
@@ -53,11 +54,15 @@ pub enum WeightsError {
 pub struct PolicyConfig {
     /// Width of both MLP layers (the paper: 64).
     pub mlp_hidden: i64,
-    /// Width of the LSTM (the paper: 256).
-    pub lstm_hidden: i64,
-    /// sb3-contrib's order: the LSTM first, then the MLP (the paper: MLP first).
+    /// The recurrent cell: `lstm` (the paper), `gru` or `min-gru`.
+    pub cell: Cell,
+    /// Width of the recurrent cell (the paper: 256; older configs name it
+    /// `lstm_hidden`).
+    #[serde(alias = "lstm_hidden")]
+    pub hidden: i64,
+    /// sb3-contrib's order: the cell first, then the MLP (the paper: MLP first).
     pub lstm_first: bool,
-    /// One LSTM for actor and critic; the critic reads it detached.
+    /// One recurrent body for actor and critic; the critic reads it detached.
     pub shared_lstm: bool,
 }
 
@@ -65,7 +70,8 @@ impl Default for PolicyConfig {
     fn default() -> Self {
         PolicyConfig {
             mlp_hidden: 64,
-            lstm_hidden: 256,
+            cell: Cell::Lstm,
+            hidden: 256,
             lstm_first: false,
             shared_lstm: false,
         }
@@ -85,10 +91,7 @@ pub struct PolicyConfigError {
 impl PolicyConfig {
     /// Checks the widths.
     pub fn validate(&self) -> Result<(), PolicyConfigError> {
-        for (field, v) in [
-            ("mlp_hidden", self.mlp_hidden),
-            ("lstm_hidden", self.lstm_hidden),
-        ] {
+        for (field, v) in [("mlp_hidden", self.mlp_hidden), ("hidden", self.hidden)] {
             if !(1..=4096).contains(&v) {
                 return Err(PolicyConfigError {
                     field,
@@ -100,13 +103,15 @@ impl PolicyConfig {
     }
 }
 
-/// One network body: the MLP and the LSTM, in either order.
+/// One network body: the MLP and the recurrent cell, in either order.
 #[derive(Debug)]
 struct Body {
     l1: nn::Linear,
     l2: nn::Linear,
-    /// weight_ih, weight_hh, bias_ih, bias_hh (PyTorch's names, `l0`).
-    lstm: LstmParams,
+    cell: Cell,
+    /// The cell's weights in aten's order and PyTorch's names (`l0`):
+    /// weight_ih, weight_hh, bias_ih, bias_hh; minGRU's weight_ih, bias_ih.
+    rnn: Vec<Tensor>,
     hidden: i64,
     lstm_first: bool,
 }
@@ -124,37 +129,49 @@ fn orthogonal_linear(p: nn::Path<'_>, input: i64, output: i64, gain: f64) -> nn:
     )
 }
 
-/// A one-layer LSTM's parameters, PyTorch's default initialisation.
-fn lstm_params(p: nn::Path<'_>, input: i64, hidden: i64) -> LstmParams {
+/// A one-layer cell's parameters under `p / NAME` (`lstm`, `gru`,
+/// `min_gru`), PyTorch's default initialisation, uniform in ±1/√H.
+fn cell_params(p: &nn::Path<'_>, cell: Cell, input: i64, hidden: i64) -> Vec<Tensor> {
     let k = 1.0 / (hidden as f64).sqrt();
     let u = nn::Init::Uniform { lo: -k, up: k };
-    [
-        p.var("weight_ih_l0", &[4 * hidden, input], u),
-        p.var("weight_hh_l0", &[4 * hidden, hidden], u),
-        p.var("bias_ih_l0", &[4 * hidden], u),
-        p.var("bias_hh_l0", &[4 * hidden], u),
-    ]
+    let rows = cell.gates() * hidden;
+    let p = p / match cell {
+        Cell::Lstm => "lstm",
+        Cell::Gru => "gru",
+        Cell::MinGru => "min_gru",
+    };
+    if cell.reads_state() {
+        vec![
+            p.var("weight_ih_l0", &[rows, input], u),
+            p.var("weight_hh_l0", &[rows, hidden], u),
+            p.var("bias_ih_l0", &[rows], u),
+            p.var("bias_hh_l0", &[rows], u),
+        ]
+    } else {
+        vec![
+            p.var("weight_ih_l0", &[rows, input], u),
+            p.var("bias_ih_l0", &[rows], u),
+        ]
+    }
 }
 
 impl Body {
     fn new(p: &nn::Path<'_>, input: i64, c: &PolicyConfig) -> Body {
         let gain = 2f64.sqrt();
-        let (h, m) = (c.lstm_hidden, c.mlp_hidden);
-        let (l1_in, lstm_in) = if c.lstm_first { (h, input) } else { (input, m) };
+        let (h, m) = (c.hidden, c.mlp_hidden);
+        let (l1_in, cell_in) = if c.lstm_first { (h, input) } else { (input, m) };
         Body {
             l1: orthogonal_linear(p / "l1", l1_in, m, gain),
             l2: orthogonal_linear(p / "l2", m, m, gain),
-            lstm: lstm_params(p / "lstm", lstm_in, h),
+            cell: c.cell,
+            rnn: cell_params(p, c.cell, cell_in, h),
             hidden: h,
             lstm_first: c.lstm_first,
         }
     }
 
     fn zero_state(&self, batch: i64) -> nn::LSTMState {
-        let z = Tensor::zeros(
-            [1, batch, self.hidden],
-            (Kind::Float, self.lstm[0].device()),
-        );
+        let z = Tensor::zeros([1, batch, self.hidden], (Kind::Float, self.rnn[0].device()));
         nn::LSTMState((z.shallow_clone(), z))
     }
 
@@ -179,8 +196,9 @@ impl Body {
         } else {
             self.mlp(&x, kind)
         };
-        let params = self.lstm.each_ref().map(|p| cast(p, kind));
-        let (out, last) = run_lstm(
+        let params: Vec<Tensor> = self.rnn.iter().map(|p| cast(p, kind)).collect();
+        let (out, last) = run_cell(
+            self.cell,
             method,
             &params,
             &z,
@@ -206,7 +224,8 @@ impl Body {
         Body {
             l1: linear_handle(&self.l1),
             l2: linear_handle(&self.l2),
-            lstm: self.lstm.each_ref().map(Tensor::shallow_clone),
+            cell: self.cell,
+            rnn: self.rnn.iter().map(Tensor::shallow_clone).collect(),
             hidden: self.hidden,
             lstm_first: self.lstm_first,
         }
@@ -412,7 +431,7 @@ impl ActorCritic {
         let features = if config.lstm_first {
             config.mlp_hidden
         } else {
-            config.lstm_hidden
+            config.hidden
         };
         let pi = orthogonal_linear(&root / "pi", features, actions, 0.01);
         let vf = orthogonal_linear(&root / "vf", features, 1, 1.0);
@@ -659,6 +678,38 @@ mod tests {
     }
 
     #[test]
+    fn each_cell_has_its_weights() {
+        for (cell, rnn) in [
+            (Cell::Lstm, 4 * 32 * (64 + 32 + 2)),
+            (Cell::Gru, 3 * 32 * (64 + 32 + 2)),
+            (Cell::MinGru, 2 * 32 * (64 + 1)),
+        ] {
+            let config = PolicyConfig {
+                cell,
+                hidden: 32,
+                ..PolicyConfig::default()
+            };
+            let m = model(&config);
+            let vars = m.var_store().variables();
+            let count: i64 = vars.values().map(|t| t.numel() as i64).sum();
+            let per_body = (79 * 64 + 64) + (64 * 64 + 64) + rnn;
+            assert_eq!(count, 2 * per_body + (32 * 20 + 20) + 33, "{cell:?}");
+            assert_eq!(
+                vars.keys().filter(|k| k.starts_with("actor.lstm.")).count(),
+                if cell == Cell::Lstm { 4 } else { 0 },
+                "{cell:?}: only the LSTM keeps the paper's names"
+            );
+            // The state keeps its two parts whatever the cell; a GRU's and
+            // minGRU's c stays zero.
+            let obs = Tensor::randn([4, 2, 79], (Kind::Float, Device::Cpu));
+            let starts = Tensor::zeros([4, 2], (Kind::Float, Device::Cpu));
+            let (_, next) = m.forward_seq(&obs, &starts, &m.zero_state(2));
+            let c_norm = f64::try_from(next.actor.0.1.abs().sum(Kind::Float)).unwrap();
+            assert_eq!(c_norm == 0.0, !cell.has_c(), "{cell:?}");
+        }
+    }
+
+    #[test]
     fn heads_are_initialised_as_sb3() {
         let m = model(&PolicyConfig::default());
         let vars = m.var_store().variables();
@@ -693,6 +744,17 @@ mod tests {
             },
             PolicyConfig {
                 shared_lstm: true,
+                ..PolicyConfig::default()
+            },
+            PolicyConfig {
+                cell: Cell::Gru,
+                hidden: 32,
+                ..PolicyConfig::default()
+            },
+            PolicyConfig {
+                cell: Cell::MinGru,
+                hidden: 32,
+                lstm_first: true,
                 ..PolicyConfig::default()
             },
         ] {
@@ -797,7 +859,7 @@ mod tests {
         assert_eq!(a.to_flat(), b.to_flat());
         let mut c = ActorCritic::new(
             &PolicyConfig {
-                lstm_hidden: 8,
+                hidden: 8,
                 ..PolicyConfig::default()
             },
             79,

@@ -363,7 +363,7 @@ impl RolloutWorker {
             RunShape::new(batch.layout().kind, batch.sim()).num_actions,
             Device::Cpu,
         );
-        let hidden = config.lstm_hidden;
+        let hidden = config.hidden;
         if snapshot
             .state
             .iter()
@@ -487,7 +487,7 @@ mod tests {
     fn concatenated_chunks_keep_every_environment_sequence() {
         let sim = Arc::new(Sim::paper());
         let config = PolicyConfig {
-            lstm_hidden: 8,
+            hidden: 8,
             mlp_hidden: 8,
             ..PolicyConfig::default()
         };
@@ -559,7 +559,7 @@ mod tests {
             assert_eq!(all.terminated()[4..], part.terminated()[..]);
         }
         let config = PolicyConfig {
-            lstm_hidden: 8,
+            hidden: 8,
             mlp_hidden: 8,
             ..PolicyConfig::default()
         };
@@ -591,7 +591,7 @@ mod tests {
     fn chunks_have_their_shapes_and_are_reproducible() {
         let sim = Arc::new(Sim::paper());
         let config = PolicyConfig {
-            lstm_hidden: 16,
+            hidden: 16,
             mlp_hidden: 8,
             ..PolicyConfig::default()
         };
@@ -650,7 +650,7 @@ mod dpp_tests {
     fn dpp_chunks_count_macro_steps() {
         let sim = Arc::new(Sim::paper());
         let config = PolicyConfig {
-            lstm_hidden: 16,
+            hidden: 16,
             mlp_hidden: 8,
             ..PolicyConfig::default()
         };

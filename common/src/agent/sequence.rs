@@ -1,8 +1,14 @@
-//! Running an LSTM over `[T, B]` rollout sequences whose episodes start
-//! anywhere inside them, exactly: the state is zeroed before every episode
-//! start and taken from the chunk's stored initial state otherwise.
+//! Running a recurrent cell ([`Cell`]: the paper's LSTM, a GRU or minGRU)
+//! over `[T, B]` rollout sequences whose episodes start anywhere inside
+//! them, exactly: the state is zeroed before every episode start and taken
+//! from the chunk's stored initial state otherwise.
 //!
-//! Five exact ways, selectable for measurement ([`SequenceMethod`]):
+//! The LSTM and the GRU are torch's fused cells, run by the methods below;
+//! minGRU's gates do not read the state, so its products run once over the
+//! whole sequence and only an elementwise recurrence steps through time.
+//!
+//! Five exact ways for the fused cells, selectable for measurement
+//! ([`SequenceMethod`]):
 //! - `StepLoop`: one fused LSTM call per time step, the state multiplied by a
 //!   keep-mask before each (what the rollout does);
 //! - `Packed`: the sequences cut at episode starts into segments, sorted by
@@ -128,8 +134,107 @@ impl SegmentPlan {
     }
 }
 
-/// The LSTM's parameters, in aten's order: weight_ih, weight_hh, bias_ih, bias_hh.
-pub type LstmParams = [Tensor; 4];
+/// The recurrent cell of a network (`policy.cell`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Cell {
+    /// The paper's LSTM: state (h, c), four gates, `4H × (in + H)` weights.
+    #[default]
+    Lstm,
+    /// PyTorch's GRU: state h, three gates, `3H × (in + H)` weights.
+    Gru,
+    /// minGRU (Feng et al. 2024, "Were RNNs all we needed?"): the gate and
+    /// the candidate read the input only, `z = σ(W_z x)`, `h̃ = W_h x`,
+    /// `h = (1 − z) ⊙ h_prev + z ⊙ h̃`, so every product is one matrix
+    /// product over the whole sequence and the recurrence is elementwise;
+    /// `2H × in` weights.
+    MinGru,
+}
+
+impl Cell {
+    /// Every cell, in the order the config lists them.
+    pub const ALL: [Cell; 3] = [Cell::Lstm, Cell::Gru, Cell::MinGru];
+
+    /// The config's name of the cell.
+    pub fn name(self) -> &'static str {
+        match self {
+            Cell::Lstm => "lstm",
+            Cell::Gru => "gru",
+            Cell::MinGru => "min-gru",
+        }
+    }
+
+    /// Gate rows per hidden unit: the height of the weights is this × H.
+    pub fn gates(self) -> i64 {
+        match self {
+            Cell::Lstm => 4,
+            Cell::Gru => 3,
+            Cell::MinGru => 2,
+        }
+    }
+
+    /// Whether the state has a cell part `c` besides `h` (the LSTM's); the
+    /// other cells carry a `c` of zeros through untouched, so every state
+    /// has the same two parts whatever the cell.
+    pub fn has_c(self) -> bool {
+        self == Cell::Lstm
+    }
+
+    /// Whether the gates read the previous state (the fused cells), so the
+    /// sequence methods apply; minGRU's do not and it runs its own loop.
+    pub fn reads_state(self) -> bool {
+        self != Cell::MinGru
+    }
+}
+
+/// One fused multi-step call of `cell` (LSTM or GRU) over `x [L, R, in]`
+/// from `(h, c)` (`[1, R, H]`): the outputs `[L, R, H]` and the final
+/// state; a GRU passes `c` through.
+fn fused(
+    cell: Cell,
+    x: &Tensor,
+    h: &Tensor,
+    c: &Tensor,
+    params: &[&Tensor],
+) -> (Tensor, Tensor, Tensor) {
+    match cell {
+        Cell::Lstm => x.lstm(&[h, c], params, true, 1, 0.0, true, false, false),
+        Cell::Gru => {
+            let (out, hy) = x.gru(h, params, true, 1, 0.0, true, false, false);
+            (out, hy, c.shallow_clone())
+        }
+        Cell::MinGru => unreachable!("minGRU runs its own loop"),
+    }
+}
+
+/// minGRU over `z [T, B, in]` from `h0 [1, B, H]`, the state zeroed before
+/// each step where `starts` is set; `params` are `[weight_ih (2H × in),
+/// bias_ih (2H)]`, the gate's rows first. Returns the outputs `[T, B, H]`
+/// and the final `h`. Both products run once over all `T × B` rows; only
+/// the elementwise recurrence steps through time.
+fn min_gru(params: &[&Tensor], z: &Tensor, starts: &[bool], h0: &Tensor) -> (Tensor, Tensor) {
+    let size = z.size();
+    let (t_len, b) = (size[0], size[1]);
+    let hidden = h0.size()[2];
+    let gates = z.linear(params[0], Some(params[1]));
+    let gate = gates.narrow(2, 0, hidden).sigmoid();
+    let candidate = gates.narrow(2, hidden, hidden);
+    let keep: Vec<f32> = starts.iter().map(|&s| if s { 0.0 } else { 1.0 }).collect();
+    let keep = Tensor::from_slice(&keep)
+        .view([t_len, b, 1])
+        .to_device(z.device())
+        .to_kind(z.kind());
+    // h_t = a_t ⊙ h_{t−1} + u_t with a = keep ⊙ (1 − z), u = z ⊙ h̃.
+    let decay: Tensor = gate.ones_like().g_sub(&gate) * &keep;
+    let update: Tensor = &gate * &candidate;
+    let mut h = h0.squeeze_dim(0);
+    let mut outs = Vec::with_capacity(t_len as usize);
+    for t in 0..t_len {
+        h = decay.get(t) * &h + update.get(t);
+        outs.push(h.shallow_clone());
+    }
+    (Tensor::stack(&outs, 0), h.unsqueeze(0))
+}
 
 fn state_per_segment(plan: &SegmentPlan, h0: &Tensor, c0: &Tensor) -> (Tensor, Tensor) {
     // Row b of the padded state is zero: segments that start an episode read it.
@@ -152,11 +257,15 @@ fn final_state(plan: &SegmentPlan, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
     (h.index_select(1, &idx), c.index_select(1, &idx))
 }
 
-/// Runs the LSTM over `z [T, B, in]` from `(h0, c0)` (`[1, B, H]`), zeroing
+/// Runs `cell` over `z [T, B, in]` from `(h0, c0)` (`[1, B, H]`), zeroing
 /// the state before each step where `starts` (`[T, B]`, row-major) is set.
-pub fn run_lstm(
+/// `params` in aten's order (weight_ih, weight_hh, bias_ih, bias_hh; for
+/// minGRU weight_ih, bias_ih). minGRU runs its own loop whatever `method`
+/// says, and gives the final state.
+pub fn run_cell(
+    cell: Cell,
     method: SequenceMethod,
-    params: &LstmParams,
+    params: &[Tensor],
     z: &Tensor,
     starts: &[bool],
     h0: &Tensor,
@@ -166,6 +275,10 @@ pub fn run_lstm(
     let (t_len, b, input) = (size[0], size[1], size[2]);
     let hidden = h0.size()[2];
     let params: Vec<&Tensor> = params.iter().collect();
+    if cell == Cell::MinGru {
+        let (out, h) = min_gru(&params, z, starts, h0);
+        return (out, Some((h, c0.shallow_clone())));
+    }
     match method {
         SequenceMethod::StepLoop => {
             let keep: Vec<f32> = starts.iter().map(|&s| if s { 0.0 } else { 1.0 }).collect();
@@ -179,16 +292,7 @@ pub fn run_lstm(
                 let k = keep.get(t).view([1, b, 1]);
                 h = &h * &k;
                 c = &c * &k;
-                let (out, h2, c2) = z.get(t).unsqueeze(0).lstm(
-                    &[&h, &c],
-                    &params,
-                    true,
-                    1,
-                    0.0,
-                    true,
-                    false,
-                    false,
-                );
+                let (out, h2, c2) = fused(cell, &z.get(t).unsqueeze(0), &h, &c, &params);
                 outs.push(out.squeeze_dim(0));
                 (h, c) = (h2, c2);
             }
@@ -200,30 +304,46 @@ pub fn run_lstm(
             let data = flat.index_select(0, &Tensor::from_slice(&plan.pack).to_device(z.device()));
             let (hs, cs) = state_per_segment(&plan, h0, c0);
             let batch_sizes = Tensor::from_slice(&plan.batch_sizes);
-            let (out, h, c) = Tensor::lstm_data(
-                &data,
-                &batch_sizes,
-                &[&hs, &cs],
-                &params,
-                true,
-                1,
-                0.0,
-                true,
-                false,
-            );
+            let (out, h, c) = match cell {
+                Cell::Gru => {
+                    let (out, h) = Tensor::gru_data(
+                        &data,
+                        &batch_sizes,
+                        &hs,
+                        &params,
+                        true,
+                        1,
+                        0.0,
+                        true,
+                        false,
+                    );
+                    (out, h, cs)
+                }
+                _ => Tensor::lstm_data(
+                    &data,
+                    &batch_sizes,
+                    &[&hs, &cs],
+                    &params,
+                    true,
+                    1,
+                    0.0,
+                    true,
+                    false,
+                ),
+            };
             let unpack = Tensor::from_slice(&plan.unpack()).to_device(z.device());
             let out = out.index_select(0, &unpack).view([t_len, b, hidden]);
             (out, Some(final_state(&plan, &h, &c)))
         }
         SequenceMethod::Padded => (
-            padded_buckets(&params, z, starts, h0, c0, Buckets::One),
+            padded_buckets(cell, &params, z, starts, h0, c0, Buckets::One),
             None,
         ),
         SequenceMethod::Bucketed => (
-            padded_buckets(&params, z, starts, h0, c0, Buckets::LeastCost),
+            padded_buckets(cell, &params, z, starts, h0, c0, Buckets::LeastCost),
             None,
         ),
-        SequenceMethod::Chunked => (chunked(&params, z, starts, h0, c0), None),
+        SequenceMethod::Chunked => (chunked(cell, &params, z, starts, h0, c0), None),
     }
 }
 
@@ -406,6 +526,7 @@ enum Buckets {
 /// recurs from update to update, so a long run asks oneDNN for the same few
 /// shapes (kernels and workspaces) instead of new ones at every update.
 fn padded_buckets(
+    cell: Cell,
     params: &[&Tensor],
     z: &Tensor,
     starts: &[bool],
@@ -435,7 +556,7 @@ fn padded_buckets(
             padded_state(&hs, segments.clone(), bucket.rows),
             padded_state(&cs, segments, bucket.rows),
         );
-        let (out, _, _) = x.lstm(&[&h, &c], params, true, 1, 0.0, true, false, false);
+        let (out, _, _) = fused(cell, &x, &h, &c, params);
         calls.output(&out);
     }
     calls.gather_back()
@@ -449,7 +570,14 @@ fn padded_buckets(
 /// rows for the rest of it and its later outputs are never read; padding
 /// rows start from a zero state; so the result is exact, and the gradients
 /// flow from chunk to chunk through the carried state.
-fn chunked(params: &[&Tensor], z: &Tensor, starts: &[bool], h0: &Tensor, c0: &Tensor) -> Tensor {
+fn chunked(
+    cell: Cell,
+    params: &[&Tensor],
+    z: &Tensor,
+    starts: &[bool],
+    h0: &Tensor,
+    c0: &Tensor,
+) -> Tensor {
     let mut calls = PaddedCalls::new(z, starts, h0);
     let (mut h, mut c) = state_per_segment(&calls.plan, h0, c0);
     for chunk in plan_chunks(&calls.plan.batch_sizes, calls.t_len) {
@@ -459,7 +587,7 @@ fn chunked(params: &[&Tensor], z: &Tensor, starts: &[bool], h0: &Tensor, c0: &Te
             padded_state(&h, segments.clone(), chunk.rows),
             padded_state(&c, segments, chunk.rows),
         );
-        let (out, hy, cy) = x.lstm(&[&hx, &cx], params, true, 1, 0.0, true, false, false);
+        let (out, hy, cy) = fused(cell, &x, &hx, &cx, params);
         calls.output(&out);
         (h, c) = (hy, cy);
     }
@@ -603,15 +731,25 @@ mod tests {
         }
     }
 
-    fn params(input: i64, hidden: i64) -> LstmParams {
+    fn params(input: i64, hidden: i64) -> Vec<Tensor> {
+        cell_params(Cell::Lstm, input, hidden)
+    }
+
+    fn cell_params(cell: Cell, input: i64, hidden: i64) -> Vec<Tensor> {
         let k = 1.0 / (hidden as f64).sqrt();
         let u = |s: &[i64]| (Tensor::rand(s, (Kind::Float, Device::Cpu)) * 2.0 - 1.0) * k;
-        [
-            u(&[4 * hidden, input]),
-            u(&[4 * hidden, hidden]),
-            u(&[4 * hidden]),
-            u(&[4 * hidden]),
-        ]
+        let g = cell.gates() * hidden;
+        match cell {
+            Cell::MinGru => vec![u(&[g, input]), u(&[g])],
+            _ => vec![u(&[g, input]), u(&[g, hidden]), u(&[g]), u(&[g])],
+        }
+    }
+
+    /// Leaves that take gradients, copies of `p`.
+    fn leaves(p: &[Tensor]) -> Vec<Tensor> {
+        p.iter()
+            .map(|x| x.detach().set_requires_grad(true))
+            .collect()
     }
 
     #[test]
@@ -714,17 +852,8 @@ mod tests {
         let c0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu));
         let p = params(input, hidden);
         let run = |method| {
-            let leaf: Vec<Tensor> = p
-                .iter()
-                .map(|x| x.detach().set_requires_grad(true))
-                .collect();
-            let lp = [
-                leaf[0].shallow_clone(),
-                leaf[1].shallow_clone(),
-                leaf[2].shallow_clone(),
-                leaf[3].shallow_clone(),
-            ];
-            let (out, _) = run_lstm(method, &lp, &z, &starts, &h0, &c0);
+            let leaf = leaves(&p);
+            let (out, _) = run_cell(Cell::Lstm, method, &leaf, &z, &starts, &h0, &c0);
             (&out * &out).sum(Kind::Float).backward();
             (out.detach(), leaf[1].grad(), leaf[0].grad())
         };
@@ -743,61 +872,125 @@ mod tests {
 
     #[test]
     fn the_five_methods_agree_on_outputs_state_and_gradients() {
-        tch::manual_seed(5);
-        let (t, b, input, hidden) = (12, 5, 7, 6);
-        let mut starts = vec![false; t * b];
-        for (i, s) in starts.iter_mut().enumerate() {
-            *s = (i * 7919) % 5 == 0 || i < b && i % 2 == 0;
+        for cell in [Cell::Lstm, Cell::Gru] {
+            tch::manual_seed(5);
+            let (t, b, input, hidden) = (12, 5, 7, 6);
+            let mut starts = vec![false; t * b];
+            for (i, s) in starts.iter_mut().enumerate() {
+                *s = (i * 7919) % 5 == 0 || i < b && i % 2 == 0;
+            }
+            let z = Tensor::randn([t as i64, b as i64, input], (Kind::Float, Device::Cpu));
+            let h0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu));
+            // A GRU has no cell state: its c is the zeros it starts from.
+            let c0 = match cell {
+                Cell::Lstm => Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu)),
+                _ => Tensor::zeros([1, b as i64, hidden], (Kind::Float, Device::Cpu)),
+            };
+            let p = cell_params(cell, input, hidden);
+            let mut results = Vec::new();
+            for method in [
+                SequenceMethod::StepLoop,
+                SequenceMethod::Packed,
+                SequenceMethod::Padded,
+                SequenceMethod::Bucketed,
+                SequenceMethod::Chunked,
+            ] {
+                let leaf = leaves(&p);
+                let zl = z.detach().set_requires_grad(true);
+                let (out, state) = run_cell(cell, method, &leaf, &zl, &starts, &h0, &c0);
+                (&out * &out).sum(Kind::Float).backward();
+                let state = state.map(|(h, c)| (h.detach(), c.detach()));
+                results.push((out.detach(), state, leaf[1].grad(), zl.grad()));
+            }
+            let (o, state, g, gz) = &results[0];
+            let (h, c) = state.as_ref().unwrap();
+            if cell == Cell::Gru {
+                assert!(c.equal(&c0), "{cell:?}: c stays zero");
+            }
+            for (i, (o2, state2, g2, gz2)) in results.iter().enumerate().skip(1) {
+                assert!(
+                    o.allclose(o2, 1e-5, 1e-6, false),
+                    "{cell:?}: outputs differ for method {i}"
+                );
+                if let Some((h2, c2)) = state2 {
+                    assert!(
+                        h.allclose(h2, 1e-5, 1e-6, false) && c.allclose(c2, 1e-5, 1e-6, false),
+                        "{cell:?}: state {i}"
+                    );
+                }
+                assert!(
+                    g.allclose(g2, 1e-4, 1e-5, false),
+                    "{cell:?}: weight gradients differ for method {i}"
+                );
+                assert!(
+                    gz.allclose(gz2, 1e-4, 1e-5, false),
+                    "{cell:?}: input gradients differ for method {i}"
+                );
+            }
         }
+    }
+
+    /// minGRU against its definition written out step by step: outputs,
+    /// the final state, the state zeroed at episode starts, and every
+    /// method giving the same (it runs one loop whatever the method).
+    #[test]
+    fn min_gru_is_its_definition() {
+        tch::manual_seed(7);
+        let (t, b, input, hidden) = (9, 3, 4, 5);
+        let starts: Vec<bool> = (0..t * b).map(|i| i % 7 == 2).collect();
         let z = Tensor::randn([t as i64, b as i64, input], (Kind::Float, Device::Cpu));
         let h0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu));
-        let c0 = Tensor::randn([1, b as i64, hidden], (Kind::Float, Device::Cpu));
-        let p = params(input, hidden);
-        let mut results = Vec::new();
+        let c0 = Tensor::zeros([1, b as i64, hidden], (Kind::Float, Device::Cpu));
+        let p = cell_params(Cell::MinGru, input, hidden);
+        let (out, state) = run_cell(
+            Cell::MinGru,
+            SequenceMethod::Bucketed,
+            &p,
+            &z,
+            &starts,
+            &h0,
+            &c0,
+        );
+        let (h_last, c_last) = state.expect("minGRU gives the final state");
+        assert!(c_last.equal(&c0));
+        let w: Vec<Vec<f32>> = Vec::try_from(&p[0]).unwrap();
+        let bias: Vec<f32> = Vec::try_from(&p[1]).unwrap();
+        let zs: Vec<Vec<Vec<f32>>> = Vec::try_from(&z).unwrap();
+        let mut h: Vec<Vec<f32>> = Vec::<Vec<Vec<f32>>>::try_from(&h0).unwrap().remove(0);
+        let outs: Vec<Vec<Vec<f32>>> = Vec::try_from(&out).unwrap();
+        for step in 0..t {
+            for env in 0..b {
+                if starts[step * b + env] {
+                    h[env].iter_mut().for_each(|x| *x = 0.0);
+                }
+                let x = &zs[step][env];
+                let row = |r: usize| bias[r] + w[r].iter().zip(x).map(|(a, v)| a * v).sum::<f32>();
+                for k in 0..hidden as usize {
+                    let gate = 1.0 / (1.0 + (-row(k)).exp());
+                    let candidate = row(hidden as usize + k);
+                    h[env][k] = (1.0 - gate) * h[env][k] + gate * candidate;
+                    let got = outs[step][env][k];
+                    assert!(
+                        (got - h[env][k]).abs() < 1e-5,
+                        "t={step} b={env} k={k}: {got} vs {}",
+                        h[env][k]
+                    );
+                }
+            }
+        }
+        let last: Vec<Vec<f32>> = Vec::<Vec<Vec<f32>>>::try_from(&h_last).unwrap().remove(0);
+        for env in 0..b {
+            for k in 0..hidden as usize {
+                assert!((last[env][k] - h[env][k]).abs() < 1e-5);
+            }
+        }
         for method in [
             SequenceMethod::StepLoop,
             SequenceMethod::Packed,
-            SequenceMethod::Padded,
-            SequenceMethod::Bucketed,
             SequenceMethod::Chunked,
         ] {
-            let leaf: Vec<Tensor> = p
-                .iter()
-                .map(|x| x.detach().set_requires_grad(true))
-                .collect();
-            let zl = z.detach().set_requires_grad(true);
-            let lp = [
-                leaf[0].shallow_clone(),
-                leaf[1].shallow_clone(),
-                leaf[2].shallow_clone(),
-                leaf[3].shallow_clone(),
-            ];
-            let (out, state) = run_lstm(method, &lp, &zl, &starts, &h0, &c0);
-            (&out * &out).sum(Kind::Float).backward();
-            let state = state.map(|(h, c)| (h.detach(), c.detach()));
-            results.push((out.detach(), state, leaf[1].grad(), zl.grad()));
-        }
-        let (o, state, g, gz) = &results[0];
-        let (h, c) = state.as_ref().unwrap();
-        for (i, (o2, state2, g2, gz2)) in results.iter().enumerate().skip(1) {
-            assert!(
-                o.allclose(o2, 1e-5, 1e-6, false),
-                "outputs differ for method {i}"
-            );
-            if let Some((h2, c2)) = state2 {
-                assert!(
-                    h.allclose(h2, 1e-5, 1e-6, false) && c.allclose(c2, 1e-5, 1e-6, false),
-                    "state {i}"
-                );
-            }
-            assert!(
-                g.allclose(g2, 1e-4, 1e-5, false),
-                "weight gradients differ for method {i}"
-            );
-            assert!(
-                gz.allclose(gz2, 1e-4, 1e-5, false),
-                "input gradients differ for method {i}"
-            );
+            let (other, _) = run_cell(Cell::MinGru, method, &p, &z, &starts, &h0, &c0);
+            assert!(other.equal(&out), "{method:?}");
         }
     }
 }

@@ -570,7 +570,7 @@ mod tests {
     #[test]
     fn a_checkpoint_loads_onto_any_device() {
         let mut config = RunConfig::default();
-        config.policy.lstm_hidden = 16;
+        config.policy.hidden = 16;
         config.policy.mlp_hidden = 8;
         let root = std::env::temp_dir().join(format!("dialnav-ckpt-dev-{}", std::process::id()));
         for from in devices() {
@@ -634,7 +634,7 @@ mod tests {
         let config = RunConfig::default();
         let small = {
             let mut c = config.clone();
-            c.policy.lstm_hidden = 16;
+            c.policy.hidden = 16;
             c
         };
         let dir = std::env::temp_dir().join(format!("dialnav-ckpt-shape-{}", std::process::id()));
@@ -698,7 +698,7 @@ mod tests {
     /// A small learner whose weights depend on `seed`.
     fn small(seed: u64) -> (RunConfig, Learner) {
         let mut config = RunConfig::default();
-        config.policy.lstm_hidden = 16;
+        config.policy.hidden = 16;
         config.policy.mlp_hidden = 8;
         let l = learner(&config, seed, Device::Cpu);
         (config, l)

@@ -34,7 +34,7 @@ fn max_actor_envs(config: &RunConfig, shape: RunShape) -> usize {
             b,
             config.ppo.n_steps,
             shape.input_dim,
-            config.policy.lstm_hidden as usize,
+            config.policy.hidden as usize,
         ) <= MAX_MESSAGE_BYTES
     };
     (1..=MAX_ACTOR_ENVS).rev().find(|&b| fits(b)).unwrap_or(1)
@@ -124,7 +124,7 @@ impl Hub {
                 obs_dim: shape.input_dim,
                 num_actions: shape.num_actions,
                 n_steps: config.ppo.n_steps,
-                lstm_hidden: config.policy.lstm_hidden as usize,
+                hidden: config.policy.hidden as usize,
                 max_envs: max_actor_envs(config, shape),
                 max_steps: config.env.max_steps,
             },

@@ -9,13 +9,15 @@ use dialnav_common::agent::policy::PolicyConfig;
 use crate::train::ppo::{AdvantageEstimator, PpoConfig, PpoRatio};
 
 /// Floating-point operations of one network's forward matrix products for
-/// one row (one environment step): `2·m·k` per `[m, k]` weight, the LSTM's
-/// two (`4H × input` and `4H × H`), the two MLP layers and the head of
-/// `outputs`; and, apart, the first layer's share (its backward needs no
-/// input gradient).
+/// one row (one environment step): `2·m·k` per `[m, k]` weight, the cell's
+/// (the LSTM's `4H × input` and `4H × H`, the GRU's `3H × …`, minGRU's
+/// `2H × input` alone), the two MLP layers and the head of `outputs`; and,
+/// apart, the first layer's share (its backward needs no input gradient).
 fn network_forward_per_row(policy: &PolicyConfig, input_dim: f64, outputs: f64) -> (f64, f64) {
-    let (m, h) = (policy.mlp_hidden as f64, policy.lstm_hidden as f64);
-    let lstm = |input: f64| 2.0 * 4.0 * h * (input + h);
+    let (m, h) = (policy.mlp_hidden as f64, policy.hidden as f64);
+    let gates = policy.cell.gates() as f64;
+    let reads_state = if policy.cell.reads_state() { h } else { 0.0 };
+    let lstm = |input: f64| 2.0 * gates * h * (input + reads_state);
     if policy.lstm_first {
         let first = lstm(input_dim);
         (first + 2.0 * h * m + 2.0 * m * m + 2.0 * m * outputs, first)
@@ -44,7 +46,7 @@ pub fn update_flops(
         let features = if policy.lstm_first {
             policy.mlp_hidden
         } else {
-            policy.lstm_hidden
+            policy.hidden
         };
         (2.0 * features as f64, 2.0 * features as f64)
     } else {
@@ -62,6 +64,7 @@ pub fn update_flops(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use dialnav_common::agent::sequence::Cell;
 
     /// The paper's networks (79 inputs, 20 actions: the joint policy), by
     /// hand: actor 2·79·64 + 2·64·64 + 2·1024·(64 + 256) + 2·256·20 =
@@ -89,8 +92,8 @@ mod tests {
         let policy = PolicyConfig {
             lstm_first: true,
             mlp_hidden: 2,
-            lstm_hidden: 3,
-            shared_lstm: false,
+            hidden: 3,
+            ..PolicyConfig::default()
         };
         let ppo = PpoConfig {
             num_envs: 1,
@@ -106,5 +109,32 @@ mod tests {
         );
         let expected = 3.0 * (actor + critic) - 2.0 * 192.0;
         assert_eq!(update_flops(&policy, &ppo, 5, 4), expected);
+    }
+
+    /// The GRU has three gates where the LSTM has four; minGRU two, on the
+    /// input only.
+    #[test]
+    fn each_cell_counts_its_gates() {
+        let ppo = PpoConfig {
+            num_envs: 1,
+            n_steps: 1,
+            n_epochs: 1,
+            ..PpoConfig::default()
+        };
+        let count = |cell| {
+            let policy = PolicyConfig {
+                cell,
+                mlp_hidden: 2,
+                hidden: 3,
+                ..PolicyConfig::default()
+            };
+            update_flops(&policy, &ppo, 5, 4)
+        };
+        // Per network and row the cell's products are 2·g·3·(2 + 3) for the
+        // fused cells, 2·2·3·2 for minGRU; three passes' worth (F + 2F) each
+        // for actor and critic.
+        let lstm = count(Cell::Lstm);
+        assert_eq!(lstm - count(Cell::Gru), 2.0 * 3.0 * 2.0 * 3.0 * 5.0);
+        assert_eq!(lstm - count(Cell::MinGru), 2.0 * 3.0 * (120.0 - 24.0));
     }
 }

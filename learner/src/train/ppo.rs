@@ -49,6 +49,14 @@ pub struct PpoConfig {
     /// taken (sb3's `target_kl`: unset, no limit).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target_kl: Option<f64>,
+    /// Truncated back-propagation through time: cut each environment's
+    /// `n_steps` into segments of this many steps (it must divide
+    /// `n_steps`), each starting from the state the current network reaches
+    /// there, so no gradient crosses a segment edge while the state carries
+    /// across it; minibatches are then `minibatch_size / bptt_steps`
+    /// segments, shuffled. Unset (sb3-contrib): whole sequences.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bptt_steps: Option<usize>,
     /// Torch intra-op threads of the update. Local mode alternates rollouts
     /// and updates, so both cores of a 2-core machine serve the update (2,
     /// the default); use 1 where other processes keep cores busy. With
@@ -142,6 +150,7 @@ impl Default for PpoConfig {
             adam_eps: 1e-5,
             normalize_advantage: true,
             target_kl: None,
+            bptt_steps: None,
             torch_threads: 2,
             parallel_networks: true,
             sequence: SequenceMethod::Bucketed,
@@ -327,16 +336,31 @@ impl PpoConfig {
                 return err(field, "must be at least 1".into());
             }
         }
+        if let Some(k) = self.bptt_steps
+            && (k == 0 || !self.n_steps.is_multiple_of(k))
+        {
+            return err(
+                "bptt_steps",
+                format!(
+                    "{k} must divide n_steps ({}) and be at least 1",
+                    self.n_steps
+                ),
+            );
+        }
         let rollout = self.num_envs * self.n_steps;
+        let (sequence, name) = match self.bptt_steps {
+            Some(k) => (k, "bptt_steps"),
+            None => (self.n_steps, "n_steps"),
+        };
         if self.minibatch_size == 0
-            || !self.minibatch_size.is_multiple_of(self.n_steps)
+            || !self.minibatch_size.is_multiple_of(sequence)
             || !rollout.is_multiple_of(self.minibatch_size)
         {
             return err(
                 "minibatch_size",
                 format!(
-                    "{} must be a multiple of n_steps ({}) that divides num_envs × n_steps ({rollout})",
-                    self.minibatch_size, self.n_steps
+                    "{} must be a multiple of {name} ({sequence}) that divides num_envs × n_steps ({rollout})",
+                    self.minibatch_size
                 ),
             );
         }
@@ -740,6 +764,7 @@ mod tests {
             assert_eq!(bad.validate().unwrap_err().field, "target_kl");
         }
         assert_eq!((c.advantages, c.ratio, c.target_kl), (None, None, None));
+        assert_eq!(c.bptt_steps, None);
         let v: PpoConfig = toml::from_str("advantages = \"vtrace\"").unwrap();
         assert_eq!(v.advantages, Some(AdvantageEstimator::Vtrace));
         let e = toml::from_str::<PpoConfig>("advantages = \"retrace\"").unwrap_err();
@@ -748,6 +773,36 @@ mod tests {
         assert_eq!(d.ratio, Some(PpoRatio::Decoupled));
         let e = toml::from_str::<PpoConfig>("ratio = \"proximal\"").unwrap_err();
         assert!(e.to_string().contains("proximal"), "{e}");
+    }
+
+    #[test]
+    fn bptt_segments_divide_the_rollout_and_size_the_minibatches() {
+        let with = |bptt_steps, minibatch_size| PpoConfig {
+            num_envs: 8,
+            n_steps: 128,
+            bptt_steps,
+            minibatch_size,
+            ..PpoConfig::default()
+        };
+        with(Some(32), 256).validate().unwrap();
+        with(Some(128), 1024).validate().unwrap();
+        for k in [0, 3, 256] {
+            let e = with(Some(k), 1024).validate().unwrap_err();
+            assert_eq!(e.field, "bptt_steps", "{k}");
+        }
+        // Minibatches are whole segments: 64 steps are two segments of 32,
+        // half a sequence of 128; 192 steps do not divide the rollout.
+        with(Some(32), 64).validate().unwrap();
+        with(Some(32), 192).validate().unwrap_err();
+        let e = with(None, 64).validate().unwrap_err();
+        assert!(e.message.contains("n_steps (128)"), "{}", e.message);
+        let e = with(Some(32), 48).validate().unwrap_err();
+        assert!(e.message.contains("bptt_steps (32)"), "{}", e.message);
+        // Unset is not written, so the paper's configs read as before.
+        let text = toml::to_string(&PpoConfig::default()).unwrap();
+        assert!(!text.contains("bptt_steps"), "{text}");
+        let set: PpoConfig = toml::from_str("bptt_steps = 16").unwrap();
+        assert_eq!(set.bptt_steps, Some(16));
     }
 
     #[test]

@@ -6,7 +6,12 @@
 //! initial state (zeroed at episode starts inside the sequence), through
 //! the same masked recurrent forward the rollout used. Minibatches are whole
 //! environment sequences (`minibatch_size / n_steps` of them), reshuffled
-//! every epoch by the learner's own generator.
+//! every epoch by the learner's own generator. With `ppo.bptt_steps = K`
+//! (truncated back-propagation through time) each sequence is first cut
+//! into segments of K steps, each starting from the state the current
+//! network reaches there (one no-grad pass over the chunk when the update
+//! starts), so gradients stop at segment edges while the state carries
+//! across them; minibatches are then `minibatch_size / K` segments.
 //!
 //! The model, Adam's moments and every tensor of the update live on the
 //! learner's device (`--device`); a chunk's data moves there once per
@@ -382,8 +387,18 @@ impl Learner {
 
     /// `chunk` ready for its minibatches: its data moved to the device once
     /// (every minibatch picks from it; a no-op on the CPU) with its
-    /// advantages and targets, and the explained variance of its values.
+    /// advantages and targets, cut into `ppo.bptt_steps` segments where set,
+    /// and the explained variance of its values.
     fn prepare(&self, chunk: &TrajectoryChunk) -> (Rollout, f64) {
+        let (mut rollout, ev) = self.prepare_whole(chunk);
+        if let Some(k) = self.ppo.bptt_steps {
+            rollout = rollout.into_segments(k, &self.model);
+        }
+        (rollout, ev)
+    }
+
+    /// [`Learner::prepare`] without cutting the rollout into segments.
+    fn prepare_whole(&self, chunk: &TrajectoryChunk) -> (Rollout, f64) {
         let (t_len, b) = (chunk.n_steps as i64, chunk.num_envs as i64);
         let device = self.device();
         let tb = |v: &[f32]| Tensor::from_slice(v).view([t_len, b]).to_device(device);
@@ -394,6 +409,9 @@ impl Learner {
             advantages: tb(&e.advantages),
             returns: tb(&e.targets),
             tensors,
+            starts: chunk.episode_starts.clone(),
+            steps: chunk.n_steps,
+            columns: chunk.num_envs,
         };
         (rollout, explained_variance(&e.baseline, &e.targets))
     }
@@ -403,20 +421,20 @@ impl Learner {
         let start = Instant::now();
         let mut phases = UpdatePhases::default();
         let (rollout, ev) = self.prepare(chunk);
-        let envs_per_mb = (self.ppo.minibatch_size / chunk.n_steps).clamp(1, chunk.num_envs);
+        let envs_per_mb = (self.ppo.minibatch_size / rollout.steps).clamp(1, rollout.columns);
         phases.prepare_seconds += start.elapsed().as_secs_f64();
 
         // Means over the minibatches measured; the gradient norm over those stepped.
         let (mut sums, mut measured) = ([0.0f64; 5], 0.0);
         let (mut grad_norms, mut steps) = (0.0, 0.0);
-        let mut order: Vec<i64> = (0..chunk.num_envs as i64).collect();
+        let mut order: Vec<i64> = (0..rollout.columns as i64).collect();
         let mut epochs = 0;
         'epochs: for _ in 0..self.ppo.n_epochs {
             order.shuffle(&mut self.rng);
             epochs += 1;
             for mb in order.chunks(envs_per_mb) {
                 let picked = Instant::now();
-                let batch = rollout.minibatch(chunk, mb, self.ppo.normalize_advantage);
+                let batch = rollout.minibatch(mb, self.ppo.normalize_advantage);
                 phases.prepare_seconds += picked.elapsed().as_secs_f64();
                 self.opt.zero_grad();
                 let (actor, critic) = self.backward(&batch);
@@ -504,18 +522,95 @@ struct Minibatch {
 }
 
 /// A chunk ready for its minibatches, on the learner's device: its
-/// tensors and what the update trains it towards, `[T, B]`.
+/// tensors and what the update trains it towards, `[T, B]` — or, cut into
+/// truncated-BPTT segments, `[K, B·T/K]`, column `w·B + b` the `w`-th
+/// segment of environment `b`.
 struct Rollout {
     tensors: ChunkTensors,
     old_log_probs: Tensor,
     advantages: Tensor,
     returns: Tensor,
+    /// `[steps, columns]` row-major: an episode starts on that step.
+    starts: Vec<bool>,
+    /// Steps per column.
+    steps: usize,
+    /// Sequences (environments, or segments) side by side.
+    columns: usize,
 }
 
 impl Rollout {
-    /// The minibatch of environments `envs` (their whole sequences), its
-    /// advantages normalised over it where `normalize` says so.
-    fn minibatch(&self, chunk: &TrajectoryChunk, envs: &[i64], normalize: bool) -> Minibatch {
+    /// The rollout cut into segments of `k` steps (`k` divides its
+    /// steps), each from the state `model` reaches at its first step: the
+    /// states come from a no-grad pass over the whole rollout, window by
+    /// window, so they are what the rollout's own state would be under the
+    /// current weights; no gradient crosses a segment edge.
+    fn into_segments(self, k: usize, model: &ActorCritic) -> Rollout {
+        let (t_len, b) = (self.steps, self.columns);
+        let windows = t_len / k;
+        if windows <= 1 {
+            return self;
+        }
+        let ChunkTensors { obs, actions, init } = self.tensors;
+        let starts_of = |w: usize| self.starts[w * k * b..(w + 1) * k * b].to_vec();
+        // The state at the first step of every window, in window order.
+        let mut states = vec![init];
+        tch::no_grad(|| {
+            for w in 0..windows - 1 {
+                let window = obs.narrow(0, (w * k) as i64, k as i64);
+                let (_, last) =
+                    model.forward_with(&window, &starts_of(w), &states[w], SequenceMethod::Packed);
+                let last = last.expect("the packed run gives the final state");
+                states.push(last);
+            }
+        });
+        let cat = |parts: Vec<&Tensor>| Tensor::cat(&parts, 1);
+        let init = RecurrentState {
+            actor: tch::nn::LSTMState((
+                cat(states.iter().map(|s| &s.actor.0.0).collect()),
+                cat(states.iter().map(|s| &s.actor.0.1).collect()),
+            )),
+            critic: tch::nn::LSTMState((
+                cat(states.iter().map(|s| &s.critic.0.0).collect()),
+                cat(states.iter().map(|s| &s.critic.0.1).collect()),
+            )),
+        };
+        let (k64, w64, b64) = (k as i64, windows as i64, b as i64);
+        // [T, B, ...] → [W, K, B, ...] → [K, W, B, ...] → [K, W·B, ...].
+        let segments = |t: &Tensor| {
+            let mut shape = t.size();
+            let rest = shape.split_off(2);
+            let mut split = vec![w64, k64, b64];
+            split.extend(&rest);
+            let mut permute: Vec<i64> = vec![1, 0, 2];
+            permute.extend((3..3 + rest.len() as i64).collect::<Vec<_>>());
+            let mut merged = vec![k64, w64 * b64];
+            merged.extend(&rest);
+            t.view(split.as_slice())
+                .permute(permute.as_slice())
+                .reshape(merged.as_slice())
+        };
+        let starts = (0..k)
+            .flat_map(|step| (0..windows).flat_map(move |w| (0..b).map(move |env| (w, step, env))))
+            .map(|(w, step, env)| self.starts[(w * k + step) * b + env])
+            .collect();
+        Rollout {
+            tensors: ChunkTensors {
+                obs: segments(&obs),
+                actions: segments(&actions),
+                init,
+            },
+            old_log_probs: segments(&self.old_log_probs),
+            advantages: segments(&self.advantages),
+            returns: segments(&self.returns),
+            starts,
+            steps: k,
+            columns: windows * b,
+        }
+    }
+
+    /// The minibatch of columns `envs` (whole sequences), its advantages
+    /// normalised over it where `normalize` says so.
+    fn minibatch(&self, envs: &[i64], normalize: bool) -> Minibatch {
         let ChunkTensors { obs, actions, init } = &self.tensors;
         let idx = Tensor::from_slice(envs).to_device(obs.device());
         let pick = |t: &Tensor| t.index_select(1, &idx);
@@ -526,9 +621,9 @@ impl Rollout {
         }
         Minibatch {
             obs: pick(obs),
-            starts: (0..chunk.n_steps)
-                .flat_map(|t| envs.iter().map(move |&j| t * chunk.num_envs + j as usize))
-                .map(|i| chunk.episode_starts[i])
+            starts: (0..self.steps)
+                .flat_map(|t| envs.iter().map(move |&j| t * self.columns + j as usize))
+                .map(|i| self.starts[i])
                 .collect(),
             state: RecurrentState {
                 actor: pick_state(&init.actor),
@@ -736,7 +831,7 @@ mod tests {
         let sim = Arc::new(Sim::paper());
         let shape = RunShape::new(InputKind::Joint, &sim);
         let policy = PolicyConfig {
-            lstm_hidden: 16,
+            hidden: 16,
             mlp_hidden: 8,
             ..PolicyConfig::default()
         };
@@ -841,6 +936,50 @@ mod tests {
             .zip(b)
             .map(|(x, y)| (x - y).abs())
             .fold(0.0, f32::max)
+    }
+
+    /// Truncated BPTT: the segments start from the states the network
+    /// reaches there, so their forward gives the whole sequences' outputs
+    /// exactly (only the gradients stop at the edges); every step lands in
+    /// one segment with its own advantage, and the update takes
+    /// `rollout / minibatch_size` steps per epoch over the segments.
+    #[test]
+    fn bptt_segments_carry_the_state_and_keep_every_step() {
+        let ppo = PpoConfig {
+            bptt_steps: Some(8),
+            minibatch_size: 32,
+            ..small_ppo()
+        };
+        let (mut learner, chunk) = learner_and_chunk_with(ppo, Device::Cpu, 5);
+        assert!(
+            chunk.episode_starts[4 * 8..].iter().any(|&s| s),
+            "episodes start inside the chunk"
+        );
+        let (whole, _) = learner.prepare_whole(&chunk);
+        let (cut, _) = learner.prepare(&chunk);
+        assert_eq!((cut.steps, cut.columns), (8, 16));
+        let forward = |r: &Rollout| {
+            let t = &r.tensors;
+            tch::no_grad(|| {
+                learner
+                    .model()
+                    .forward_with(&t.obs, &r.starts, &t.init, SequenceMethod::StepLoop)
+                    .0
+                    .logits
+            })
+        };
+        // [K, W·B, A] back to [T, B, A].
+        let back = forward(&cut)
+            .view([8, 4, 4, -1])
+            .permute([1, 0, 2, 3])
+            .reshape([32, 4, -1]);
+        let gap = f64::try_from((back - forward(&whole)).abs().max()).unwrap();
+        assert!(gap < 1e-5, "segment outputs differ by {gap}");
+        let regroup = |t: &Tensor| t.view([8, 4, 4]).permute([1, 0, 2]).reshape([32, 4]);
+        assert!(regroup(&cut.advantages).equal(&whole.advantages));
+        assert!(regroup(&cut.tensors.actions).equal(&whole.tensors.actions));
+        let stats = learner.update(&chunk);
+        assert_eq!((stats.epochs, stats.optimizer_steps), (4, 16));
     }
 
     /// Without a target every epoch steps every minibatch; a target KL far
@@ -984,7 +1123,7 @@ mod tests {
         let (mut learner, chunk) = learner_and_chunk_with(ppo, Device::Cpu, 7);
         let stats = learner.update(&chunk);
         let (rollout, _) = learner.prepare(&chunk);
-        let batch = rollout.minibatch(&chunk, &[2, 0, 3, 1], true);
+        let batch = rollout.minibatch(&[2, 0, 3, 1], true);
         learner.opt.zero_grad();
         learner.backward(&batch);
         let mut grads: Vec<(String, Tensor)> = learner

@@ -185,7 +185,7 @@ fn a_fresh_run_started_from_a_checkpoint_begins_with_its_policy() {
     let mut dpp = short.clone();
     dpp.train.method = dialnav_learner::policies::Method::DpP;
     let mut smaller = short.clone();
-    smaller.policy.lstm_hidden = 32;
+    smaller.policy.hidden = 32;
     let paper = dialnav_common::env::domain::PAPER_DOMAIN_TOML;
     for (name, config, domain, says) in [
         ("method", &dpp, domain.as_str(), "dp-p"),

@@ -9,14 +9,14 @@ use std::sync::Arc;
 
 use dialnav_common::agent::policy::{ActorCritic, PolicyConfig, RecurrentState};
 use dialnav_common::agent::rollout::{PolicyVersion, RolloutWorker, TrajectoryChunk};
-use dialnav_common::agent::sequence::{SegmentPlan, SequenceMethod, plan_chunks, run_lstm};
+use dialnav_common::agent::sequence::{Cell, SegmentPlan, SequenceMethod, plan_chunks, run_cell};
 use dialnav_common::env::input::InputKind;
 use dialnav_common::env::sim::Sim;
 use tch::{Device, Kind, Tensor};
 
 fn config() -> PolicyConfig {
     PolicyConfig {
-        lstm_hidden: 16,
+        hidden: 16,
         mlp_hidden: 8,
         ..PolicyConfig::default()
     }
@@ -195,7 +195,7 @@ fn chunks_in_bf16_err_no_more_than_buckets() {
             leaf[3].to_kind(kind),
         ];
         let (h, c) = (h0.to_kind(kind), c0.to_kind(kind));
-        let (out, _) = run_lstm(method, &lp, &z.to_kind(kind), &starts, &h, &c);
+        let (out, _) = run_cell(Cell::Lstm, method, &lp, &z.to_kind(kind), &starts, &h, &c);
         let out = out.to_kind(Kind::Float);
         (&out * &out).sum(Kind::Float).backward();
         (out.detach(), leaf[1].grad())
