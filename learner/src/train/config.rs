@@ -61,10 +61,10 @@ pub enum Preset {
     Tuned,
     /// Ours, not the paper's: for a 1,000,000-step budget (its
     /// `train.total_steps`). `tuned`'s discount with a constant learning
-    /// rate, 8 environments and minibatches of 1,024 (four times the
-    /// updates per env step), a target KL of 0.02, an entropy bonus of
-    /// 0.01 annealed linearly to 0 and GAE's λ = 0.9 instead of 0.95
-    /// (docs/RESULTS.md, "The fast preset: 0.90 within 1 M env steps").
+    /// rate, 8 environments, a target KL of 0.02, an entropy bonus of 0.01
+    /// annealed linearly to 0, GAE's λ = 0.9, and a third of the update's
+    /// cost: an LSTM of 128, truncated BPTT over segments of 32 steps and
+    /// minibatches of 512 (docs/RESULTS.md, "The fast preset").
     Fast,
 }
 
@@ -124,7 +124,9 @@ impl Preset {
         }
         if self == Preset::Fast {
             c.ppo.num_envs = 8;
-            c.ppo.minibatch_size = 1024;
+            c.ppo.minibatch_size = 512;
+            c.ppo.bptt_steps = Some(32);
+            c.policy.hidden = 128;
             c.ppo.target_kl = Some(0.02);
             c.ppo.ent_coef = 0.01;
             c.ppo.ent_schedule = crate::train::ppo::Schedule::Linear;
@@ -437,6 +439,7 @@ mod tests {
                 ppo: PpoConfig {
                     num_envs: paper.ppo.num_envs,
                     minibatch_size: paper.ppo.minibatch_size,
+                    bptt_steps: None,
                     target_kl: None,
                     ent_coef: paper.ppo.ent_coef,
                     ent_schedule: paper.ppo.ent_schedule,
@@ -444,10 +447,13 @@ mod tests {
                     ..fast.ppo.clone()
                 },
                 train: TrainConfig::default(),
+                policy: PolicyConfig::default(),
                 ..fast.clone()
             },
             "fast is tuned's discount at a constant rate plus what it names"
         );
+        assert_eq!(fast.policy.hidden, 128);
+        assert_eq!(fast.ppo.bptt_steps, Some(32));
         assert_eq!(fast.train.total_steps, 1_000_000);
         assert_eq!(fast.ppo.target_kl, Some(0.02));
         assert_eq!(fast.ppo.gae_lambda, 0.9);

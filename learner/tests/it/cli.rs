@@ -905,7 +905,9 @@ fn preset_fast_trains_with_its_settings() {
         .unwrap();
     let ppo = &config["ppo"];
     assert_eq!(ppo["num_envs"].as_integer(), Some(8));
-    assert_eq!(ppo["minibatch_size"].as_integer(), Some(1024));
+    assert_eq!(ppo["minibatch_size"].as_integer(), Some(512));
+    assert_eq!(ppo["bptt_steps"].as_integer(), Some(32));
+    assert_eq!(config["policy"]["hidden"].as_integer(), Some(128));
     assert_eq!(ppo["gamma"].as_float(), Some(0.999));
     assert_eq!(ppo["gae_lambda"].as_float(), Some(0.9));
     assert_eq!(ppo["target_kl"].as_float(), Some(0.02));
