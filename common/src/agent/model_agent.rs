@@ -182,7 +182,7 @@ pub fn decide_together(model: &ActorCritic, sessions: &mut [&mut PolicySession])
         actor: tch::nn::LSTMState((cat(|s| &s.actor.0.0), cat(|s| &s.actor.0.1))),
         critic: tch::nn::LSTMState((cat(|s| &s.critic.0.0), cat(|s| &s.critic.0.1))),
     };
-    let (logits, _, next) = model.step(&x, &starts, &state);
+    let (logits, next) = model.act_step(&x, &starts, &state);
     sessions
         .iter_mut()
         .enumerate()

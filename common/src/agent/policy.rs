@@ -575,6 +575,37 @@ impl ActorCritic {
         })
     }
 
+    /// The actor alone for one step of `B` environments: logits `[B, A]`
+    /// and the next state, whose critic part is `state`'s, untouched — what
+    /// acting needs (evaluation, the policy server), the critic's pass left
+    /// out. The logits are [`ActorCritic::step`]'s, bit for bit. No autograd.
+    pub fn act_step(
+        &self,
+        obs: &Tensor,
+        starts: &Tensor,
+        state: &RecurrentState,
+    ) -> (Tensor, RecurrentState) {
+        tch::no_grad(|| {
+            let kind = self.compute_kind;
+            let (features, next) = self.actor.seq(
+                &obs.unsqueeze(0),
+                &starts_from_tensor(&starts.unsqueeze(0)),
+                &state.actor,
+                SequenceMethod::StepLoop,
+                kind,
+            );
+            let logits = linear(&features, &self.pi, kind)
+                .to_kind(Kind::Float)
+                .squeeze_dim(0);
+            let critic = nn::LSTMState((
+                state.critic.0.0.shallow_clone(),
+                state.critic.0.1.shallow_clone(),
+            ));
+            let actor = next.expect("the step loop gives the final state");
+            (logits, RecurrentState { actor, critic })
+        })
+    }
+
     /// The values only, for bootstrapping (`obs [B, in]` with the state that
     /// precedes it).
     pub fn values(&self, obs: &Tensor, starts: &Tensor, state: &RecurrentState) -> Tensor {
@@ -706,6 +737,37 @@ mod tests {
             let (_, next) = m.forward_seq(&obs, &starts, &m.zero_state(2));
             let c_norm = f64::try_from(next.actor.0.1.abs().sum(Kind::Float)).unwrap();
             assert_eq!(c_norm == 0.0, !cell.has_c(), "{cell:?}");
+        }
+    }
+
+    #[test]
+    fn acting_alone_gives_the_steps_logits_bit_for_bit() {
+        for config in [
+            PolicyConfig::default(),
+            PolicyConfig {
+                shared_lstm: true,
+                ..PolicyConfig::default()
+            },
+            PolicyConfig {
+                cell: Cell::MinGru,
+                hidden: 16,
+                ..PolicyConfig::default()
+            },
+        ] {
+            let m = model(&config);
+            let obs = Tensor::randn([5, 3, 79], (Kind::Float, Device::Cpu));
+            let starts =
+                Tensor::from_slice(&[1f32, 1., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0.])
+                    .view([5, 3]);
+            let (mut both, mut alone) = (m.zero_state(3), m.zero_state(3));
+            for t in 0..5 {
+                let (logits, _, next) = m.step(&obs.get(t), &starts.get(t), &both);
+                let (acted, next_alone) = m.act_step(&obs.get(t), &starts.get(t), &alone);
+                assert!(logits.equal(&acted), "{config:?} t={t}");
+                assert!(next.actor.0.0.equal(&next_alone.actor.0.0));
+                assert!(next.actor.0.1.equal(&next_alone.actor.0.1));
+                (both, alone) = (next, next_alone);
+            }
         }
     }
 

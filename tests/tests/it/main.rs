@@ -10,6 +10,7 @@ mod linking;
 mod properties;
 mod rules;
 mod statistics;
+mod time_to;
 mod wire_fields;
 
 #[cfg(feature = "agent")]
