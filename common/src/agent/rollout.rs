@@ -11,13 +11,18 @@
 //! its step 0.
 
 use std::sync::Arc;
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::thread::JoinHandle;
 
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::agent::policy::{ActorCritic, FlatWeights, PolicyConfig, RecurrentState, WeightsError};
+use crate::agent::policy::{
+    ActorCritic, CriticNetwork, FlatWeights, PolicyConfig, RecurrentState, WeightsError,
+};
+use crate::agent::sequence::SequenceMethod;
 use crate::env::batch::{EnvBatch, SnapshotMismatch};
 use crate::env::input::{InputKind, RunShape};
 use crate::env::seeds::{SlotGroup, slot_sampling_seed};
@@ -262,6 +267,76 @@ pub struct RolloutWorker {
     /// `[B]` each environment's action sampling (its slot's stream).
     rngs: Vec<Xoshiro256PlusPlus>,
     n_steps: usize,
+    /// With [`RolloutWorker::with_parallel_critic`]: the thread the
+    /// critic's step runs on while the actor's runs on this one.
+    critic: Option<CriticThread>,
+}
+
+/// One critic step's input: observations `[B, in]`, episode starts and the
+/// critic's state.
+type CriticStep = (Tensor, Vec<bool>, tch::nn::LSTMState);
+
+/// A thread of its own (one torch thread) that owns a handle on the
+/// critic's variables and runs its steps: the values `[B]` and the next
+/// critic state. The handle shares the model's variables, so new weights
+/// loaded between chunks reach it.
+#[derive(Debug)]
+struct CriticThread {
+    to: Option<Sender<CriticStep>>,
+    from: Receiver<(Tensor, tch::nn::LSTMState)>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl CriticThread {
+    fn spawn(critic: CriticNetwork) -> CriticThread {
+        let (to, requests) = channel::<CriticStep>();
+        let (replies, from) = channel();
+        let thread = std::thread::Builder::new()
+            .name("rollout-critic".into())
+            .spawn(move || {
+                tch::set_num_threads(1);
+                while let Ok((obs, starts, state)) = requests.recv() {
+                    let (values, next) = tch::no_grad(|| {
+                        critic.values(&obs.unsqueeze(0), &starts, &state, SequenceMethod::StepLoop)
+                    });
+                    let next = next.expect("the step loop gives the final state");
+                    if replies.send((values.squeeze_dim(0), next)).is_err() {
+                        return;
+                    }
+                }
+            })
+            .expect("spawn the rollout's critic thread");
+        CriticThread {
+            to: Some(to),
+            from,
+            thread: Some(thread),
+        }
+    }
+
+    /// Starts a step; [`CriticThread::finish`] takes its result.
+    fn start(&self, obs: &Tensor, starts: &[bool], state: &tch::nn::LSTMState) {
+        let state = tch::nn::LSTMState((state.0.0.shallow_clone(), state.0.1.shallow_clone()));
+        self.to
+            .as_ref()
+            .expect("open until dropped")
+            .send((obs.shallow_clone(), starts.to_vec(), state))
+            .expect("the critic thread runs while the worker does");
+    }
+
+    fn finish(&self) -> (Tensor, tch::nn::LSTMState) {
+        self.from
+            .recv()
+            .expect("the critic thread answers every step")
+    }
+}
+
+impl Drop for CriticThread {
+    fn drop(&mut self) {
+        self.to.take();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 impl RolloutWorker {
@@ -323,7 +398,20 @@ impl RolloutWorker {
                 })
                 .collect(),
             n_steps,
+            critic: None,
         }
+    }
+
+    /// Runs the critic's step of every batch step on a second thread while
+    /// the actor's runs on this one (separate networks; a shared body has
+    /// no critic of its own and steps as before): for local mode, whose
+    /// rollouts alternate with the updates, so a second core is idle during
+    /// them. The same logits, values and states bit for bit.
+    pub fn with_parallel_critic(mut self) -> RolloutWorker {
+        if let Some((_, critic)) = self.model.networks() {
+            self.critic = Some(CriticThread::spawn(critic));
+        }
+        self
     }
 
     /// Swaps in a new policy version (between chunks, never mid-chunk).
@@ -381,6 +469,7 @@ impl RolloutWorker {
             starts: snapshot.starts,
             rngs: snapshot.rngs,
             n_steps: snapshot.n_steps,
+            critic: None,
         })
     }
 
@@ -400,7 +489,19 @@ impl RolloutWorker {
         for t in 0..t_len {
             let obs = Tensor::from_slice(self.batch.obs()).view([b as i64, dim as i64]);
             let starts = bools(&self.starts);
-            let (logits, values, next) = self.model.step(&obs, &starts, &self.state);
+            let (logits, values, next) = match &self.critic {
+                Some(critic) => {
+                    critic.start(&obs, &self.starts, &self.state.critic);
+                    let (logits, acted) = self.model.act_step(&obs, &starts, &self.state);
+                    let (values, next_critic) = critic.finish();
+                    let next = RecurrentState {
+                        actor: acted.actor,
+                        critic: next_critic,
+                    };
+                    (logits, values, next)
+                }
+                None => self.model.step(&obs, &starts, &self.state),
+            };
             let log_p = logits.log_softmax(-1, Kind::Float);
             let log_p: Vec<f32> = Vec::try_from(log_p.flatten(0, -1)).expect("f32 logits");
             let values: Vec<f32> = Vec::try_from(values).expect("f32 values");
@@ -481,6 +582,39 @@ mod tests {
             !lag2.accepts(v(5), v(4)),
             "a future version is never accepted"
         );
+    }
+
+    /// The critic on its own thread changes nothing: the same chunks, bit
+    /// for bit, over several chunks and a change of weights.
+    #[test]
+    fn a_parallel_critic_collects_the_same_chunks() {
+        let sim = Arc::new(Sim::paper());
+        let config = PolicyConfig {
+            hidden: 16,
+            mlp_hidden: 8,
+            ..PolicyConfig::default()
+        };
+        let first = ActorCritic::new_seeded(&config, 79, 20, Device::Cpu, 3).to_flat();
+        let second = ActorCritic::new_seeded(&config, 79, 20, Device::Cpu, 4).to_flat();
+        let chunks = |parallel: bool| {
+            let mut w = RolloutWorker::new(sim.clone(), InputKind::Joint, &config, 4, 40, 9);
+            if parallel {
+                w = w.with_parallel_critic();
+                assert!(w.critic.is_some());
+            }
+            let mut out = Vec::new();
+            for weights in [&first, &first, &second] {
+                w.set_weights(PolicyVersion(1), weights).unwrap();
+                out.push(w.collect());
+            }
+            out
+        };
+        let (one, two) = (chunks(false), chunks(true));
+        assert!(
+            one[0].episode_starts[4..].iter().any(|&s| s),
+            "episodes end inside a chunk"
+        );
+        assert_eq!(one, two);
     }
 
     #[test]

@@ -198,7 +198,7 @@ pub fn run_local_until(
                 // would contend with the update's and slow it down
                 // (docs/results/distributed/NOTES.md).
                 tch::set_num_threads(1);
-                match start.worker {
+                let worker = match start.worker {
                     Some(s) => RolloutWorker::restore(start.sim, &policy, s),
                     None => Ok(RolloutWorker::new(
                         start.sim,
@@ -208,7 +208,17 @@ pub fn run_local_until(
                         ppo.n_steps,
                         seed,
                     )),
-                }
+                };
+                // The rollouts alternate with the updates, so the update's
+                // second core is idle during them: the critic's steps run
+                // there (the same chunks bit for bit).
+                worker.map(|w| {
+                    if ppo.networks_in_parallel() {
+                        w.with_parallel_critic()
+                    } else {
+                        w
+                    }
+                })
             },
             stop,
         )

@@ -59,12 +59,13 @@ pub enum Preset {
     /// retry round about as much as its step costs (docs/RESULTS.md, "The
     /// tuned preset (γ = 0.999)").
     Tuned,
-    /// Ours, not the paper's: for a 1,000,000-step budget (its
+    /// Ours, not the paper's: for a 1,500,000-step budget (its
     /// `train.total_steps`). `tuned`'s discount with a constant learning
     /// rate, 8 environments, a target KL of 0.02, an entropy bonus of 0.01
-    /// annealed linearly to 0, GAE's λ = 0.9, and a third of the update's
-    /// cost: an LSTM of 128, truncated BPTT over segments of 32 steps and
-    /// minibatches of 512 (docs/RESULTS.md, "The fast preset").
+    /// annealed linearly to 0, GAE's λ = 0.9, and about a third of the
+    /// paper's update cost per env step: an LSTM of 128, 5 epochs, truncated
+    /// BPTT over segments of 32 steps in minibatches of 512
+    /// (docs/RESULTS.md, "The fast preset").
     Fast,
 }
 
@@ -126,12 +127,13 @@ impl Preset {
             c.ppo.num_envs = 8;
             c.ppo.minibatch_size = 512;
             c.ppo.bptt_steps = Some(32);
+            c.ppo.n_epochs = 5;
             c.policy.hidden = 128;
             c.ppo.target_kl = Some(0.02);
             c.ppo.ent_coef = 0.01;
             c.ppo.ent_schedule = crate::train::ppo::Schedule::Linear;
             c.ppo.gae_lambda = 0.9;
-            c.train.total_steps = 1_000_000;
+            c.train.total_steps = 1_500_000;
         }
         c
     }
@@ -440,6 +442,7 @@ mod tests {
                     num_envs: paper.ppo.num_envs,
                     minibatch_size: paper.ppo.minibatch_size,
                     bptt_steps: None,
+                    n_epochs: paper.ppo.n_epochs,
                     target_kl: None,
                     ent_coef: paper.ppo.ent_coef,
                     ent_schedule: paper.ppo.ent_schedule,
@@ -454,7 +457,8 @@ mod tests {
         );
         assert_eq!(fast.policy.hidden, 128);
         assert_eq!(fast.ppo.bptt_steps, Some(32));
-        assert_eq!(fast.train.total_steps, 1_000_000);
+        assert_eq!(fast.train.total_steps, 1_500_000);
+        assert_eq!(fast.ppo.n_epochs, 5);
         assert_eq!(fast.ppo.target_kl, Some(0.02));
         assert_eq!(fast.ppo.gae_lambda, 0.9);
         for preset in Preset::ALL {

@@ -907,6 +907,7 @@ fn preset_fast_trains_with_its_settings() {
     assert_eq!(ppo["num_envs"].as_integer(), Some(8));
     assert_eq!(ppo["minibatch_size"].as_integer(), Some(512));
     assert_eq!(ppo["bptt_steps"].as_integer(), Some(32));
+    assert_eq!(ppo["n_epochs"].as_integer(), Some(5));
     assert_eq!(config["policy"]["hidden"].as_integer(), Some(128));
     assert_eq!(ppo["gamma"].as_float(), Some(0.999));
     assert_eq!(ppo["gae_lambda"].as_float(), Some(0.9));
