@@ -30,10 +30,10 @@
 //!   the calls run as many steps one after the other as the longest segment
 //!   has (the buckets run their lengths' sum), each step on more rows.
 //!   Shapes from the same small set as the buckets'. Not the default: the
-//!   fast preset learns worse with it (docs/RESULTS.md, "The fast preset:
-//!   0.90 within 1 M env steps"), for a reason not found yet — its bf16
-//!   error is the buckets' (tests/tests/it/recurrent.rs,
-//!   `chunks_in_bf16_err_no_more_than_buckets`).
+//!   LSTM-256 fast preset learned worse with it
+//!   (docs/results/fast/NOTES.md, "Chunks against buckets on the fast
+//!   preset"), for a reason not found yet — its bf16 error is the buckets'
+//!   (tests/tests/it/recurrent.rs, `chunks_in_bf16_err_no_more_than_buckets`).
 //!
 //! All five return outputs `[T, B, H]` in the input's order; the step loop
 //! and the packed run also return the state after the last step.

@@ -26,15 +26,31 @@ pub enum OptimStateError {
     },
 }
 
+/// Which moments a step updates.
+#[derive(Debug, Clone, Copy)]
+enum Moments {
+    /// Every parameter's, on the flat buffers.
+    All,
+    /// One parameter's views.
+    Param(usize),
+}
+
 /// Adam's state for a list of parameters, in a fixed order.
+///
+/// The moments of all parameters live in one flat buffer each (`m[i]`,
+/// `v[i]` are views into it), so a step over every parameter is a handful
+/// of calls on the whole buffer rather than a handful per parameter; each
+/// element sees the same arithmetic either way.
 #[derive(Debug)]
 pub struct Adam {
     /// The parameters, as the model's variables (sorted by name).
     params: Vec<(String, Tensor)>,
-    /// First moments, one per parameter.
+    /// First moments, one per parameter: views into `m_flat`.
     m: Vec<Tensor>,
-    /// Second moments, one per parameter.
+    /// Second moments, one per parameter: views into `v_flat`.
     v: Vec<Tensor>,
+    m_flat: Tensor,
+    v_flat: Tensor,
     /// Steps taken.
     step: i64,
     lr: f64,
@@ -47,10 +63,27 @@ impl Adam {
     /// Adam over `params` (name, variable), zero moments.
     pub fn new(mut params: Vec<(String, Tensor)>, lr: f64, eps: f64) -> Adam {
         params.sort_by(|a, b| a.0.cmp(&b.0));
-        let zeros = |p: &(String, Tensor)| p.1.zeros_like().detach();
+        let total: i64 = params.iter().map(|(_, p)| p.numel() as i64).sum();
+        let device = params.first().map_or(tch::Device::Cpu, |(_, p)| p.device());
+        let flat = || Tensor::zeros([total], (Kind::Float, device));
+        let (m_flat, v_flat) = (flat(), flat());
+        let views = |buffer: &Tensor| -> Vec<Tensor> {
+            let mut offset = 0;
+            params
+                .iter()
+                .map(|(_, p)| {
+                    let n = p.numel() as i64;
+                    let view = buffer.narrow(0, offset, n).view(p.size().as_slice());
+                    offset += n;
+                    view
+                })
+                .collect()
+        };
         Adam {
-            m: params.iter().map(zeros).collect(),
-            v: params.iter().map(zeros).collect(),
+            m: views(&m_flat),
+            v: views(&v_flat),
+            m_flat,
+            v_flat,
             params,
             step: 0,
             lr,
@@ -118,25 +151,44 @@ impl Adam {
         self.step += 1;
         let bc1 = 1.0 - self.beta1.powi(self.step as i32);
         let bc2 = 1.0 - self.beta2.powi(self.step as i32);
+        let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).collect();
         tch::no_grad(|| {
-            for (i, (_, p)) in self.params.iter_mut().enumerate() {
-                let g = p.grad();
+            if grads.iter().all(Tensor::defined) {
+                // Every parameter at once, on the flat buffers.
+                let flat: Vec<Tensor> = grads.iter().map(|g| g.reshape([-1])).collect();
+                let update = self.moments_update(Moments::All, &Tensor::cat(&flat, 0), bc1, bc2);
+                let mut offset = 0;
+                for (_, p) in &mut self.params {
+                    let n = p.numel() as i64;
+                    let _ = p.g_sub_(&update.narrow(0, offset, n).view(p.size().as_slice()));
+                    offset += n;
+                }
+                return;
+            }
+            for (i, g) in grads.iter().enumerate() {
                 if !g.defined() {
                     continue;
                 }
-                let m = &mut self.m[i];
-                let v = &mut self.v[i];
-                let _ = m
-                    .g_mul_scalar_(self.beta1)
-                    .g_add_(&(&g * (1.0 - self.beta1)));
-                let _ = v
-                    .g_mul_scalar_(self.beta2)
-                    .g_add_(&(g.square() * (1.0 - self.beta2)));
-                let denom = v.sqrt() / bc2.sqrt() + self.eps;
-                let update = (&*m / denom) * (self.lr / bc1);
-                let _ = p.g_sub_(&update);
+                let update = self.moments_update(Moments::Param(i), g, bc1, bc2);
+                let _ = self.params[i].1.g_sub_(&update);
             }
         });
+    }
+
+    /// Adam's moment update for gradient `g` of `target` — every
+    /// parameter at once on the flat buffers (`g` every gradient
+    /// concatenated, in order), or one parameter's views — and the amount
+    /// to subtract from it.
+    fn moments_update(&mut self, target: Moments, g: &Tensor, bc1: f64, bc2: f64) -> Tensor {
+        let (beta1, beta2, eps, lr) = (self.beta1, self.beta2, self.eps, self.lr);
+        let (m, v) = match target {
+            Moments::All => (&mut self.m_flat, &mut self.v_flat),
+            Moments::Param(i) => (&mut self.m[i], &mut self.v[i]),
+        };
+        let _ = m.g_mul_scalar_(beta1).g_add_(&(g * (1.0 - beta1)));
+        let _ = v.g_mul_scalar_(beta2).g_add_(&(g.square() * (1.0 - beta2)));
+        let denom = v.sqrt() / bc2.sqrt() + eps;
+        (&*m / denom) * (lr / bc1)
     }
 
     /// The moments as named tensors (`m.<param>`, `v.<param>`), for a
@@ -170,7 +222,8 @@ impl Adam {
                         expected: p.size(),
                     });
                 }
-                *slot = t.to_kind(Kind::Float).to_device(p.device()).detach();
+                // Into the view, so the flat buffer holds it.
+                tch::no_grad(|| slot.copy_(&t.to_kind(Kind::Float).to_device(p.device())));
             }
         }
         self.step = step;
@@ -202,6 +255,43 @@ mod tests {
         let got = f64::try_from(x.detach()).unwrap();
         assert!((got - expect).abs() < 1e-5, "{got} vs {expect}");
         assert_eq!(opt.steps(), 2);
+    }
+
+    /// The flat step (every gradient defined) and the per-parameter step (one
+    /// missing) give every parameter the same values bit for bit, and the
+    /// moments saved are each parameter's.
+    #[test]
+    fn the_flat_step_is_the_per_parameter_step() {
+        let run = |with_unused: bool| {
+            tch::manual_seed(11);
+            let a = Tensor::randn([3, 4], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+            let b = Tensor::randn([5], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+            let unused = Tensor::randn([2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+            let mut params = vec![
+                ("a".to_owned(), a.shallow_clone()),
+                ("b".to_owned(), b.shallow_clone()),
+            ];
+            if with_unused {
+                params.push(("c".to_owned(), unused.shallow_clone()));
+            }
+            let mut opt = Adam::new(params, 0.01, 1e-5);
+            for _ in 0..3 {
+                opt.zero_grad();
+                ((&a * &a).sum(Kind::Float) + (&b * 3.0).sin().sum(Kind::Float)).backward();
+                opt.step();
+            }
+            let state: Vec<Vec<f32>> = opt
+                .state_tensors()
+                .iter()
+                .filter(|(n, _)| !n.ends_with(".c"))
+                .map(|(_, t)| Vec::try_from(t.flatten(0, -1)).unwrap())
+                .collect();
+            (a.detach(), b.detach(), state)
+        };
+        let (a1, b1, s1) = run(false);
+        let (a2, b2, s2) = run(true);
+        assert!(a1.equal(&a2) && b1.equal(&b2));
+        assert_eq!(s1, s2);
     }
 
     #[test]

@@ -75,8 +75,9 @@ pub struct PpoConfig {
     pub parallel_networks: bool,
     /// How training runs the LSTM over sequences with episode starts (all
     /// exact). `bucketed` is the default: `chunked` is a little faster in
-    /// f32, but the fast preset learns worse with it (docs/RESULTS.md, "The
-    /// fast preset: 0.90 within 1 M env steps").
+    /// f32, but the LSTM-256 fast preset learned worse with it
+    /// (docs/results/fast/NOTES.md, "Chunks against buckets on the fast
+    /// preset").
     pub sequence: SequenceMethod,
     /// Compute the update's forward and backward passes in bfloat16 (the
     /// weights, Adam and the losses stay f32): `true`, `false`, or `"auto"`

@@ -391,10 +391,74 @@ impl Learner {
     /// and the explained variance of its values.
     fn prepare(&self, chunk: &TrajectoryChunk) -> (Rollout, f64) {
         let (mut rollout, ev) = self.prepare_whole(chunk);
-        if let Some(k) = self.ppo.bptt_steps {
-            rollout = rollout.into_segments(k, &self.model);
+        if let Some(k) = self.ppo.bptt_steps
+            && rollout.steps / k > 1
+        {
+            let states = self.window_states(&rollout, k);
+            rollout = rollout.into_segments(k, states);
         }
         (rollout, ev)
+    }
+
+    /// The recurrent state at the first step of each window of `k` steps of
+    /// `rollout` (whole sequences), window by window from the chunk's
+    /// initial state: one no-grad pass of each network under the current
+    /// weights (the two at once with `ppo.parallel_networks`), so each state
+    /// is what the rollout's own would be under them.
+    fn window_states(&self, rollout: &Rollout, k: usize) -> Vec<RecurrentState> {
+        let (b, windows) = (rollout.columns, rollout.steps / k);
+        let starts: Vec<Vec<bool>> = (0..windows)
+            .map(|w| rollout.starts[w * k * b..(w + 1) * k * b].to_vec())
+            .collect();
+        let (obs, init) = (&rollout.tensors.obs, &rollout.tensors.init);
+        let window = |t: &Tensor, w: usize| t.narrow(0, (w * k) as i64, k as i64);
+        let method = SequenceMethod::Packed;
+        let Some((actor, critic)) = self.model.networks() else {
+            let mut states = vec![RecurrentState {
+                actor: handle(&init.actor),
+                critic: handle(&init.critic),
+            }];
+            tch::no_grad(|| {
+                for (w, starts) in starts.iter().enumerate().take(windows - 1) {
+                    let (_, last) =
+                        self.model
+                            .forward_with(&window(obs, w), starts, &states[w], method);
+                    states.push(last.expect("the packed run gives the final state"));
+                }
+            });
+            return states;
+        };
+        let (critic_obs, critic_init) = (obs.shallow_clone(), handle(&init.critic));
+        let critic_starts = starts.clone();
+        let (actor_states, critic_states) = run_both(
+            self.critic_thread.as_ref(),
+            || {
+                let mut states = vec![handle(&init.actor)];
+                tch::no_grad(|| {
+                    for (w, starts) in starts.iter().enumerate().take(windows - 1) {
+                        let (_, last) = actor.logits(&window(obs, w), starts, &states[w], method);
+                        states.push(last.expect("the packed run gives the final state"));
+                    }
+                });
+                states
+            },
+            move || {
+                let mut states = vec![critic_init];
+                tch::no_grad(|| {
+                    for (w, starts) in critic_starts.iter().enumerate().take(windows - 1) {
+                        let x = critic_obs.narrow(0, (w * k) as i64, k as i64);
+                        let (_, last) = critic.values(&x, starts, &states[w], method);
+                        states.push(last.expect("the packed run gives the final state"));
+                    }
+                });
+                states
+            },
+        );
+        actor_states
+            .into_iter()
+            .zip(critic_states)
+            .map(|(actor, critic)| RecurrentState { actor, critic })
+            .collect()
     }
 
     /// [`Learner::prepare`] without cutting the rollout into segments.
@@ -540,29 +604,16 @@ struct Rollout {
 
 impl Rollout {
     /// The rollout cut into segments of `k` steps (`k` divides its
-    /// steps), each from the state `model` reaches at its first step: the
-    /// states come from a no-grad pass over the whole rollout, window by
-    /// window, so they are what the rollout's own state would be under the
-    /// current weights; no gradient crosses a segment edge.
-    fn into_segments(self, k: usize, model: &ActorCritic) -> Rollout {
+    /// steps), the `w`-th segment of each environment starting from
+    /// `states[w]` ([`Learner::window_states`]); no gradient crosses a
+    /// segment edge.
+    fn into_segments(self, k: usize, states: Vec<RecurrentState>) -> Rollout {
         let (t_len, b) = (self.steps, self.columns);
         let windows = t_len / k;
         if windows <= 1 {
             return self;
         }
-        let ChunkTensors { obs, actions, init } = self.tensors;
-        let starts_of = |w: usize| self.starts[w * k * b..(w + 1) * k * b].to_vec();
-        // The state at the first step of every window, in window order.
-        let mut states = vec![init];
-        tch::no_grad(|| {
-            for w in 0..windows - 1 {
-                let window = obs.narrow(0, (w * k) as i64, k as i64);
-                let (_, last) =
-                    model.forward_with(&window, &starts_of(w), &states[w], SequenceMethod::Packed);
-                let last = last.expect("the packed run gives the final state");
-                states.push(last);
-            }
-        });
+        let ChunkTensors { obs, actions, .. } = self.tensors;
         let cat = |parts: Vec<&Tensor>| Tensor::cat(&parts, 1);
         let init = RecurrentState {
             actor: tch::nn::LSTMState((
