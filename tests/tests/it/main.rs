@@ -10,7 +10,6 @@ mod linking;
 mod properties;
 mod rules;
 mod statistics;
-mod time_to;
 mod wire_fields;
 
 #[cfg(feature = "agent")]
@@ -28,5 +27,8 @@ mod policy_server;
 mod recurrent;
 #[cfg(feature = "agent")]
 mod support;
+/// `scripts/time-to` against a stand-in learner (reads its JSON with serde_json).
+#[cfg(feature = "agent")]
+mod time_to;
 #[cfg(feature = "agent")]
 mod wire;
