@@ -413,45 +413,36 @@ impl Learner {
         let (obs, init) = (&rollout.tensors.obs, &rollout.tensors.init);
         let window = |t: &Tensor, w: usize| t.narrow(0, (w * k) as i64, k as i64);
         let method = SequenceMethod::Packed;
+        fn last<S>(out: Option<S>) -> S {
+            out.expect("the packed run gives the final state")
+        }
         let Some((actor, critic)) = self.model.networks() else {
-            let mut states = vec![RecurrentState {
+            let init = RecurrentState {
                 actor: handle(&init.actor),
                 critic: handle(&init.critic),
-            }];
-            tch::no_grad(|| {
-                for (w, starts) in starts.iter().enumerate().take(windows - 1) {
-                    let (_, last) =
-                        self.model
-                            .forward_with(&window(obs, w), starts, &states[w], method);
-                    states.push(last.expect("the packed run gives the final state"));
-                }
+            };
+            return chained(init, windows, |w, state| {
+                last(
+                    self.model
+                        .forward_with(&window(obs, w), &starts[w], state, method)
+                        .1,
+                )
             });
-            return states;
         };
         let (critic_obs, critic_init) = (obs.shallow_clone(), handle(&init.critic));
         let critic_starts = starts.clone();
         let (actor_states, critic_states) = run_both(
             self.critic_thread.as_ref(),
             || {
-                let mut states = vec![handle(&init.actor)];
-                tch::no_grad(|| {
-                    for (w, starts) in starts.iter().enumerate().take(windows - 1) {
-                        let (_, last) = actor.logits(&window(obs, w), starts, &states[w], method);
-                        states.push(last.expect("the packed run gives the final state"));
-                    }
-                });
-                states
+                chained(handle(&init.actor), windows, |w, state| {
+                    last(actor.logits(&window(obs, w), &starts[w], state, method).1)
+                })
             },
             move || {
-                let mut states = vec![critic_init];
-                tch::no_grad(|| {
-                    for (w, starts) in critic_starts.iter().enumerate().take(windows - 1) {
-                        let x = critic_obs.narrow(0, (w * k) as i64, k as i64);
-                        let (_, last) = critic.values(&x, starts, &states[w], method);
-                        states.push(last.expect("the packed run gives the final state"));
-                    }
-                });
-                states
+                chained(critic_init, windows, |w, state| {
+                    let x = critic_obs.narrow(0, (w * k) as i64, k as i64);
+                    last(critic.values(&x, &critic_starts[w], state, method).1)
+                })
             },
         );
         actor_states
@@ -610,9 +601,6 @@ impl Rollout {
     fn into_segments(self, k: usize, states: Vec<RecurrentState>) -> Rollout {
         let (t_len, b) = (self.steps, self.columns);
         let windows = t_len / k;
-        if windows <= 1 {
-            return self;
-        }
         let ChunkTensors { obs, actions, .. } = self.tensors;
         let cat = |parts: Vec<&Tensor>| Tensor::cat(&parts, 1);
         let init = RecurrentState {
@@ -860,6 +848,20 @@ pub fn run_both<A, C: Send>(
         actor()
     });
     (a, c.expect("the scope ends after the critic's pass"))
+}
+
+/// `windows` states, `init` first, each next one what `step(w, state)`
+/// gives from the one before (no autograd): the state at the start of each
+/// window of a sequence run window by window.
+fn chained<S>(init: S, windows: usize, mut step: impl FnMut(usize, &S) -> S) -> Vec<S> {
+    tch::no_grad(|| {
+        let mut states = vec![init];
+        for w in 0..windows.saturating_sub(1) {
+            let next = step(w, &states[w]);
+            states.push(next);
+        }
+        states
+    })
 }
 
 #[cfg(test)]
