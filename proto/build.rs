@@ -1,6 +1,8 @@
 //! Compiles `dialnav/v1/dialnav.proto` (the learner's service) and
 //! `dialnav/v1/policy.proto` (the policy server's) with protox (pure Rust: no system
-//! `protoc`) and generates the prost messages and tonic stubs; like
+//! `protoc`) and generates the prost messages and tonic stubs, and
+//! `onnx/model.proto` (the part of ONNX's model format `learner export`
+//! writes) into prost messages; like
 //! `build/rpath.rs`, records libtorch's directory as the rpath of this
 //! crate's tests (they link dialnav-common, which links libtorch); and
 //! records the git revision the binaries were built from
@@ -8,7 +10,11 @@
 //! it, having no `.git` — else `git rev-parse HEAD`, else `unknown`).
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = ["dialnav/v1/dialnav.proto", "dialnav/v1/policy.proto"];
+    let protos = [
+        "dialnav/v1/dialnav.proto",
+        "dialnav/v1/policy.proto",
+        "onnx/model.proto",
+    ];
     for proto in protos {
         println!("cargo:rerun-if-changed={proto}");
     }

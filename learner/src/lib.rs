@@ -9,8 +9,9 @@
 //! - [`run`]: a training run — the engine both modes share, its transport,
 //!   checkpoints, the run directory and TensorBoard, learned policies,
 //!   local mode, the crate's error;
-//! - [`report`], [`play`]: tables, learning curves, Fig. 3, sweeps; a person
-//!   as the user in the terminal;
+//! - [`report`], [`play`], [`export`]: tables, learning curves, Fig. 3,
+//!   sweeps; a person as the user in the terminal; a checkpoint's actor as
+//!   an ONNX model with its sidecar;
 //! - [`net`]: what both gRPC servers share — listeners, TLS and tokens, the
 //!   metrics HTTP task, the stop signal;
 //! - [`serve`], [`policy_server`]: `learner serve` (the engine behind gRPC
@@ -24,6 +25,7 @@
 #[cfg(feature = "jemalloc")]
 pub mod allocator;
 pub mod cli;
+pub mod export;
 pub mod net;
 pub mod play;
 pub mod policies;

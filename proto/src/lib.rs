@@ -3,7 +3,9 @@
 //! the policy server's, by protox and tonic-prost-build), every
 //! conversion between wire and domain types, the shared-token check, the
 //! Prometheus `/metrics` and `/healthz` endpoint both binaries serve, their
-//! build information, TLS for both, and the stop signal both obey.
+//! build information, TLS for both, and the stop signal both obey; and
+//! the ONNX file `learner export` writes ([`onnx`], from the messages of
+//! `onnx/model.proto`).
 //!
 //! Nothing outside this crate builds or reads a wire message field by
 //! field: learner and actor call [`join`] (the handshake), [`weights`] (the
@@ -16,6 +18,7 @@ pub mod build_info;
 pub mod convert;
 pub mod join;
 pub mod metrics_http;
+pub mod onnx;
 pub mod policy;
 pub mod shutdown;
 pub mod slots;

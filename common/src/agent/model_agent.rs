@@ -43,6 +43,22 @@ pub struct PolicySession {
     /// The robot's room this turn (where a DP+P decision starts from).
     robot_room: RoomId,
     domain: Arc<Domain>,
+    /// The decisions so far, where recorded ([`PolicySession::recording`]).
+    decisions: Option<Vec<Decision>>,
+}
+
+/// One decision of the model, as recorded: what a runtime that steps the
+/// same network must reproduce (`learner export --trace-episodes`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Decision {
+    /// The episode's first decision: the recurrent state before it is zero.
+    pub start: bool,
+    /// The input the model read.
+    pub input: Vec<f32>,
+    /// The logits it gave.
+    pub logits: Vec<f32>,
+    /// The index of the output taken.
+    pub index: usize,
 }
 
 /// What a turn needs after [`PolicySession::begin_turn`].
@@ -78,7 +94,24 @@ impl PolicySession {
             pending: None,
             robot_room: RoomId::from_index(0),
             domain: sim.domain_arc(),
+            decisions: None,
         }
+    }
+
+    /// The same session, recording every decision for
+    /// [`PolicySession::take_decisions`].
+    pub fn recording(mut self) -> PolicySession {
+        self.decisions = Some(Vec::new());
+        self
+    }
+
+    /// The decisions recorded since the last call (none unless
+    /// [`PolicySession::recording`]).
+    pub fn take_decisions(&mut self) -> Vec<Decision> {
+        self.decisions
+            .as_mut()
+            .map(std::mem::take)
+            .unwrap_or_default()
     }
 
     /// The same conversation from its start: a zero state, no previous
@@ -118,7 +151,7 @@ impl PolicySession {
     /// for this session and its next recurrent state give the action.
     fn decided(&mut self, logits: &Tensor, next: RecurrentState) -> Action {
         self.state = next;
-        self.start = false;
+        let start = std::mem::replace(&mut self.start, false);
         let index = if self.greedy {
             logits.argmax(-1, false).int64_value(&[]) as usize
         } else {
@@ -126,6 +159,14 @@ impl PolicySession {
                 Vec::try_from(logits.softmax(-1, tch::Kind::Float)).expect("f32 logits");
             sample_categorical(&probs, self.rng.random::<f32>())
         };
+        if let Some(decisions) = &mut self.decisions {
+            decisions.push(Decision {
+                start,
+                input: self.input.clone(),
+                logits: Vec::try_from(logits).expect("f32 logits"),
+                index,
+            });
+        }
         let action = match self.layout.kind {
             InputKind::Joint => self
                 .layout
@@ -214,6 +255,19 @@ impl ModelAgent {
             session: PolicySession::new(&model, sim, kind, greedy, 0),
             model,
         }
+    }
+}
+
+impl ModelAgent {
+    /// The same agent, recording every decision of the model.
+    pub fn recording(mut self) -> ModelAgent {
+        self.session = self.session.recording();
+        self
+    }
+
+    /// The decisions recorded since the last call, in the order taken.
+    pub fn take_decisions(&mut self) -> Vec<Decision> {
+        self.session.take_decisions()
     }
 }
 

@@ -6,9 +6,10 @@
 //! action one-hot (A, zero at t = 0) | t / max_steps (1). DP+P: the same
 //! without `user_present` and the user-room block.
 
-use crate::env::act::{Action, ActionSpace};
+use crate::env::act::{Action, ActionSpace, Feedback};
+use crate::env::ids::{EntityId, RoomId};
 use crate::env::sim::{Observation, Sim};
-use crate::env::tracker::Tracker;
+use crate::env::tracker::{EntityState, Tracker};
 
 /// Which policy input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -36,6 +37,27 @@ pub struct InputLayout {
     actions: ActionSpace,
     /// The config's `max_steps`, which scales the time feature.
     max_steps: u32,
+}
+
+/// What one index of a policy input stands for (ENV_SPEC §6): the index is
+/// 1 when this holds (0 otherwise), except [`InputFeature::Time`], which is
+/// `t / max_steps`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InputFeature {
+    /// The robot is in this room.
+    RobotRoom(RoomId),
+    /// The user is in the robot's room (joint input only).
+    UserPresent,
+    /// The user is in this room, seen with the robot (joint input only).
+    UserRoom(RoomId),
+    /// The tracker holds this state for the entity.
+    Tracker(EntityId, EntityState),
+    /// The user's feedback this step.
+    Feedback(Feedback),
+    /// The previous step's action (none at t = 0).
+    PrevAction(Action),
+    /// The step counter over `max_steps`.
+    Time,
 }
 
 /// What a policy of one input kind reads and chooses among on a simulator:
@@ -95,6 +117,40 @@ impl InputLayout {
     /// N, the number of rooms of the layout's domain.
     pub fn num_rooms(&self) -> usize {
         self.actions.num_rooms
+    }
+
+    /// What index `index` of the input stands for; `None` past the end.
+    /// [`InputLayout::encode`] sets exactly the indices whose feature holds.
+    pub fn feature(&self, index: usize) -> Option<InputFeature> {
+        const STATES: [EntityState; 4] = [
+            EntityState::Unknown,
+            EntityState::Informed,
+            EntityState::Positive,
+            EntityState::Negative,
+        ];
+        const FEEDBACK: [Feedback; 3] = [Feedback::None, Feedback::Positive, Feedback::Negative];
+        let n = self.actions.num_rooms;
+        let i = index;
+        Some(match self.user {
+            _ if i < self.robot + n => InputFeature::RobotRoom(RoomId::from_index(i)),
+            Some(u) if i == u => InputFeature::UserPresent,
+            Some(u) if i < u + 1 + n => InputFeature::UserRoom(RoomId::from_index(i - u - 1)),
+            _ if i < self.feedback => {
+                let k = i - self.tracker;
+                InputFeature::Tracker(EntityId::from_index(k / 4), STATES[k % 4])
+            }
+            _ if i < self.prev_action => InputFeature::Feedback(FEEDBACK[i - self.feedback]),
+            _ if i < self.time => {
+                InputFeature::PrevAction(self.actions.decode(i - self.prev_action)?)
+            }
+            _ if i == self.time => InputFeature::Time,
+            _ => return None,
+        })
+    }
+
+    /// The config's `max_steps`, by which [`InputFeature::Time`] divides.
+    pub fn max_steps(&self) -> u32 {
+        self.max_steps
     }
 
     /// The action space the layout encodes previous actions of.
@@ -222,6 +278,51 @@ mod tests {
         expected[58 + 12 + 3 + 2] = 1.0; // goto room 2 = action 17
         expected[78] = 0.2;
         assert_eq!(out, expected);
+    }
+
+    #[test]
+    fn every_index_is_set_exactly_when_its_feature_holds() {
+        for kind in [InputKind::Joint, InputKind::DpP] {
+            let layout = InputLayout::new(kind, space(), 50);
+            assert!(layout.feature(layout.dim).is_none());
+            let mut tracker = Tracker::new(12);
+            tracker.update(Action::Inform(EntityId(3)), Feedback::Positive);
+            tracker.update(Action::Inform(EntityId(9)), Feedback::None);
+            for (room, present, feedback, prev) in [
+                (0, true, Feedback::None, None),
+                (2, true, Feedback::Negative, Some(Action::Report)),
+                (
+                    1,
+                    false,
+                    Feedback::Positive,
+                    Some(Action::Inform(EntityId(9))),
+                ),
+            ] {
+                let obs = Observation {
+                    robot_room: RoomId(room),
+                    user_present: present,
+                    feedback,
+                    t: 7,
+                };
+                let mut out = vec![f32::NAN; layout.dim];
+                layout.encode(&obs, &tracker, prev, &mut out);
+                for (i, x) in out.iter().enumerate() {
+                    let f = layout.feature(i).unwrap();
+                    let expected = match f {
+                        InputFeature::RobotRoom(r) => f32::from(u8::from(r == obs.robot_room)),
+                        InputFeature::UserPresent => f32::from(u8::from(present)),
+                        InputFeature::UserRoom(r) => {
+                            f32::from(u8::from(present && r == obs.robot_room))
+                        }
+                        InputFeature::Tracker(e, s) => f32::from(u8::from(tracker.state(e) == s)),
+                        InputFeature::Feedback(b) => f32::from(u8::from(b == feedback)),
+                        InputFeature::PrevAction(a) => f32::from(u8::from(Some(a) == prev)),
+                        InputFeature::Time => 7.0 / 50.0,
+                    };
+                    assert_eq!(*x, expected, "{kind:?} index {i}: {f:?}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -48,6 +48,10 @@ pub enum Command {
     Baselines(BaselinesArgs),
     /// Print one episode as the paper's dialog example.
     Transcript(TranscriptArgs),
+    /// Write a checkpoint's actor as an ONNX model with its recurrent state
+    /// explicit (obs, h, c → logits, h_out, c_out), and a sidecar JSON that
+    /// says what every input index and output means.
+    Export(ExportArgs),
     /// Train a learned policy (RecurrentPPO) in single-process local mode.
     Local(RunArgs),
     /// Train behind gRPC: remote `actor --connect` processes run the
@@ -226,6 +230,25 @@ pub struct TranscriptArgs {
     #[command(flatten)]
     #[allow(missing_docs)]
     pub env: EnvArgs,
+}
+
+/// `learner export`.
+#[derive(Debug, Clone, Args)]
+pub struct ExportArgs {
+    /// The checkpoint directory of a learned policy (joint or dp-p).
+    #[arg(long, value_name = "DIR")]
+    pub checkpoint: PathBuf,
+    /// The ONNX file to write; the sidecar goes beside it as FILE.json.
+    #[arg(long, value_name = "FILE.onnx")]
+    pub out: PathBuf,
+    /// The ONNX operator set (14 to 21).
+    #[arg(long, default_value_t = 17)]
+    pub opset: i64,
+    /// Also write FILE.trace.jsonl: this many episodes of evaluation set 1
+    /// played by the checkpoint, every decision's input and logits (what a
+    /// runtime running the model must reproduce).
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub trace_episodes: usize,
 }
 
 /// The run options `learner local` and `learner serve` share.

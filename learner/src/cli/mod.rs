@@ -5,6 +5,7 @@
 pub mod args;
 mod baselines;
 mod eval;
+mod export;
 mod houses;
 mod info;
 mod local;
@@ -28,6 +29,7 @@ pub fn run(command: Command, out: &mut impl Write) -> Result<(), LearnerError> {
         Command::Eval(args) => eval::run(&args, out),
         Command::Baselines(args) => baselines::run(&args, out),
         Command::Transcript(args) => transcript::run(&args, out),
+        Command::Export(args) => export::run(&args, out),
         Command::Local(args) => local::run(&args, out).map(|_| ()),
         Command::Serve(args) => serve::run(&args, out).map(|_| ()),
         Command::ServePolicy(args) => serve_policy::run(&args, out),

@@ -51,6 +51,32 @@ pub fn episodes(episodes: usize) -> Result<usize, LearnerError> {
     Ok(episodes)
 }
 
+/// `--opset`: an ONNX operator set the exporter writes.
+pub fn opset(version: i64) -> Result<dialnav_proto::onnx::Opset, LearnerError> {
+    dialnav_proto::onnx::Opset::new(version).map_err(|e| option("--opset", e.to_string()))
+}
+
+/// `--out` of `learner export`: a file name ending in `.onnx` whose
+/// directory exists.
+pub fn onnx_out(out: &Path) -> Result<(), LearnerError> {
+    if out.extension().and_then(|e| e.to_str()) != Some("onnx") {
+        return Err(option(
+            "--out",
+            format!("{}: the model's file name must end in .onnx", out.display()),
+        ));
+    }
+    let dir = out.parent().filter(|d| !d.as_os_str().is_empty());
+    if let Some(dir) = dir
+        && !dir.is_dir()
+    {
+        return Err(option(
+            "--out",
+            format!("{}: no directory {}", out.display(), dir.display()),
+        ));
+    }
+    Ok(())
+}
+
 /// `--threads`: torch threads, 1 to 256.
 pub fn threads(threads: Option<usize>) -> Result<Option<i32>, LearnerError> {
     match threads {
@@ -544,6 +570,7 @@ pub fn in_flag_terms(e: LearnerError) -> LearnerError {
                 Input::CurveGroups => "--group-by",
                 Input::BaselinesDir => "DIR",
                 Input::RunDir => "RUN_DIR",
+                Input::Checkpoint => "--checkpoint",
             },
             message,
         ),

@@ -138,6 +138,8 @@ pub enum Input {
     BaselinesDir,
     /// A run directory's logs.
     RunDir,
+    /// A checkpoint the command does not cover (`learner export`).
+    Checkpoint,
 }
 
 impl std::fmt::Display for Input {
@@ -148,6 +150,7 @@ impl std::fmt::Display for Input {
             Input::CurveGroups => "curve groups",
             Input::BaselinesDir => "baselines directory",
             Input::RunDir => "run directory",
+            Input::Checkpoint => "checkpoint",
         })
     }
 }
