@@ -21,6 +21,9 @@ mod local_signal;
 /// Runs the release binaries in network namespaces (root; skips elsewhere).
 #[cfg(feature = "agent")]
 mod netns;
+/// `learner export` checked by ONNX Runtime (the test venv).
+#[cfg(feature = "agent")]
+mod onnx;
 #[cfg(feature = "agent")]
 mod policy_server;
 #[cfg(feature = "agent")]

@@ -7,7 +7,7 @@
 
 use crate::support::procs;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
@@ -23,40 +23,9 @@ use dialnav_learner::policies::Method;
 use dialnav_learner::policy_server::{PolicyServerOptions, ServedPolicy, serve_policy};
 use dialnav_proto::pb;
 use dialnav_proto::pb::policy_client::PolicyClient;
-use procs::{Proc, bin, data, metric, serialized, temp_dir};
+use procs::{Proc, bin, metric, serialized, temp_dir, test_python, trained};
 use tch::Device;
 use tonic::Code;
-
-/// A short run of `method` on the paper's domain (the easy test config's
-/// learning settings, ENV_SPEC's environment), its `last` checkpoint.
-fn trained(method: &str, dir: &Path) -> PathBuf {
-    let easy = std::fs::read_to_string(data("easy.toml")).unwrap();
-    let learning = &easy[easy.find("[ppo]").unwrap()..];
-    let config = dir.join("config.toml");
-    std::fs::create_dir_all(dir).unwrap();
-    std::fs::write(
-        &config,
-        learning.replace("eval_episodes = 100", "eval_episodes = 5"),
-    )
-    .unwrap();
-    let run = dir.join(format!("run-{method}"));
-    let o = Command::new(bin("learner"))
-        .args([
-            "local",
-            "--method",
-            method,
-            "--total-steps",
-            "1024",
-            "--config",
-        ])
-        .arg(&config)
-        .arg("--run-dir")
-        .arg(&run)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    run.join("last")
-}
 
 fn eval(args: &[&str], episodes_out: &Path) -> String {
     let o = Command::new(bin("learner"))
@@ -413,27 +382,6 @@ async fn concurrent_sessions_get_the_actions_each_gets_alone() {
         .await
         .expect("the server stops")
         .unwrap();
-}
-
-/// The test venv's python (`scripts/test-venv`), or `None` (with the reason
-/// printed) to skip; missing while `DIALNAV_REQUIRE_TEST_VENV` is set
-/// (`scripts/test` sets it), a failure.
-fn test_python() -> Option<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let python = root.join("target/test-venv/bin/python");
-    if python.exists() {
-        return Some(python);
-    }
-    let why = format!(
-        "{} is missing: run scripts/test-venv (scripts/test does)",
-        python.display()
-    );
-    assert!(
-        std::env::var_os("DIALNAV_REQUIRE_TEST_VENV").is_none(),
-        "{why}"
-    );
-    eprintln!("skipped: {why}");
-    None
 }
 
 /// The README's Python client (`examples/python/`: stubs generated from

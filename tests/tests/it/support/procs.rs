@@ -246,3 +246,64 @@ pub fn stop_cleanly(learner: &mut Learner) {
         "exit after SIGTERM: {status:?}"
     );
 }
+
+/// A short run of `method` on the paper's domain (the easy test config's
+/// learning settings, ENV_SPEC's environment), its `last` checkpoint.
+pub fn trained(method: &str, dir: &Path) -> PathBuf {
+    trained_with(method, dir, "")
+}
+
+/// [`trained`] with `policy` (TOML lines) added to the config's
+/// `[policy]` table; the run's directory is named after both.
+pub fn trained_with(method: &str, dir: &Path, policy: &str) -> PathBuf {
+    let easy = std::fs::read_to_string(data("easy.toml")).unwrap();
+    let learning = &easy[easy.find("[ppo]").unwrap()..];
+    let tag: String = policy.chars().filter(char::is_ascii_alphanumeric).collect();
+    let config = dir.join(format!("config-{method}{tag}.toml"));
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(
+        &config,
+        learning
+            .replace("eval_episodes = 100", "eval_episodes = 5")
+            .replace("[policy]\n", &format!("[policy]\n{policy}\n")),
+    )
+    .unwrap();
+    let run = dir.join(format!("run-{method}{tag}"));
+    let o = Command::new(bin("learner"))
+        .args([
+            "local",
+            "--method",
+            method,
+            "--total-steps",
+            "1024",
+            "--config",
+        ])
+        .arg(&config)
+        .arg("--run-dir")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    run.join("last")
+}
+
+/// The test venv's python (`scripts/test-venv`), or `None` (with the reason
+/// printed) to skip; missing while `DIALNAV_REQUIRE_TEST_VENV` is set
+/// (`scripts/test` sets it), a failure.
+pub fn test_python() -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let python = root.join("target/test-venv/bin/python");
+    if python.exists() {
+        return Some(python);
+    }
+    let why = format!(
+        "{} is missing: run scripts/test-venv (scripts/test does)",
+        python.display()
+    );
+    assert!(
+        std::env::var_os("DIALNAV_REQUIRE_TEST_VENV").is_none(),
+        "{why}"
+    );
+    eprintln!("skipped: {why}");
+    None
+}
