@@ -6,6 +6,8 @@
 
 mod architecture;
 mod baselines_exact;
+/// `scripts/build-against`'s table and manifest rewrite.
+mod build_against;
 mod linking;
 mod properties;
 mod rules;
