@@ -42,10 +42,14 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 LEARNER = os.path.join(HERE, "bin", "learner")
 ACTOR = os.path.join(HERE, "bin", "actor")
 B = 4096
+# When the whole check must be done (set by main): no command runs past it.
+DEADLINE = float("inf")
 
 
 def run(cmd, log, limit, **kw):
-    """Runs cmd with a time limit; (exit code or 'timeout', seconds)."""
+    """Runs cmd with a time limit, cut to what the check's budget has left;
+    (exit code or 'timeout', seconds)."""
+    limit = max(1.0, min(limit, DEADLINE - time.time() - 5))
     t0 = time.time()
     with open(log, "w") as f:
         try:
@@ -174,6 +178,9 @@ def step_scaling(out, dev, results, per_k):
     ks = [k for k in (1, 2, 4, 8, 14) if k <= max(1, cores - 2)] or [1]
     rows = []
     for k in ks:
+        if time.time() + per_k + 15 > DEADLINE:
+            rows.append({"actors": k, "ok": False, "why": "the check's budget ran out before this K"})
+            continue
         name = f"scaling-{k}"
         serve_out = open(os.path.join(out, name + ".out"), "w")
         serve = subprocess.Popen([LEARNER, "serve", "--device", dev, "--mode", "async", "--max-policy-lag", "1",
@@ -255,6 +262,8 @@ def main():
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
+    global DEADLINE
+    DEADLINE = t0 + args.budget_seconds
     res = {"device": args.device, "bundle": open(os.path.join(HERE, "VERSION")).read().strip() if os.path.exists(os.path.join(HERE, "VERSION")) else None, "steps": {}}
     left = lambda: args.budget_seconds - (time.time() - t0)
     plan = [("info", lambda r: step_info(args.out, args.device, r)),
