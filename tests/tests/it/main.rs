@@ -18,6 +18,9 @@ mod wire_fields;
 mod distributed;
 #[cfg(feature = "agent")]
 mod faults;
+/// The GPU check bundle's own logic (`deploy/gpu-bundle/gpu_check.py`).
+#[cfg(feature = "agent")]
+mod gpu_check;
 #[cfg(feature = "agent")]
 mod local_signal;
 /// Runs the release binaries in network namespaces (root; skips elsewhere).
