@@ -25,7 +25,7 @@ use sha2::{Digest, Sha256};
 use crate::policies::Method;
 use crate::run::checkpoint::Checkpoint;
 use crate::run::error::{Input, LearnerError, write_err};
-use crate::run::learned::load_policy;
+use crate::run::learned::load_opened;
 
 /// The sidecar's format version.
 pub const SIDECAR_FORMAT: u32 = 1;
@@ -68,9 +68,9 @@ pub fn export(
     trace_episodes: usize,
 ) -> Result<Exported, LearnerError> {
     let opened = Checkpoint::open(checkpoint)?;
-    let (_, domain_text) = opened.read_config()?;
     let state = opened.read_state()?;
-    let (config, sim, model) = load_policy(checkpoint)?;
+    let (config, domain_text, sim, model) = load_opened(&opened)?;
+    let (sidecar_path, trace_path) = sidecar_paths(out);
     let method = config.train.method;
     let kind = method.input_kind();
     let layout = InputLayout::new(kind, sim.actions(), sim.config().max_steps);
@@ -82,8 +82,7 @@ pub fn export(
              every input index and output means",
             method.name(),
             state.env_steps,
-            sidecar_paths(out)
-                .0
+            sidecar_path
                 .file_name()
                 .map_or_else(String::new, |n| n.to_string_lossy().into_owned()),
         ),
@@ -105,6 +104,7 @@ pub fn export(
         input: Input::Checkpoint,
         message: format!("{}: {e}", checkpoint.display()),
     })?;
+    let actions = action_table(sim.domain());
     let sidecar = Sidecar {
         format: SIDECAR_FORMAT,
         model: out
@@ -116,7 +116,7 @@ pub fn export(
         input_dim: layout.dim,
         num_outputs: model.num_actions(),
         checkpoint: CheckpointInfo {
-            dir: checkpoint.display().to_string(),
+            dir: opened.dir().display().to_string(),
             env_steps: state.env_steps,
             updates: state.updates,
         },
@@ -127,12 +127,11 @@ pub fn export(
         input: (0..layout.dim)
             .map(|i| InputIndex::of(sim.domain(), i, layout.feature(i).expect("below dim")))
             .collect(),
-        actions: action_table(sim.domain()),
-        outputs: output_table(sim.domain(), kind),
+        outputs: output_table(sim.domain(), kind, &actions),
+        actions,
         turn: TURN,
         planner: (kind == InputKind::DpP).then_some(PLANNER),
     };
-    let (sidecar_path, trace_path) = sidecar_paths(out);
     std::fs::write(out, onnx::to_bytes(&graph)).map_err(write_err(out))?;
     let mut json = serde_json::to_string_pretty(&sidecar).expect("the sidecar serializes");
     json.push('\n');
@@ -422,8 +421,7 @@ struct OutputEntry {
     act: String,
 }
 
-fn output_table(domain: &Domain, kind: InputKind) -> Vec<OutputEntry> {
-    let table = action_table(domain);
+fn output_table(domain: &Domain, kind: InputKind, table: &[ActionEntry]) -> Vec<OutputEntry> {
     let space = ActionSpace::of(domain);
     let indices: Vec<usize> = match kind {
         InputKind::Joint => (0..space.len()).collect(),

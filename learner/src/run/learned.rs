@@ -56,7 +56,15 @@ pub fn model_episodes(
 /// run evaluated on (`RunConfig::eval_env`: the held-out houses of a run
 /// that holds some out).
 pub fn load_policy(dir: &Path) -> Result<(RunConfig, Sim, ActorCritic), LearnerError> {
-    let checkpoint = Checkpoint::open(dir)?;
+    let (config, _, sim, model) = load_opened(&Checkpoint::open(dir)?)?;
+    Ok((config, sim, model))
+}
+
+/// [`load_policy`] of a checkpoint already opened, with the text of its
+/// `domain.toml` (what `learner export` digests).
+pub fn load_opened(
+    checkpoint: &Checkpoint,
+) -> Result<(RunConfig, String, Sim, ActorCritic), LearnerError> {
     let dir = checkpoint.dir();
     let (config, domain_toml) = checkpoint.read_config()?;
     let domain =
@@ -74,5 +82,5 @@ pub fn load_policy(dir: &Path) -> Result<(RunConfig, Sim, ActorCritic), LearnerE
         Device::Cpu,
     );
     checkpoint.load_model(&mut model)?;
-    Ok((config, sim, model))
+    Ok((config, domain_toml, sim, model))
 }

@@ -9,11 +9,12 @@
 
 use crate::support::procs;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 use std::time::Duration;
 
-use procs::{Proc, bin, serialized, temp_dir, test_python, trained, trained_with};
+use dialnav_tests::workspace_root;
+use procs::{Proc, bin, policy_stubs, serialized, temp_dir, test_python, trained, trained_with};
 
 fn export(checkpoint: &Path, out: &Path, extra: &[&str]) -> Output {
     Command::new(bin("learner"))
@@ -33,10 +34,6 @@ fn text(o: &Output) -> String {
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     )
-}
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 #[test]
@@ -73,7 +70,7 @@ fn onnx_runtime_reproduces_the_checkpoints_logits_and_actions() {
             continue;
         };
         let o = Command::new(&python)
-            .arg(root().join("tests/python/onnx_check.py"))
+            .arg(workspace_root().join("tests/python/onnx_check.py"))
             .arg(&model)
             .output()
             .unwrap();
@@ -97,13 +94,7 @@ fn the_robot_side_example_plays_the_checkpoints_evaluation() {
     };
     let _one = serialized();
     let dir = temp_dir("onnx-robot");
-    let stubs = dir.join("stubs");
-    let o = Command::new(root().join("examples/python/generate"))
-        .arg(&stubs)
-        .env("PYTHON", &python)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", text(&o));
+    let stubs = policy_stubs(&python, &dir);
     for method in ["joint", "dp-p"] {
         let checkpoint = trained(method, &dir);
         let model = dir.join(format!("{method}.onnx"));
@@ -112,7 +103,7 @@ fn the_robot_side_example_plays_the_checkpoints_evaluation() {
 
         // One conversation in the terminal: turns from 0, the last one over.
         let o = Command::new(&python)
-            .arg(root().join("examples/python/onnx_policy.py"))
+            .arg(workspace_root().join("examples/python/onnx_policy.py"))
             .arg("--model")
             .arg(&model)
             .output()
@@ -135,7 +126,7 @@ fn the_robot_side_example_plays_the_checkpoints_evaluation() {
             &[
                 format!("DIALNAV_POLICY_STUBS={}", stubs.display()),
                 python.display().to_string(),
-                root()
+                workspace_root()
                     .join("examples/python/onnx_policy.py")
                     .display()
                     .to_string(),

@@ -23,7 +23,8 @@ use dialnav_learner::policies::Method;
 use dialnav_learner::policy_server::{PolicyServerOptions, ServedPolicy, serve_policy};
 use dialnav_proto::pb;
 use dialnav_proto::pb::policy_client::PolicyClient;
-use procs::{Proc, bin, metric, serialized, temp_dir, test_python, trained};
+use dialnav_tests::workspace_root;
+use procs::{Proc, bin, metric, policy_stubs, serialized, temp_dir, test_python, trained};
 use tch::Device;
 use tonic::Code;
 
@@ -396,14 +397,8 @@ fn the_python_client_plays_a_session_to_its_end() {
     let _one = serialized();
     let dir = temp_dir("policy-python");
     let checkpoint = trained("joint", &dir);
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let stubs = dir.join("stubs");
-    let o = Command::new(root.join("examples/python/generate"))
-        .arg(&stubs)
-        .env("PYTHON", &python)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let root = workspace_root();
+    let stubs = policy_stubs(&python, &dir);
     let server = Proc::spawn(
         &bin("learner"),
         &[

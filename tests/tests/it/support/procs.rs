@@ -287,12 +287,24 @@ pub fn trained_with(method: &str, dir: &Path, policy: &str) -> PathBuf {
     run.join("last")
 }
 
+/// The Python stubs of `dialnav.v1.Policy`, generated into `dir/stubs` by
+/// `examples/python/generate` with `python` (the test venv's: grpcio-tools).
+pub fn policy_stubs(python: &Path, dir: &Path) -> PathBuf {
+    let stubs = dir.join("stubs");
+    let o = Command::new(dialnav_tests::workspace_root().join("examples/python/generate"))
+        .arg(&stubs)
+        .env("PYTHON", python)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    stubs
+}
+
 /// The test venv's python (`scripts/test-venv`), or `None` (with the reason
 /// printed) to skip; missing while `DIALNAV_REQUIRE_TEST_VENV` is set
 /// (`scripts/test` sets it), a failure.
 pub fn test_python() -> Option<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let python = root.join("target/test-venv/bin/python");
+    let python = dialnav_tests::workspace_root().join("target/test-venv/bin/python");
     if python.exists() {
         return Some(python);
     }
