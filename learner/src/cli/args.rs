@@ -262,7 +262,7 @@ pub struct RunArgs {
     /// A named config instead of --config: `paper` (the default),
     /// `annealed` (the learning rate decays linearly to 0), `tuned`
     /// (`annealed` with γ = 0.999) or `fast` (ours, for 1.5 M env steps: γ
-    /// = 0.999, 8 environments, target KL 0.02, an annealed entropy bonus,
+    /// = 0.999, 16 environments, target KL 0.02, an annealed entropy bonus,
     /// an LSTM of 128, 5 epochs, truncated BPTT of 32 steps).
     #[arg(long, value_parser = one_of(&Preset::ALL, Preset::name))]
     pub preset: Option<Preset>,

@@ -61,7 +61,7 @@ pub enum Preset {
     Tuned,
     /// Ours, not the paper's: for a 1,500,000-step budget (its
     /// `train.total_steps`). `tuned`'s discount with a constant learning
-    /// rate, 8 environments, a target KL of 0.02, an entropy bonus of 0.01
+    /// rate, 16 environments, a target KL of 0.02, an entropy bonus of 0.01
     /// annealed linearly to 0, GAE's λ = 0.9, and about a third of the
     /// paper's update cost per env step: an LSTM of 128, 5 epochs, truncated
     /// BPTT over segments of 32 steps in minibatches of 512
@@ -124,7 +124,7 @@ impl Preset {
             c.ppo.gamma = 0.999;
         }
         if self == Preset::Fast {
-            c.ppo.num_envs = 8;
+            c.ppo.num_envs = 16;
             c.ppo.minibatch_size = 512;
             c.ppo.bptt_steps = Some(32);
             c.ppo.n_epochs = 5;

@@ -887,7 +887,7 @@ fn preset_fast_trains_with_its_settings() {
         "--domain",
         domain.to_str().unwrap(),
         "--total-steps",
-        "1024",
+        "2048",
         "--run-dir",
         dir.to_str().unwrap(),
     ]);
@@ -895,8 +895,8 @@ fn preset_fast_trains_with_its_settings() {
     let out = stdout(&o);
     let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     assert_eq!(
-        summary["env_steps"], 1024,
-        "8 environments × 128 steps: {out}"
+        summary["env_steps"], 2048,
+        "16 environments × 128 steps: {out}"
     );
     assert_eq!(summary["updates"], 1, "{out}");
     let config: toml::Table = std::fs::read_to_string(dir.join("config.toml"))
@@ -904,7 +904,7 @@ fn preset_fast_trains_with_its_settings() {
         .parse()
         .unwrap();
     let ppo = &config["ppo"];
-    assert_eq!(ppo["num_envs"].as_integer(), Some(8));
+    assert_eq!(ppo["num_envs"].as_integer(), Some(16));
     assert_eq!(ppo["minibatch_size"].as_integer(), Some(512));
     assert_eq!(ppo["bptt_steps"].as_integer(), Some(32));
     assert_eq!(ppo["n_epochs"].as_integer(), Some(5));
@@ -915,7 +915,7 @@ fn preset_fast_trains_with_its_settings() {
     assert_eq!(ppo["ent_coef"].as_float(), Some(0.01));
     assert_eq!(ppo["ent_schedule"].as_str(), Some("linear"));
     assert_eq!(ppo["lr_schedule"].as_str(), Some("constant"));
-    assert_eq!(config["train"]["total_steps"].as_integer(), Some(1024));
+    assert_eq!(config["train"]["total_steps"].as_integer(), Some(2048));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
