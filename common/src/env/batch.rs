@@ -167,6 +167,14 @@ impl EnvBatch {
         );
     }
 
+    /// Ends every environment's episode where it is and starts the next
+    /// one of its stream (Gymnasium's `reset()` without a seed).
+    pub fn start_next_episodes(&mut self) {
+        for i in 0..self.states.len() {
+            self.start_episode(i);
+        }
+    }
+
     /// Steps every environment with its action index; finished episodes are
     /// recorded in `finished` and reset. Refuses the whole step, changing
     /// nothing, if any action is out of range.
@@ -226,20 +234,16 @@ impl EnvBatch {
         self.finished.clear();
         self.env_steps = 0;
         for (i, &d) in decisions.iter().enumerate() {
-            let mut plan = DialogMacro::new(self.sim.domain(), d as usize).expect("checked above");
-            let mut reward = 0.0;
-            loop {
-                let (action, last) = plan.next(self.states[i].robot_room());
+            let plan = DialogMacro::new(self.sim.domain(), d as usize).expect("checked above");
+            let robot = self.states[i].robot_room();
+            let (reward, last, steps) = plan.carry_out(robot, |action| {
                 let step = self.step_one(i, action);
-                self.env_steps += 1;
-                reward += step.reward;
-                self.terminated[i] = step.terminated;
-                self.truncated[i] = step.truncated;
-                if step.done() || last {
-                    break;
-                }
-            }
+                (step, self.states[i].robot_room())
+            });
+            self.env_steps += steps;
             self.rewards[i] = reward;
+            self.terminated[i] = last.terminated;
+            self.truncated[i] = last.truncated;
         }
         Ok(())
     }

@@ -9,6 +9,7 @@ use crate::env::act::Action;
 use crate::env::baselines::Planner;
 use crate::env::domain::Domain;
 use crate::env::ids::{EntityId, RoomId};
+use crate::env::sim::Step;
 
 /// One dialog decision being carried out: the planner toward the room of the
 /// informed entity (none for a report), then the decision's act.
@@ -47,6 +48,30 @@ impl DialogMacro {
         match self.planner.as_mut().and_then(|p| p.next(robot_room)) {
             Some(step) => (step, false),
             None => (self.target, true),
+        }
+    }
+
+    /// Carries the decision out with the robot starting in `robot_room`:
+    /// `step` takes one environment action and returns the step and the
+    /// robot's room after it. Stops when the macro completes or the episode
+    /// ends; returns the summed reward, the last step and how many
+    /// environment steps it took.
+    pub fn carry_out(
+        mut self,
+        mut robot_room: RoomId,
+        mut step: impl FnMut(Action) -> (Step, RoomId),
+    ) -> (f32, Step, u64) {
+        let mut reward = 0.0;
+        let mut steps = 0;
+        loop {
+            let (action, last) = self.next(robot_room);
+            let (s, room) = step(action);
+            steps += 1;
+            reward += s.reward;
+            robot_room = room;
+            if s.done() || last {
+                return (reward, s, steps);
+            }
         }
     }
 }

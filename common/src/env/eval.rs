@@ -5,7 +5,7 @@ use crate::env::act::{Action, Feedback, UserMove};
 use crate::env::baselines::{RandomPolicy, RdPolicy, RdVariant};
 use crate::env::ids::{HouseId, RoomId};
 use crate::env::seeds::{eval_episode_seed, policy_seed};
-use crate::env::sim::{EnvState, EpisodeStats, Observation, Sim};
+use crate::env::sim::{EnvState, EpisodeStats, Observation, Sim, Step};
 use crate::env::stats::EvalReport;
 use crate::env::tracker::Tracker;
 
@@ -115,6 +115,34 @@ pub struct StepRecord {
     pub t: u32,
 }
 
+/// One step of `state` with `action`, the tracker updated, and the step
+/// as a transcript shows it (who moved where, what the user said).
+pub fn step_recorded(
+    sim: &Sim,
+    state: &mut EnvState,
+    tracker: &mut Tracker,
+    action: Action,
+) -> (Step, StepRecord) {
+    let user_before = state.user_room();
+    let step = sim.step(state, action);
+    tracker.update(action, step.observation.feedback);
+    let user_room = state.user_room();
+    let record = StepRecord {
+        action,
+        feedback: step.observation.feedback,
+        user_move: if user_room == user_before {
+            UserMove::Stay(user_room)
+        } else {
+            UserMove::Goto(user_room)
+        },
+        robot_room: state.robot_room(),
+        user_room,
+        reward: step.reward,
+        t: step.observation.t,
+    };
+    (step, record)
+}
+
 /// Plays one episode of `seed`; `on_step` sees each step with the state
 /// after it. Returns the final state and the episode's metrics.
 pub fn run_episode(
@@ -129,23 +157,7 @@ pub fn run_episode(
     agent.begin(&obs, state.house(), seed);
     loop {
         let action = agent.act(&obs, &tracker);
-        let user_before = state.user_room();
-        let step = sim.step(&mut state, action);
-        tracker.update(action, step.observation.feedback);
-        let user_room = state.user_room();
-        let record = StepRecord {
-            action,
-            feedback: step.observation.feedback,
-            user_move: if user_room == user_before {
-                UserMove::Stay(user_room)
-            } else {
-                UserMove::Goto(user_room)
-            },
-            robot_room: state.robot_room(),
-            user_room,
-            reward: step.reward,
-            t: step.observation.t,
-        };
+        let (step, record) = step_recorded(sim, &mut state, &mut tracker, action);
         on_step(&state, &record);
         obs = step.observation;
         if step.done() {

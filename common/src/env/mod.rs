@@ -12,6 +12,9 @@
 //!   one out (§7), for training and evaluation alike;
 //! - [`stats`] and [`eval`]: per-episode statistics and evaluations (§8);
 //! - [`batch`]: B environments stepped into preallocated buffers;
+//! - [`single`]: one environment its caller resets and steps (Gymnasium's
+//!   `Env` in the Python package);
+//! - [`transcript`]: an episode as text, in the paper's dialog format;
 //! - [`seeds`]: disjoint evaluation and training episode seeds;
 //! - [`ids`]: newtypes for rooms, entities and houses.
 
@@ -27,5 +30,7 @@ pub mod ids;
 pub mod input;
 pub mod seeds;
 pub mod sim;
+pub mod single;
 pub mod stats;
 pub mod tracker;
+pub mod transcript;
