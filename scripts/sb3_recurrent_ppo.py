@@ -1,27 +1,23 @@
 """sb3-contrib's RecurrentPPO at the paper's values on dialnav's environments.
 
 Trains `MlpLstmPolicy` (separate actor and critic LSTMs of 256, 64-64 tanh
-heads) through `DialnavVecEnv` (examples/python/dialnav_env_pipe.py, over
-`actor env-pipe`) for --total-steps env steps on --threads torch threads
+heads) through `dialnav.sb3.Sb3VecEnv` (the `dialnav` package's native
+vector environment) for --total-steps env steps on --threads torch threads
 and prints one JSON object: env steps, wall seconds, env steps per second,
 episodes and the success rate of the episodes of the last 100,000 steps.
-Run by scripts/bench-sb3 in its own venv (scripts/sb3-requirements.txt).
+Run by scripts/bench-sb3 in target/python-venv (scripts/python-venv).
 """
 
 import argparse
 import json
-import os
-import sys
 import time
 
 start = time.monotonic()
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "examples", "python"))
-
 import torch  # noqa: E402
 from sb3_contrib import RecurrentPPO  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 
-from dialnav_env_pipe import DialnavVecEnv  # noqa: E402
+from dialnav.sb3 import Sb3VecEnv  # noqa: E402
 
 
 class Episodes(BaseCallback):
@@ -40,13 +36,12 @@ class Episodes(BaseCallback):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--actor", required=True, help="path of the actor binary")
     p.add_argument("--total-steps", type=int, default=2_000_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    env = DialnavVecEnv(args.actor, num_envs=32, seed=args.seed)
+    env = Sb3VecEnv(num_envs=32, seed=args.seed)
     # The paper's values (section VI-B), as `--preset paper` has them.
     model = RecurrentPPO(
         "MlpLstmPolicy",
