@@ -1,9 +1,8 @@
 """What `actor env-pipe` costs a Python trainer: steps B environments
 through `DialnavVecEnv` with uniformly random actions (no policy, no
-training) and prints the wall time per batch step. `scripts/bench-sb3`'s
-sb3-contrib side pays this on top of its own work (docs/RESULTS.md).
+training) and prints the wall time per batch step (docs/RESULTS.md).
 
-    target/sb3-venv/bin/python scripts/bench_env_pipe.py [--actor PATH] [--envs B] [--batch-steps N]
+    target/python-venv/bin/python scripts/bench_env_pipe.py [--actor PATH] [--envs B] [--batch-steps N]
 """
 
 import argparse

@@ -17,11 +17,11 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use dialnav_common::env::act::{Feedback, feedback_act};
+use dialnav_common::env::act::{Action, Feedback, feedback_act};
 use dialnav_common::env::batch::{BatchError, EnvBatch};
 use dialnav_common::env::config::EnvConfig;
 use dialnav_common::env::domain::Domain;
-use dialnav_common::env::ids::HouseId;
+use dialnav_common::env::ids::{EntityId, HouseId};
 use dialnav_common::env::input::{InputKind, RunShape};
 use dialnav_common::env::seeds::eval_episode_seed;
 use dialnav_common::env::sim::Sim;
@@ -116,10 +116,10 @@ fn describe<'py>(py: Python<'py>, sim: &Sim, kind: InputKind) -> PyResult<Bound<
 fn action_names(sim: &Sim, kind: InputKind) -> Vec<String> {
     let d = sim.domain();
     let space = sim.actions();
-    let name = |a: dialnav_common::env::act::Action| {
+    let name = |a: Action| {
         let act = a.act(d, HouseId(0));
         match a {
-            dialnav_common::env::act::Action::Inform(_) => format!(
+            Action::Inform(_) => format!(
                 "inform-{}-{}",
                 act.domain.unwrap_or("none"),
                 act.slot.unwrap_or("none")
@@ -133,11 +133,7 @@ fn action_names(sim: &Sim, kind: InputKind) -> Vec<String> {
             .map(name)
             .collect(),
         InputKind::DpP => (0..d.num_entities())
-            .map(|e| {
-                name(dialnav_common::env::act::Action::Inform(
-                    dialnav_common::env::ids::EntityId::from_index(e),
-                ))
-            })
+            .map(|e| name(Action::Inform(EntityId::from_index(e))))
             .chain(std::iter::once("report".to_owned()))
             .collect(),
     }

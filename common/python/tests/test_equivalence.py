@@ -1,71 +1,42 @@
 """The package's episodes are dialnav's own: step for step the same as
-`actor env-pipe` (the trainer's `EnvBatch` behind a pipe), and rendered
-as `learner transcript` prints them."""
+`actor env-pipe`'s (the trainer's `EnvBatch` behind a pipe, read by
+examples/python/dialnav_env_pipe.py), and rendered as `learner
+transcript` prints them."""
 
-import json
 import re
 import subprocess
+import sys
 
 import numpy as np
+from conftest import ROOT
 
 import dialnav
 from dialnav import RealEstateEnv, RealEstateVectorEnv
 
-FLAG_TERMINATED, FLAG_TRUNCATED, FLAG_SUCCESS = 1, 2, 4
-
-
-class Pipe:
-    """`actor env-pipe`, spoken as examples/python/dialnav_env_pipe.py does."""
-
-    def __init__(self, actor, n, seed):
-        self.proc = subprocess.Popen(
-            [str(actor), "env-pipe", "--envs", str(n), "--seed", str(seed)],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-        )
-        header = json.loads(self.proc.stdout.readline())
-        self.n, self.d = header["num_envs"], header["obs_dim"]
-        self.obs = self._floats(self.n * self.d).reshape(self.n, self.d)
-
-    def _floats(self, k):
-        data = self.proc.stdout.read(4 * k)
-        assert len(data) == 4 * k, "env-pipe ended"
-        return np.frombuffer(data, dtype="<f4").copy()
-
-    def step(self, actions):
-        self.proc.stdin.write(np.asarray(actions, dtype="<u4").tobytes())
-        self.proc.stdin.flush()
-        obs = self._floats(self.n * self.d).reshape(self.n, self.d)
-        rewards = self._floats(self.n)
-        flags = np.frombuffer(self.proc.stdout.read(self.n), dtype=np.uint8)
-        final = self._floats(self.n * self.d).reshape(self.n, self.d)
-        return obs, rewards, flags, final
-
-    def close(self):
-        self.proc.stdin.close()
-        assert self.proc.wait(timeout=10) == 0
+sys.path.insert(0, str(ROOT / "examples" / "python"))
+from dialnav_env_pipe import DialnavVecEnv  # noqa: E402
 
 
 def test_vector_env_is_env_pipe_step_for_step(actor):
     n, seed, steps = 16, 123, 2000
-    pipe = Pipe(actor, n, seed)
+    pipe = DialnavVecEnv(str(actor), num_envs=n, seed=seed)
     envs = RealEstateVectorEnv(n)
     obs, _ = envs.reset(seed=seed)
-    assert np.array_equal(obs, pipe.obs)
+    assert np.array_equal(obs, pipe.reset())
     rng = np.random.default_rng(1)
     episodes = 0
     for _ in range(steps):
         actions = rng.integers(0, envs.single_action_space.n, n)
-        p_obs, p_rewards, flags, p_final = pipe.step(actions)
+        p_obs, p_rewards, p_dones, p_infos = pipe.step(actions)
         obs, rewards, terminated, truncated, infos = envs.step(actions)
         assert np.array_equal(obs, p_obs)
         assert np.array_equal(rewards, p_rewards)
-        assert np.array_equal(terminated, (flags & FLAG_TERMINATED) != 0)
-        assert np.array_equal(truncated, (flags & FLAG_TRUNCATED) != 0)
-        for i in np.flatnonzero(terminated | truncated):
+        assert np.array_equal(terminated | truncated, p_dones)
+        for i in np.flatnonzero(p_dones):
             episodes += 1
-            assert np.array_equal(infos["final_obs"][i], p_final[i])
-            assert infos["final_info"]["is_success"][i] == bool(flags[i] & FLAG_SUCCESS)
+            assert truncated[i] == p_infos[i]["TimeLimit.truncated"]
+            assert np.array_equal(infos["final_obs"][i], p_infos[i]["terminal_observation"])
+            assert infos["final_info"]["is_success"][i] == p_infos[i]["is_success"]
     pipe.close()
     assert episodes > 1000
 
