@@ -22,19 +22,24 @@ class Ended(BaseCallback):
         return True
 
 
-def test_recurrent_ppo_trains_on_the_vector_env():
+def small_model(env, n_steps, batch_size, n_epochs, width, seed):
+    """A small RecurrentPPO: one torch thread, an LSTM of `width`."""
     torch.set_num_threads(1)
-    env = Sb3VecEnv(num_envs=8, seed=0)
-    model = RecurrentPPO(
+    return RecurrentPPO(
         "MlpLstmPolicy",
         env,
-        n_steps=64,
-        batch_size=256,
-        n_epochs=2,
-        policy_kwargs=dict(lstm_hidden_size=32, net_arch=dict(pi=[32], vf=[32])),
-        seed=0,
+        n_steps=n_steps,
+        batch_size=batch_size,
+        n_epochs=n_epochs,
+        policy_kwargs=dict(lstm_hidden_size=width, net_arch=dict(pi=[width], vf=[width])),
+        seed=seed,
         device="cpu",
     )
+
+
+def test_recurrent_ppo_trains_on_the_vector_env():
+    env = Sb3VecEnv(num_envs=8, seed=0)
+    model = small_model(env, n_steps=64, batch_size=256, n_epochs=2, width=32, seed=0)
     ended = Ended()
     model.learn(total_timesteps=2048, callback=ended)
     assert model.num_timesteps == 2048
@@ -49,18 +54,7 @@ def test_recurrent_ppo_trains_on_the_vector_env():
 
 def test_the_same_seed_trains_the_same_policy():
     def train():
-        torch.set_num_threads(1)
-        env = Sb3VecEnv(num_envs=4, seed=0)
-        model = RecurrentPPO(
-            "MlpLstmPolicy",
-            env,
-            n_steps=32,
-            batch_size=64,
-            n_epochs=1,
-            policy_kwargs=dict(lstm_hidden_size=16, net_arch=dict(pi=[16], vf=[16])),
-            seed=3,
-            device="cpu",
-        )
+        model = small_model(Sb3VecEnv(num_envs=4, seed=0), n_steps=32, batch_size=64, n_epochs=1, width=16, seed=3)
         model.learn(total_timesteps=256)
         return torch.cat([p.detach().flatten() for p in model.policy.parameters()])
 
