@@ -143,3 +143,23 @@ def test_refusals_change_nothing():
         RealEstateVectorEnv(0)
     with pytest.raises(ValueError, match="method"):
         RealEstateVectorEnv(2, method="dpp")
+
+
+def test_gymnasiums_vector_wrappers_and_its_own_vectorizations_work():
+    from gymnasium.wrappers.vector import RecordEpisodeStatistics
+
+    envs = RecordEpisodeStatistics(make(4))
+    envs.reset(seed=0)
+    lengths = []
+    for _ in range(200):
+        _, _, terminated, truncated, info = envs.step(np.full(4, 19))  # report: every episode ends
+        if "episode" in info:
+            lengths += list(info["episode"]["l"][info["_episode"]])
+    assert lengths and set(lengths) == {1}
+    assert envs.render() is None
+    envs.close()
+    for mode in ("sync", "async"):
+        other = gym.make_vec(dialnav.ENV_ID, num_envs=2, vectorization_mode=mode)
+        obs, _ = other.reset(seed=0)
+        assert obs.shape == (2, other.single_observation_space.shape[0])
+        other.close()

@@ -109,6 +109,11 @@ class RealEstateVectorEnv(VectorEnv):
             infos,
         )
 
+    def render(self):
+        """None: the vector environment has no render mode (render one
+        conversation with ``RealEstateEnv(render_mode="ansi")``)."""
+        return None
+
     def last_env_steps(self):
         """Environment steps the last step took over all environments (N,
         or more for DP+P's decisions)."""
