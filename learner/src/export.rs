@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use dialnav_common::agent::model_agent::{Decision, ModelAgent};
 use dialnav_common::agent::policy::ActorCritic;
-use dialnav_common::env::act::{Act, Action, ActionSpace, Feedback};
+use dialnav_common::env::act::{Act, Action, ActionSpace};
 use dialnav_common::env::domain::Domain;
 use dialnav_common::env::eval::evaluate;
 use dialnav_common::env::ids::{EntityId, HouseId};
@@ -349,7 +349,7 @@ impl InputIndex {
             }
             InputFeature::Feedback(b) => {
                 i.feature = "feedback";
-                i.state = Some(feedback_name(b));
+                i.state = Some(b.name());
             }
             InputFeature::PrevAction(a) => {
                 i.feature = "previous_action";
@@ -358,14 +358,6 @@ impl InputIndex {
             InputFeature::Time => i.feature = "time",
         }
         i
-    }
-}
-
-fn feedback_name(b: Feedback) -> &'static str {
-    match b {
-        Feedback::None => "none",
-        Feedback::Positive => "positive",
-        Feedback::Negative => "negative",
     }
 }
 

@@ -17,7 +17,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use dialnav_common::env::act::{Action, Feedback, feedback_act};
+use dialnav_common::env::act::{Action, feedback_act};
 use dialnav_common::env::batch::{BatchError, EnvBatch};
 use dialnav_common::env::config::EnvConfig;
 use dialnav_common::env::domain::Domain;
@@ -143,8 +143,6 @@ fn action_names(sim: &Sim, kind: InputKind) -> Vec<String> {
 #[pyclass(module = "dialnav._native")]
 struct SingleEnv {
     env: Single,
-    /// The summed reward of the episode so far.
-    ret: f32,
 }
 
 #[pymethods]
@@ -162,7 +160,6 @@ impl SingleEnv {
         let sim = build_sim(domain, env_config)?;
         Ok(SingleEnv {
             env: Single::new(sim, kind, seed),
-            ret: 0.0,
         })
     }
 
@@ -181,7 +178,6 @@ impl SingleEnv {
             (Some(s), None) => self.env.reseed(s),
             (None, None) => self.env.next_episode(),
         }
-        self.ret = 0.0;
     }
 
     /// One step with action index `action`: `(reward, terminated,
@@ -193,7 +189,6 @@ impl SingleEnv {
             SingleEnvError::OutOfRange { .. } => PyValueError::new_err(e.to_string()),
             SingleEnvError::Finished { .. } => PyRuntimeError::new_err(e.to_string()),
         })?;
-        self.ret += s.reward;
         Ok((
             s.reward,
             s.terminated,
@@ -250,14 +245,7 @@ impl SingleEnv {
             turn.set_item("robot_room", d.room_name(s.robot_room))?;
             turn.set_item("user_room", d.room_name(s.user_room))?;
             turn.set_item("reward", s.reward)?;
-            turn.set_item(
-                "feedback",
-                match s.feedback {
-                    Feedback::None => "none",
-                    Feedback::Positive => "positive",
-                    Feedback::Negative => "negative",
-                },
-            )?;
+            turn.set_item("feedback", s.feedback.name())?;
             out.append(turn)?;
         }
         Ok(out)
@@ -277,10 +265,8 @@ impl SingleEnv {
         for s in self.env.turns() {
             lines.push(step_lines(sim, state.house(), s));
         }
-        if self.env.is_over()
-            && let Some(last) = self.env.turns().last()
-        {
-            lines.push(outcome_line(state, &state.stats(), last.action, self.ret));
+        if self.env.is_over() {
+            lines.push(outcome_line(state, self.env.episode_return()));
         }
         lines.join("\n")
     }

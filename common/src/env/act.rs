@@ -103,6 +103,15 @@ impl Feedback {
             Feedback::Negative => 2,
         }
     }
+
+    /// Its name: `none`, `positive` or `negative`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Feedback::None => "none",
+            Feedback::Positive => "positive",
+            Feedback::Negative => "negative",
+        }
+    }
 }
 
 /// How the user moved on one step (the paper's user navigation acts).

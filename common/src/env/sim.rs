@@ -514,6 +514,11 @@ impl EnvState {
         self.done
     }
 
+    /// The episode ended by a report (it is over and not truncated).
+    pub fn reported(&self) -> bool {
+        self.reported
+    }
+
     /// Whether the episode so far satisfies D = Q.
     pub fn all_delivered(&self) -> bool {
         self.delivered == self.required

@@ -72,8 +72,8 @@ pub struct SingleEnv {
     input: Vec<f32>,
     /// The environment steps of the last step.
     turns: Vec<StepRecord>,
-    /// How the episode ended, if it did.
-    ended: Option<&'static str>,
+    /// The episode's rewards so far, summed.
+    ret: f32,
 }
 
 impl SingleEnv {
@@ -100,7 +100,7 @@ impl SingleEnv {
             state,
             prev_action: None,
             turns: Vec::new(),
-            ended: None,
+            ret: 0.0,
             sim,
         };
         env.reseed(run_seed);
@@ -129,7 +129,7 @@ impl SingleEnv {
         self.tracker.reset();
         self.prev_action = None;
         self.turns.clear();
-        self.ended = None;
+        self.ret = 0.0;
         self.layout
             .encode(&self.obs, &self.tracker, None, &mut self.input);
     }
@@ -139,7 +139,12 @@ impl SingleEnv {
     /// DP+P. Refused, changing nothing, when the index is out of range or
     /// the episode is over.
     pub fn step(&mut self, index: u64) -> Result<SingleStep, SingleEnvError> {
-        if let Some(how) = self.ended {
+        if self.state.is_done() {
+            let how = if self.state.reported() {
+                "terminated"
+            } else {
+                "truncated"
+            };
             return Err(SingleEnvError::Finished { how });
         }
         if index >= self.shape.num_actions as u64 {
@@ -170,19 +175,12 @@ impl SingleEnv {
                 (reward, last)
             }
         };
-        let stats = last.done().then(|| {
-            self.ended = Some(if last.terminated {
-                "terminated"
-            } else {
-                "truncated"
-            });
-            self.state.stats()
-        });
+        self.ret += reward;
         Ok(SingleStep {
             reward,
             terminated: last.terminated,
             truncated: last.truncated,
-            stats,
+            stats: last.done().then(|| self.state.stats()),
         })
     }
 
@@ -229,7 +227,13 @@ impl SingleEnv {
 
     /// The episode is over.
     pub fn is_over(&self) -> bool {
-        self.ended.is_some()
+        self.state.is_done()
+    }
+
+    /// The episode's rewards so far, summed (a DP+P decision's counted
+    /// once, as its step's reward).
+    pub fn episode_return(&self) -> f32 {
+        self.ret
     }
 
     /// The input layout.

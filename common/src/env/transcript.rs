@@ -3,10 +3,10 @@
 //! `learner transcript` and the Python environment's `render()` both print
 //! these lines, so the two read the same.
 
-use crate::env::act::{Action, feedback_act};
+use crate::env::act::feedback_act;
 use crate::env::eval::StepRecord;
 use crate::env::ids::{EntityId, HouseId};
-use crate::env::sim::{EnvState, EpisodeStats, Sim};
+use crate::env::sim::{EnvState, Sim};
 
 /// The task of the episode that `start` begins: the house and what the
 /// user requires (each with the house's own value), then where robot and
@@ -58,16 +58,17 @@ pub fn step_lines(sim: &Sim, house: HouseId, s: &StepRecord) -> String {
     )
 }
 
-/// The outcome of an ended episode: success or failure, its length and how
-/// it ended (`last` is its last action), requirements delivered, proximity
-/// and the return.
-pub fn outcome_line(end: &EnvState, stats: &EpisodeStats, last: Action, ret: f32) -> String {
+/// The outcome of the episode that ended in `end`: success or failure, its
+/// length and how it ended, requirements delivered, proximity and the
+/// return `ret`.
+pub fn outcome_line(end: &EnvState, ret: f32) -> String {
+    let stats = end.stats();
     let (delivered, required) = end.delivered_count();
     format!(
         "outcome: {} after {} steps ({}), {delivered}/{required} requirements delivered, proximity rate {:.2}, return {ret:.2}",
         if stats.success { "success" } else { "failure" },
         stats.length,
-        if last == Action::Report {
+        if end.reported() {
             "reported"
         } else {
             "truncated"

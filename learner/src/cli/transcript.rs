@@ -3,7 +3,6 @@
 
 use std::io::Write;
 
-use dialnav_common::env::act::Action;
 use dialnav_common::env::eval::{Agent, StepRecord, run_episode};
 use dialnav_common::env::seeds::eval_episode_seed;
 use dialnav_common::env::sim::Sim;
@@ -35,13 +34,11 @@ fn write_transcript(
     )];
     lines.extend(task_lines(sim, &start));
     let mut ret = 0.0f32;
-    let mut last = Action::Stay;
-    let (end, stats) = run_episode(sim, agent, seed, |_, s: &StepRecord| {
+    let (end, _) = run_episode(sim, agent, seed, |_, s: &StepRecord| {
         ret += s.reward;
-        last = s.action;
         lines.push(step_lines(sim, house, s));
     });
-    lines.push(outcome_line(&end, &stats, last, ret));
+    lines.push(outcome_line(&end, ret));
     for line in lines {
         writeln!(out, "{line}")?;
     }
